@@ -1,0 +1,332 @@
+"""SYNTHETIC oracle semantic cache built from a scene's instance ground truth (no SAM / CLIP / DINO involved).
+
+For scenes with `instances.json` + `instances/<stem>.png` (docs/ground_truth.md): "whole" masks are the
+instance ids (background 0 gets no mask), every category gets a fixed pseudo-language embedding (a seeded
+Gaussian vector from a stable hash of its name, unit-normalised), pyramid tiles are the normalised mean of the
+embeddings of the pixels inside each tile, and DINO features are a random unit vector per instance plus a small
+linear position code, averaged over low-resolution cells. `OracleTextEncoder` maps a category name to the same
+embedding, so text queries can be answered exactly; the cache is marked `"producer": "oracle"`,
+`"synthetic": true`, and says so wherever it is opened. It measures the 3D pipeline, never foundation models.
+
+    ilov3splat-oracle-cache --data SCENE [--clip-dim 512 --dino-dim 16 ...]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Mapping, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+
+from ilov3splat_ns.data.caches import (
+    DEFAULT_CACHE_DIR_NAME,
+    CacheError,
+    CacheWriter,
+    SemanticCache,
+    TextEncoder,
+)
+
+__all__ = [
+    "OracleCacheConfig",
+    "OracleTextEncoder",
+    "TextEncoder",
+    "build_oracle_cache",
+    "category_embedding",
+    "entrypoint",
+    "normalize_category",
+    "oracle_view_arrays",
+]
+
+ORACLE_PRODUCER = "oracle"
+EMBEDDING_SCHEME = "oracle-category-hash-v1"
+SYNTHETIC_NOTE = ("SYNTHETIC oracle semantics from ground-truth instances: not SAM/CLIP/DINO outputs; results "
+                  "measure the 3D pipeline only")
+
+
+@dataclass
+class OracleCacheConfig:
+    """`ilov3splat-oracle-cache`: write a synthetic semantic cache from a scene's instance ground truth."""
+
+    data: Path
+    """Scene folder with transforms.json, instances.json and instances/<image stem>.png."""
+    cache_dir_name: str = DEFAULT_CACHE_DIR_NAME
+    """Cache folder name inside the scene."""
+    clip_dim: int = 512
+    """Dimension D of the pseudo-language embeddings (CLIP ViT-B-16: 512)."""
+    dino_dim: int = 16
+    """Dimension of the pseudo-DINO features (authors' settings: 16 after PCA)."""
+    seed: int = 0
+    """Seed of every pseudo-random vector (category embeddings, instance features, position code)."""
+    pyramid: bool = True
+    """Write the multi-scale tile pyramid."""
+    pyramid_scales: Tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
+    """Tile sides as fractions of the image height (authors' settings: 10 scales in [0.05, 0.5])."""
+    pyramid_grid_long_side: int = 32
+    """Tile centres along the image's longer side (the other side in proportion)."""
+    dino: bool = True
+    """Write the pseudo-DINO features."""
+    dino_long_side: int = 64
+    """Cells of the low-resolution DINO map along the image's longer side."""
+    dino_position_weight: float = 0.1
+    """Scale of the linear position code added to the per-instance DINO vectors."""
+
+
+def normalize_category(name: str) -> str:
+    """Canonical form of a category name / query: lower case, single spaces."""
+    return " ".join(str(name).strip().lower().split())
+
+
+def _hashed_gaussian(namespace: str, key: str, dim: int, seed: int) -> np.ndarray:
+    """A float64 standard normal vector [dim] determined by (namespace, key, seed) only (sha256, not hash())."""
+    digest = hashlib.sha256(f"ilov3splat-oracle/{namespace}/{seed}/{key}".encode("utf8")).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "little")).standard_normal(dim)
+
+
+def category_embedding(name: str, dim: int = 512, seed: int = 0) -> np.ndarray:
+    """Unit pseudo-language embedding [dim] float32 of a category name (independent of the other categories)."""
+    vector = _hashed_gaussian("category", normalize_category(name), dim, seed)
+    return (vector / np.linalg.norm(vector)).astype(np.float32)
+
+
+def instance_feature(instance_id: int, dim: int = 16, seed: int = 0) -> np.ndarray:
+    """Unit pseudo-DINO vector [dim] float32 of an instance id (0 = background gets one too)."""
+    vector = _hashed_gaussian("instance", str(int(instance_id)), dim, seed)
+    return (vector / np.linalg.norm(vector)).astype(np.float32)
+
+
+class OracleTextEncoder:
+    """Text encoder of oracle caches: a category name gives exactly its cached embedding.
+
+    Any other string gets a deterministic embedding orthogonal to every category's (when D exceeds the number
+    of categories), so canonical negatives ("object", "stuff", ...) and unknown words are far from all objects.
+
+    Args:
+        categories: the scene's category names.
+        embedding_dim: D (the cache's clip_dim).
+        seed: the cache's seed.
+    """
+
+    def __init__(self, categories: Sequence[str], embedding_dim: int = 512, seed: int = 0):
+        self._dim = int(embedding_dim)
+        self.seed = int(seed)
+        self.categories = sorted({normalize_category(c) for c in categories})
+        self._known = {c: category_embedding(c, self._dim, self.seed) for c in self.categories}
+        basis = np.stack(list(self._known.values()), axis=1) if self._known else np.zeros((self._dim, 0))
+        # Orthonormal basis of the categories' span, to project unknown strings out of it.
+        self._basis = np.linalg.qr(basis)[0] if basis.shape[1] < self._dim else None
+
+    @classmethod
+    def from_cache(
+        cls, scene_dir: Union[str, Path], cache_dir_name: str = DEFAULT_CACHE_DIR_NAME
+    ) -> "OracleTextEncoder":
+        """The encoder matching an oracle cache (its categories, dimension and seed)."""
+        cache = SemanticCache.open(scene_dir, cache_dir_name)
+        if cache.producer != ORACLE_PRODUCER:
+            raise CacheError(f"{cache.root}: producer is '{cache.producer}', not an oracle cache; use the CLIP text "
+                             f"encoder for it")
+        config = cache.stages["clip"]["config"]
+        return cls(config["categories"], cache.clip_dim, config["seed"])
+
+    @property
+    def embedding_dim(self) -> int:
+        return self._dim
+
+    def embed(self, text: str) -> np.ndarray:
+        """Unit embedding [D] float32 of one string."""
+        key = normalize_category(text)
+        if key in self._known:
+            return self._known[key]
+        vector = _hashed_gaussian("unknown", key, self._dim, self.seed)
+        if self._basis is not None:
+            vector = vector - self._basis @ (self._basis.T @ vector)
+        return (vector / np.linalg.norm(vector)).astype(np.float32)
+
+    def encode_text(self, texts: Sequence[str]) -> torch.Tensor:
+        """Unit embeddings [Q, D] float32 of Q strings."""
+        if isinstance(texts, str):
+            texts = [texts]
+        if len(texts) == 0:
+            return torch.zeros(0, self._dim)
+        return torch.from_numpy(np.stack([self.embed(t) for t in texts]))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Per-view arrays
+
+
+def _grid_shape(height: int, width: int, long_side: int) -> Tuple[int, int]:
+    """(rows, cols) of a grid with `long_side` cells along the image's longer side, at most one per pixel."""
+    if width >= height:
+        cols = min(long_side, width)
+        rows = min(height, max(1, round(cols * height / width)))
+    else:
+        rows = min(long_side, height)
+        cols = min(width, max(1, round(rows * width / height)))
+    return rows, cols
+
+
+def _box_counts(label_map: np.ndarray, labels: Sequence[int], y0, y1, x0, x1) -> np.ndarray:
+    """Pixels of each label inside each box [y0, y1) × [x0, x1): [len(labels), *box shape] float64."""
+    counts = []
+    for label in labels:
+        integral = np.zeros((label_map.shape[0] + 1, label_map.shape[1] + 1), dtype=np.int64)
+        integral[1:, 1:] = np.cumsum(np.cumsum(label_map == label, axis=0), axis=1)
+        counts.append(integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0])
+    return np.asarray(counts, dtype=np.float64)
+
+
+def _tile_bounds(centres: np.ndarray, side: float, size: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Pixel range [lo, hi) of tiles of `side` px centred at `centres` px, clipped, at least one pixel."""
+    lo = np.clip(np.round(centres - side / 2), 0, size - 1).astype(np.int64)
+    hi = np.clip(np.round(centres + side / 2), 0, size).astype(np.int64)
+    return lo, np.maximum(hi, lo + 1)
+
+
+def oracle_view_arrays(
+    instance_map: np.ndarray,
+    instance_categories: Mapping[int, str],
+    config: OracleCacheConfig,
+) -> Dict[str, object]:
+    """Oracle stage arrays of one view.
+
+    Args:
+        instance_map: [H, W] integer instance ids, 0 = background.
+        instance_categories: instance id -> category name.
+        config: dims, seed, pyramid and dino settings.
+
+    Returns:
+        {"masks": [H, W] int (-1 background), "clip": [K, D] float32, "pyramid": [S, gh, gw, D] float32 (if on),
+        "dino": [h, w, Dd] float32 (if on), "instance_ids": list of the K instance ids (mask k <-> instance_ids[k])}.
+    """
+    instance_map = np.asarray(instance_map).astype(np.int64)
+    height, width = instance_map.shape
+    instance_ids = [int(i) for i in np.unique(instance_map) if i != 0]
+    unknown = [i for i in instance_ids if i not in instance_categories]
+    if unknown:
+        raise CacheError(f"instance ids {unknown[:10]} are not in instances.json")
+    # Local mask id = rank of the instance id among those visible in this view.
+    lookup = np.full(int(instance_map.max()) + 1, -1, dtype=np.int64)
+    lookup[instance_ids] = np.arange(len(instance_ids))
+    masks = lookup[instance_map]
+    clip = np.zeros((len(instance_ids), config.clip_dim), dtype=np.float32)
+    for k, instance_id in enumerate(instance_ids):
+        clip[k] = category_embedding(instance_categories[instance_id], config.clip_dim, config.seed)
+    out: Dict[str, object] = {"masks": masks, "clip": clip, "instance_ids": instance_ids}
+
+    if config.pyramid:
+        gh, gw = _grid_shape(height, width, config.pyramid_grid_long_side)
+        cx = (np.arange(gw) + 0.5) * width / gw
+        cy = (np.arange(gh) + 0.5) * height / gh
+        pyramid = np.zeros((len(config.pyramid_scales), gh, gw, config.clip_dim), dtype=np.float32)
+        for s, scale in enumerate(config.pyramid_scales):
+            side = scale * height  # LERF: tile side = tile_ratio × image height
+            x0, x1 = _tile_bounds(cx, side, width)
+            y0, y1 = _tile_bounds(cy, side, height)
+            counts = _box_counts(instance_map, instance_ids, y0[:, None], y1[:, None], x0[None, :], x1[None, :])
+            summed = np.einsum("kij,kd->ijd", counts, clip.astype(np.float64))  # [gh, gw, D]
+            norm = np.linalg.norm(summed, axis=-1, keepdims=True)
+            pyramid[s] = np.where(norm > 1e-9, summed / np.maximum(norm, 1e-12), 0.0)
+        out["pyramid"] = pyramid
+
+    if config.dino:
+        h, w = _grid_shape(height, width, config.dino_long_side)
+        y_edges = (np.arange(h + 1) * height) // h
+        x_edges = (np.arange(w + 1) * width) // w
+        all_ids = [0] + instance_ids
+        counts = _box_counts(instance_map, all_ids, y_edges[:-1, None], y_edges[1:, None], x_edges[None, :-1],
+                             x_edges[None, 1:])
+        fractions = counts / counts.sum(axis=0, keepdims=True)
+        vectors = np.stack([instance_feature(i, config.dino_dim, config.seed) for i in all_ids])  # [K+1, Dd]
+        features = np.einsum("kij,kd->ijd", fractions, vectors.astype(np.float64))
+        projection = _hashed_gaussian("position", "uv", 2 * config.dino_dim, config.seed).reshape(2, config.dino_dim)
+        u = (np.arange(w) + 0.5) / w - 0.5
+        v = (np.arange(h) + 0.5) / h - 0.5
+        uv = np.stack(np.broadcast_arrays(u[None, :], v[:, None]), axis=-1)  # [h, w, 2]
+        features += config.dino_position_weight * (uv @ projection) / np.sqrt(2.0)
+        out["dino"] = features.astype(np.float32)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Whole scene
+
+
+def _scene_stems(scene_dir: Path, instance_map_paths: Mapping[str, Path]) -> List[str]:
+    """The views of the scene: transforms.json's frames if present, else every instance map."""
+    transforms = scene_dir / "transforms.json"
+    if not transforms.is_file():
+        return sorted(instance_map_paths)
+    try:
+        frames = json.loads(transforms.read_text(encoding="utf8"))["frames"]
+        stems = [Path(frame["file_path"]).stem for frame in frames]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise CacheError(f"{transforms}: cannot read the frames' file_path ({err!r})") from None
+    missing = [s for s in stems if s not in instance_map_paths]
+    if missing:
+        raise CacheError(f"{scene_dir / 'instances' / (missing[0] + '.png')}: no instance map for view "
+                         f"'{missing[0]}' ({len(missing)} of {len(stems)} views lack one); the oracle cache needs "
+                         f"ground truth for every image")
+    return stems
+
+
+def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
+    """Write the oracle cache of `config.data` and return it opened for reading."""
+    from ilov3splat_ns.synthetic.ground_truth import load_ground_truth  # the ground-truth layout's own reader
+
+    scene_dir = Path(config.data)
+    if config.clip_dim < 2 or config.dino_dim < 1:
+        raise CacheError(f"--clip-dim must be >= 2 and --dino-dim >= 1, got {config.clip_dim}, {config.dino_dim}")
+    gt = load_ground_truth(scene_dir, require_points=False, require_instance_maps=True, check_maps=False)
+    stems = _scene_stems(scene_dir, gt.instance_map_paths)
+    categories = sorted({normalize_category(c) for c in gt.instance_categories.values()})
+    stage_configs: Dict[str, Dict[str, object]] = {
+        "masks": {"source": "ground-truth instance maps", "background": "no mask", "mask_order": "instance id"},
+        "clip": {"embedding": EMBEDDING_SCHEME, "seed": config.seed, "categories": categories},
+    }
+    if config.pyramid:
+        stage_configs["pyramid"] = {"scales": [float(s) for s in config.pyramid_scales],
+                                    "grid_long_side": config.pyramid_grid_long_side,
+                                    "tile": "normalised mean of the pixels' category embeddings"}
+    if config.dino:
+        stage_configs["dino"] = {"long_side": config.dino_long_side, "seed": config.seed,
+                                 "position_weight": config.dino_position_weight,
+                                 "feature": "cell mean of per-instance unit vectors + linear position code"}
+    writer = CacheWriter(
+        scene_dir, ORACLE_PRODUCER, stage_configs, synthetic=True, clip_dim=config.clip_dim,
+        dino_dim=config.dino_dim, cache_dir_name=config.cache_dir_name,
+        extra={"note": SYNTHETIC_NOTE, "instance_categories": {str(k): v for k, v in
+                                                               sorted(gt.instance_categories.items())}},
+    )
+    for stem in stems:
+        try:
+            arrays = oracle_view_arrays(gt.instance_map(stem), gt.instance_categories, config)
+        except CacheError as err:
+            raise CacheError(f"{gt.instance_map_paths[stem]}: {err}") from None
+        writer.write_view("masks", stem, arrays["masks"], instance_ids=arrays["instance_ids"])
+        for stage in ("clip", "pyramid", "dino"):
+            if stage in stage_configs:
+                writer.write_view(stage, stem, arrays[stage])
+    return writer.finalize(expected_stems=stems)
+
+
+def entrypoint() -> None:
+    """Console script `ilov3splat-oracle-cache`."""
+    import tyro
+
+    config = tyro.cli(OracleCacheConfig)
+    try:
+        cache = build_oracle_cache(config)
+    except (ValueError, FileNotFoundError) as err:  # CacheError and GroundTruthError are ValueErrors
+        print(f"ilov3splat-oracle-cache: {err}", file=sys.stderr)
+        sys.exit(1)
+    print(f"wrote a SYNTHETIC oracle semantic cache ({len(cache.views)} views, {len(cache.stages)} stages: "
+          f"{', '.join(cache.stages)}) to {cache.root}")
+
+
+if __name__ == "__main__":
+    entrypoint()
