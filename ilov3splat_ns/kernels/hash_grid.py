@@ -1,0 +1,616 @@
+"""Multi-resolution hash-grid encoding (Instant-NGP) with tiny-cuda-nn's exact conventions (METHOD.md §3).
+
+The language field evaluates the encoding at each Gaussian's mean, contracted and normalised to [0, 1]^3
+(:func:`contract_to_unit_cube`). Two implementations share one parameter tensor:
+
+- the pure-PyTorch reference (always available, CPU or GPU), and
+- ``tinycudann.Encoding`` (only when importable and the input is on CUDA).
+
+Both store one flat ``params`` tensor laid out exactly as tcnn's ``GridEncodingTemplated`` stores it, so a
+state_dict written by one loads into the other. tcnn's conventions, read from its source
+(``include/tiny-cuda-nn/encodings/grid.h``, ``common_device.h``), for level ``l``:
+
+- grid scale ``s_l = exp2f(l * log2f(per_level_scale)) * base_resolution - 1`` (float32), resolution
+  ``R_l = ceil(s_l) + 1`` vertices per axis;
+- table entries ``T_l = min(next_multiple(R_l^3, 8), 2^log2_hashmap_size)``; params ``sum_l T_l * F`` stored
+  ``[level][entry][feature]``;
+- position ``p = fmaf(s_l, x, 0.5)``, vertex ``floor(p)``, trilinear weights from ``p - floor(p)``;
+- vertex index: dense ``i + j R + k R^2`` when ``R^3 <= T_l`` (coarse levels), else the coherent prime hash
+  ``i * 1 ^ j * 2654435761 ^ k * 805459861`` (uint32); both taken ``mod T_l``;
+- output ``[N, L * F]``, level-major (``out[:, l * F + f]``); init uniform in ``[-1e-4, 1e-4]``.
+
+docs/hash_grid.md lists what was checked against tcnn's source, what was not, and how nerfstudio's torch
+fallback differs.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple, Type
+
+import numpy as np
+import torch
+from nerfstudio.configs.base_config import InstantiateConfig
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+COHERENT_PRIMES = (1, 2654435761, 805459861)
+"""tcnn's default ``CoherentPrime`` hash factors for x, y, z (1 keeps neighbouring x in one cache line)."""
+TCNN_INIT_SCALE = 1e-4
+"""tcnn initialises every grid parameter uniform in [-1e-4, 1e-4]."""
+TCNN_FEATURES_PER_LEVEL = (1, 2, 4, 8)
+"""The per-level feature counts tcnn compiles its grid kernels for."""
+
+_UINT32 = 0xFFFFFFFF
+_THIS_FILE = "ilov3splat_ns/kernels/hash_grid.py"
+
+
+class HashGridConfigError(ValueError):
+    """A hash-grid configuration or input is invalid."""
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Configuration and level layout
+# --------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class HashGridConfig(InstantiateConfig):
+    """One multi-resolution hash grid (tcnn ``HashGrid``)."""
+
+    _target: Type = field(default_factory=lambda: HashGridEncoding)
+    num_levels: int = 12
+    """Number of grid levels L."""
+    features_per_level: int = 4
+    """Features F stored per table entry (tcnn supports 1, 2, 4, 8)."""
+    log2_hashmap_size: int = 19
+    """log2 of the largest table T of one level; coarser levels whose dense grid is smaller use fewer entries."""
+    base_resolution: int = 16
+    """Resolution of level 0 (tcnn's base_resolution: grid scale base_resolution - 1)."""
+    max_resolution: int = 128
+    """Resolution of the finest level; only used to derive per_level_scale when that is None."""
+    per_level_scale: Optional[float] = None
+    """Growth factor between levels; None derives exp(log(max/base)/(L-1)) like nerfstudio's HashEncoding."""
+    interpolation: Literal["Linear"] = "Linear"
+    """Interpolation between the 8 vertices of a cell (only tcnn's "Linear" is implemented)."""
+    implementation: Literal["auto", "tcnn", "torch"] = "auto"
+    """auto: tinycudann for CUDA inputs when importable, else torch; tcnn: same, warns on fallback; torch: always."""
+    tcnn_dtype: Literal["auto", "float16", "float32"] = "auto"
+    """Precision tcnn evaluates in; auto is tcnn's preferred one (float16 on most GPUs, see docs/hash_grid.md)."""
+    init_scale: float = TCNN_INIT_SCALE
+    """Parameters are initialised uniform in [-init_scale, init_scale]."""
+    chunk_size: int = 1 << 16
+    """Points per level processed at once by the torch reference (bounds its temporary memory)."""
+
+    def resolved_per_level_scale(self) -> float:
+        """The growth factor between levels, as handed to tcnn."""
+        if self.per_level_scale is not None:
+            return float(self.per_level_scale)
+        if self.num_levels == 1:
+            return 1.0
+        return float(np.exp((np.log(self.max_resolution) - np.log(self.base_resolution)) / (self.num_levels - 1)))
+
+    @property
+    def out_dim(self) -> int:
+        """Width of the encoding, L * F."""
+        return self.num_levels * self.features_per_level
+
+    def validate(self) -> None:
+        """Raises :class:`HashGridConfigError` naming the bad field."""
+
+        def bad(name: str, why: str) -> HashGridConfigError:
+            return HashGridConfigError(f"{_THIS_FILE}: HashGridConfig.{name} = {getattr(self, name)!r} {why}")
+
+        if not 1 <= self.num_levels <= 128:
+            raise bad("num_levels", "must be in [1, 128] (tcnn's MAX_N_LEVELS)")
+        if self.features_per_level not in TCNN_FEATURES_PER_LEVEL:
+            raise bad("features_per_level", f"must be one of {TCNN_FEATURES_PER_LEVEL} (what tcnn compiles)")
+        if not 1 <= self.log2_hashmap_size <= 30:
+            raise bad("log2_hashmap_size", "must be in [1, 30]")
+        if self.base_resolution < 2:
+            raise bad("base_resolution", "must be >= 2 (the level-0 grid needs at least one cell)")
+        if self.per_level_scale is None and self.max_resolution < self.base_resolution:
+            raise bad("max_resolution", f"must be >= base_resolution ({self.base_resolution})")
+        if self.per_level_scale is not None and not self.per_level_scale >= 1.0:
+            raise bad("per_level_scale", "must be >= 1 (levels go from coarse to fine)")
+        if self.interpolation != "Linear":
+            raise bad("interpolation", 'is not implemented; use "Linear"')
+        if self.implementation not in ("auto", "tcnn", "torch"):
+            raise bad("implementation", 'must be "auto", "tcnn" or "torch"')
+        if self.tcnn_dtype not in ("auto", "float16", "float32"):
+            raise bad("tcnn_dtype", 'must be "auto", "float16" or "float32"')
+        if not self.init_scale >= 0.0:
+            raise bad("init_scale", "must be >= 0")
+        if self.chunk_size < 1:
+            raise bad("chunk_size", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class GridLevel:
+    """Geometry and storage of one level, as tcnn computes them."""
+
+    scale: float
+    """Grid scale s (float32 value): position p = s * x + 0.5 in vertex units."""
+    resolution: int
+    """Vertices per axis R = ceil(s) + 1 (the stride of dense indexing)."""
+    table_size: int
+    """Entries T of this level's table: min(next_multiple(R^3, 8), 2^log2_hashmap_size)."""
+    offset: int
+    """Index of this level's first entry in the concatenated tables (params offset = offset * F)."""
+    dense: bool
+    """True when R^3 <= T: vertices are indexed i + j R + k R^2 instead of hashed."""
+
+
+def _f32(value: float) -> float:
+    return float(np.float32(value))
+
+
+def tcnn_grid_scale(level: int, per_level_scale: float, base_resolution: int) -> float:
+    """tcnn's ``grid_scale``: ``exp2f(level * log2f(per_level_scale)) * base_resolution - 1`` in float32.
+
+    The final multiply-subtract is rounded once (nvcc contracts it into an FMA); for a power-of-two base
+    resolution the product is exact, so it makes no difference there.
+    """
+    log2_scale = np.float32(np.log2(np.float32(per_level_scale)))
+    growth = np.exp2(np.float32(level) * log2_scale).astype(np.float32)
+    return _f32(float(growth) * float(base_resolution) - 1.0)
+
+
+def grid_levels(config: HashGridConfig) -> Tuple[GridLevel, ...]:
+    """Per-level scale, resolution, table size and offset, following tcnn's ``GridEncodingTemplated``."""
+    config.validate()
+    per_level_scale = config.resolved_per_level_scale()
+    max_table = 1 << config.log2_hashmap_size
+    max_params = _UINT32 // 2  # tcnn caps a level's dense size at UINT32_MAX / 2 before rounding
+    levels: List[GridLevel] = []
+    offset = 0
+    for level in range(config.num_levels):
+        scale = tcnn_grid_scale(level, per_level_scale, config.base_resolution)
+        resolution = int(math.ceil(scale)) + 1
+        dense_size = resolution**3
+        table_size = max_params if dense_size > max_params else dense_size
+        table_size = -(-table_size // 8) * 8  # aligned memory accesses
+        table_size = min(table_size, max_table)
+        levels.append(GridLevel(scale, resolution, table_size, offset, dense_size <= table_size))
+        offset += table_size
+    return tuple(levels)
+
+
+def tcnn_n_params(config: HashGridConfig) -> int:
+    """Number of grid parameters tcnn allocates for this config: F * sum of level table sizes."""
+    levels = grid_levels(config)
+    return (levels[-1].offset + levels[-1].table_size) * config.features_per_level
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Pure-PyTorch reference
+# --------------------------------------------------------------------------------------------------------------
+
+
+def _mul_uint32(values: Tensor, factor: int) -> Tensor:
+    """``(values * factor) mod 2^32`` for int64 ``values`` in [0, 2^32) without overflowing int64."""
+    high, low = factor >> 16, factor & 0xFFFF
+    return (values * low + (((values * high) & 0xFFFF) << 16)) & _UINT32
+
+
+def _level_corners(x: Tensor, level: GridLevel) -> Tuple[Tensor, Tensor, Tensor]:
+    """Table rows and trilinear weights of the 8 cell corners of each point at one level.
+
+    Args:
+        x: [n, 3] float32 positions.
+        level: the level.
+
+    Returns:
+        rows: [n, 2, 2, 2] int64 row in the level's table, corners ordered [z][y][x] (corner c = 4 dz + 2 dy + dx,
+            tcnn's loop order).
+        weights: [n, 2, 2, 2] float32 trilinear weights, multiplied in tcnn's order ((w_x * w_y) * w_z).
+        axis_weights: [n, 3, 2] float32, the per-axis weights (1 - t, t).
+    """
+    # fmaf(scale, x, 0.5): the float32 product is exact in float64, so one rounding to float32 matches the FMA
+    pos = (x.double() * level.scale + 0.5).float()
+    vertex = torch.floor(pos)
+    frac = pos - vertex  # exact in float32
+    # (uint32)(int)floor(p): points outside [0, 1] wrap around like tcnn's unsigned arithmetic
+    lo = vertex.long() & _UINT32
+    hi = (lo + 1) & _UINT32
+    ix, iy, iz = (torch.stack([lo[:, d], hi[:, d]], dim=-1) for d in range(3))  # [n, 2] each
+    if level.dense:
+        stride_y = level.resolution
+        stride_z = level.resolution * level.resolution
+        rows = ix[:, None, None, :] + (iy * stride_y)[:, None, :, None] + (iz * stride_z)[:, :, None, None]
+        rows = rows & _UINT32
+    else:
+        hy = _mul_uint32(iy, COHERENT_PRIMES[1])
+        hz = _mul_uint32(iz, COHERENT_PRIMES[2])
+        rows = ix[:, None, None, :] ^ hy[:, None, :, None] ^ hz[:, :, None, None]
+    rows = rows % level.table_size
+    axis_weights = torch.stack([1.0 - frac, frac], dim=-1)  # [n, 3, 2]
+    wx, wy, wz = axis_weights[:, 0], axis_weights[:, 1], axis_weights[:, 2]
+    weights = (wx[:, None, None, :] * wy[:, None, :, None]) * wz[:, :, None, None]
+    return rows, weights, axis_weights
+
+
+def _level_tables(params: Tensor, levels: Sequence[GridLevel], features_per_level: int) -> List[Tensor]:
+    """Views [T_l, F] of each level's table inside the flat ``params``."""
+    f = features_per_level
+    return [params[lv.offset * f : (lv.offset + lv.table_size) * f].view(lv.table_size, f) for lv in levels]
+
+
+class _HashGridFunction(torch.autograd.Function):
+    """Forward and backward of the reference; backward recomputes the corners (like tcnn) to keep memory low."""
+
+    @staticmethod
+    def forward(ctx, x, params, levels, features_per_level, chunk_size):  # type: ignore[override]
+        ctx.save_for_backward(x, params)
+        ctx.levels, ctx.features_per_level, ctx.chunk_size = levels, features_per_level, chunk_size
+        f = features_per_level
+        out = x.new_empty((x.shape[0], len(levels) * f), dtype=params.dtype)
+        tables = _level_tables(params, levels, f)
+        for start in range(0, x.shape[0], chunk_size):
+            xc = x[start : start + chunk_size]
+            n = xc.shape[0]
+            for l, (level, table) in enumerate(zip(levels, tables)):
+                rows, weights, _ = _level_corners(xc, level)
+                corner_values = table.index_select(0, rows.reshape(-1)).view(n, 8, f)
+                out[start : start + n, l * f : (l + 1) * f] = (
+                    weights.reshape(n, 8, 1).to(params.dtype) * corner_values
+                ).sum(dim=1)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):  # type: ignore[override]
+        x, params = ctx.saved_tensors
+        levels, f, chunk_size = ctx.levels, ctx.features_per_level, ctx.chunk_size
+        need_x, need_params = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_x = torch.zeros_like(x) if need_x else None
+        grad_params = torch.zeros_like(params) if need_params else None
+        tables = _level_tables(params, levels, f)
+        grad_tables = _level_tables(grad_params, levels, f) if need_params else [None] * len(levels)
+        grad_out = grad_out.to(params.dtype)
+        for start in range(0, x.shape[0], chunk_size):
+            xc = x[start : start + chunk_size]
+            n = xc.shape[0]
+            for l, (level, table, grad_table) in enumerate(zip(levels, tables, grad_tables)):
+                rows, weights, axis_weights = _level_corners(xc, level)
+                g = grad_out[start : start + n, l * f : (l + 1) * f]  # [n, F]
+                if need_params:
+                    contrib = weights.reshape(n, 8, 1).to(params.dtype) * g[:, None, :]
+                    grad_table.index_add_(0, rows.reshape(-1), contrib.reshape(-1, f))
+                if need_x:
+                    # dL/dx_d = s * sum_corners (d w_c / d t_d) <value_c, g>; d w_c / d t_d = ±(other two weights)
+                    corner_values = table.index_select(0, rows.reshape(-1)).view(n, 8, f)
+                    dot = (corner_values * g[:, None, :]).sum(-1).view(n, 2, 2, 2).to(x.dtype)  # [z][y][x]
+                    wx, wy, wz = axis_weights[:, 0], axis_weights[:, 1], axis_weights[:, 2]
+                    d_x = ((dot[..., 1] - dot[..., 0]) * wz[:, :, None] * wy[:, None, :]).sum((1, 2))
+                    d_y = ((dot[:, :, 1, :] - dot[:, :, 0, :]) * wz[:, :, None] * wx[:, None, :]).sum((1, 2))
+                    d_z = ((dot[:, 1] - dot[:, 0]) * wy[:, :, None] * wx[:, None, :]).sum((1, 2))
+                    grad_x[start : start + n] += level.scale * torch.stack([d_x, d_y, d_z], dim=-1)
+        return grad_x, grad_params, None, None, None
+
+
+def hash_grid_reference(
+    x: Tensor,
+    params: Tensor,
+    levels: Sequence[GridLevel],
+    features_per_level: int,
+    chunk_size: int = 1 << 16,
+) -> Tensor:
+    """Evaluates the encoding with tcnn's conventions in plain PyTorch (any device), differentiable in both inputs.
+
+    Args:
+        x: [N, 3] positions, expected in [0, 1] (evaluated in float32, as tcnn does).
+        params: [n_params] flat tables, laid out [level][entry][feature].
+        levels: from :func:`grid_levels`.
+        features_per_level: F.
+        chunk_size: points per level processed at once; memory is O(chunk_size * 8 * F) beyond the output.
+
+    Returns:
+        [N, L * F] features in params' dtype, level-major.
+    """
+    return _HashGridFunction.apply(x.float(), params, tuple(levels), features_per_level, chunk_size)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# tinycudann
+# --------------------------------------------------------------------------------------------------------------
+
+_TCNN_MODULE: Any = None
+_TCNN_IMPORT_ERROR: Optional[str] = None
+
+
+def _import_tcnn() -> Any:
+    """tinycudann, or None when it cannot be imported (not installed, or no CUDA: its import raises then)."""
+    global _TCNN_MODULE, _TCNN_IMPORT_ERROR
+    if _TCNN_MODULE is None and _TCNN_IMPORT_ERROR is None:
+        try:
+            import tinycudann  # type: ignore[import-not-found]
+
+            _TCNN_MODULE = tinycudann
+        except Exception as error:  # ImportError, or EnvironmentError raised by tinycudann without CUDA
+            _TCNN_IMPORT_ERROR = f"{type(error).__name__}: {error}"
+    return _TCNN_MODULE
+
+
+def tcnn_available() -> bool:
+    """True when tinycudann imports and torch sees a CUDA device."""
+    return torch.cuda.is_available() and _import_tcnn() is not None
+
+
+def _tcnn_dtype(name: str) -> Optional[torch.dtype]:
+    return {"auto": None, "float16": torch.float16, "float32": torch.float32}[name]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Modules
+# --------------------------------------------------------------------------------------------------------------
+
+
+class HashGridEncoding(nn.Module):
+    """Multi-resolution hash encoding ``[N, 3] in [0, 1] -> [N, L * F]``.
+
+    The only parameter, ``params`` ([n_params], float32), has tcnn's name, shape and layout, so state_dicts move
+    between the torch reference and ``tinycudann.Encoding`` unchanged. tcnn is used for CUDA inputs when allowed
+    and importable; any other input (CPU tensors, or no tinycudann) goes through the reference with the same
+    parameters.
+
+    Args:
+        config: the grid's configuration.
+    """
+
+    def __init__(self, config: HashGridConfig) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        self.levels = grid_levels(config)
+        self.features_per_level = config.features_per_level
+        self.n_params = tcnn_n_params(config)
+        self.params = nn.Parameter(torch.empty(self.n_params, dtype=torch.float32))
+        self.reset_parameters()
+        # Kept off the module tree so that state_dict holds `params` only; created on the first CUDA forward.
+        self._tcnn_encoding: Any = None
+        self._tcnn_allowed = config.implementation in ("auto", "tcnn")
+        if config.implementation == "tcnn" and not tcnn_available():
+            reason = _TCNN_IMPORT_ERROR or "torch sees no CUDA device"
+            warnings.warn(
+                f"{_THIS_FILE}: implementation='tcnn' but tinycudann is unusable ({reason}); "
+                f"using the pure-PyTorch reference (same parameters, slower).",
+                stacklevel=2,
+            )
+
+    @property
+    def out_dim(self) -> int:
+        """Width of the encoding, L * F."""
+        return self.config.out_dim
+
+    def reset_parameters(self) -> None:
+        """Uniform in [-init_scale, init_scale], tcnn's distribution (not its pcg32 random stream)."""
+        with torch.no_grad():
+            self.params.uniform_(-self.config.init_scale, self.config.init_scale)
+
+    def level_table(self, level: int) -> Tensor:
+        """View [T_l, F] of one level's table inside ``params``."""
+        return _level_tables(self.params, self.levels[level : level + 1], self.features_per_level)[0]
+
+    def tcnn_encoding_config(self) -> Dict[str, Any]:
+        """The ``encoding_config`` dict for ``tinycudann.Encoding`` that allocates the same parameters."""
+        cfg = self.config
+        return {
+            "otype": "HashGrid",
+            "type": "Hash",
+            "hash": "CoherentPrime",
+            "n_levels": cfg.num_levels,
+            "n_features_per_level": cfg.features_per_level,
+            "log2_hashmap_size": cfg.log2_hashmap_size,
+            "base_resolution": cfg.base_resolution,
+            "per_level_scale": cfg.resolved_per_level_scale(),
+            "interpolation": cfg.interpolation,
+        }
+
+    def _uses_tcnn(self, x: Tensor) -> bool:
+        return self._tcnn_allowed and x.is_cuda and tcnn_available()
+
+    def _tcnn_forward(self, x: Tensor) -> Tensor:
+        if self._tcnn_encoding is None:
+            tcnn = _import_tcnn()
+            with torch.cuda.device(x.device):
+                encoding = tcnn.Encoding(3, self.tcnn_encoding_config(), dtype=_tcnn_dtype(self.config.tcnn_dtype))
+            if encoding.params.numel() != self.n_params:
+                raise RuntimeError(
+                    f"{_THIS_FILE}: tinycudann allocated {encoding.params.numel()} grid parameters, the reference "
+                    f"layout has {self.n_params}; this tinycudann version lays the grid out differently."
+                )
+            self._tcnn_encoding = encoding
+        if self._tcnn_encoding.params is not self.params:
+            # tcnn's Module.forward reads `self.params`: point it at ours, so both paths train one tensor
+            self._tcnn_encoding.params = self.params
+        return self._tcnn_encoding(x.float()).to(self.params.dtype)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Encodes positions.
+
+        Args:
+            x: [..., 3] positions in [0, 1] (not clamped: tcnn does not clamp either).
+
+        Returns:
+            [..., L * F] features, level-major.
+        """
+        if x.ndim < 1 or x.shape[-1] != 3 or not x.is_floating_point():
+            raise HashGridConfigError(
+                f"{_THIS_FILE}: HashGridEncoding input must be a float tensor [..., 3], got "
+                f"{tuple(x.shape)} {x.dtype}; pass contracted positions from contract_to_unit_cube()."
+            )
+        if x.device != self.params.device:
+            raise HashGridConfigError(
+                f"{_THIS_FILE}: HashGridEncoding input is on {x.device} but its params are on "
+                f"{self.params.device}; move the module or the positions."
+            )
+        lead = x.shape[:-1]
+        flat = x.reshape(-1, 3)
+        if self._uses_tcnn(flat):
+            out = self._tcnn_forward(flat)
+        else:
+            out = hash_grid_reference(flat, self.params, self.levels, self.features_per_level, self.config.chunk_size)
+        return out.reshape(*lead, self.out_dim)
+
+
+def ilov3splat_language_grids() -> Tuple[HashGridConfig, HashGridConfig]:
+    """The authors' two grids (METHOD.md §3): 12 levels each, 2^19 entries, 16→128 and 128→512, 4 features."""
+    common = dict(num_levels=12, features_per_level=4, log2_hashmap_size=19)
+    return (
+        HashGridConfig(base_resolution=16, max_resolution=128, **common),
+        HashGridConfig(base_resolution=128, max_resolution=512, **common),
+    )
+
+
+@dataclass
+class MultiGridConfig(InstantiateConfig):
+    """Several hash grids evaluated at the same points, their features concatenated in order."""
+
+    _target: Type = field(default_factory=lambda: MultiGridEncoding)
+    grids: Tuple[HashGridConfig, ...] = field(default_factory=ilov3splat_language_grids)
+    """The grids; the default is the authors' two grids (96-d code)."""
+
+    @property
+    def out_dim(self) -> int:
+        """Sum of the grids' widths."""
+        return sum(grid.out_dim for grid in self.grids)
+
+
+class MultiGridEncoding(nn.Module):
+    """Concatenation of several :class:`HashGridEncoding` (state_dict keys ``grids.{i}.params``).
+
+    Args:
+        config: the grids.
+    """
+
+    def __init__(self, config: MultiGridConfig) -> None:
+        super().__init__()
+        if len(config.grids) == 0:
+            raise HashGridConfigError(f"{_THIS_FILE}: MultiGridConfig.grids is empty; give at least one grid.")
+        self.config = config
+        self.grids = nn.ModuleList([HashGridEncoding(grid) for grid in config.grids])
+
+    @property
+    def out_dim(self) -> int:
+        """Sum of the grids' widths."""
+        return self.config.out_dim
+
+    def forward(self, x: Tensor) -> Tensor:
+        """[..., 3] positions in [0, 1] -> [..., out_dim], grid 0's features first."""
+        return torch.cat([grid(x) for grid in self.grids], dim=-1)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------------------------
+
+
+def contract_to_unit_cube(positions: Tensor, aabb: Tensor, contract: bool = False) -> Tensor:
+    """Maps world positions into the hash grid's domain [0, 1]^3.
+
+    Without contraction the scene box maps linearly onto [0, 1]^3 and points outside are clamped to its faces
+    (nerfstudio's ``SceneBox.get_normalized_positions`` plus a clamp). With contraction, the box is first mapped
+    to [-1, 1]^3 and mip-NeRF 360's contraction with the L∞ norm (nerfstudio's ``SceneContraction(order=inf)``)
+    folds everything outside it into [-2, 2]^3, then ``(y + 2) / 4`` gives [0, 1]^3: the box itself occupies
+    the centre [0.25, 0.75]^3.
+
+    Args:
+        positions: [..., 3] world positions.
+        aabb: [2, 3] box (min corner, max corner), as nerfstudio's ``SceneBox.aabb``.
+        contract: apply the L∞ scene contraction instead of clamping.
+
+    Returns:
+        [..., 3] positions in [0, 1].
+    """
+    aabb = torch.as_tensor(aabb, dtype=positions.dtype, device=positions.device)
+    if aabb.shape != (2, 3):
+        raise HashGridConfigError(f"{_THIS_FILE}: aabb must be [2, 3] (min, max), got {tuple(aabb.shape)}.")
+    extent = aabb[1] - aabb[0]
+    if not bool((extent > 0).all()):
+        raise HashGridConfigError(
+            f"{_THIS_FILE}: aabb max must exceed min on every axis, got {aabb.tolist()}; check the scene box."
+        )
+    if not contract:
+        unit = (positions - aabb[0]) / extent
+    else:
+        centred = (positions - (aabb[0] + aabb[1]) / 2) / (extent / 2)
+        norm = centred.abs().amax(dim=-1, keepdim=True)
+        # clamp the divisor so the unused branch of `where` cannot produce inf/nan gradients near the centre
+        safe = norm.clamp_min(1.0)
+        contracted = torch.where(norm < 1, centred, (2 - 1 / safe) * (centred / safe))
+        unit = (contracted + 2) / 4
+    return unit.clamp(0.0, 1.0)
+
+
+class _TcnnMLP(nn.Module):
+    """tinycudann MLP whose output is cast back to float32 (tcnn computes in float16 on most GPUs)."""
+
+    def __init__(self, network: nn.Module) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, x: Tensor) -> Tensor:
+        lead = x.shape[:-1]
+        out = self.network(x.reshape(-1, x.shape[-1]))
+        return out.float().reshape(*lead, out.shape[-1])
+
+
+def make_mlp(
+    in_dim: int,
+    hidden_dim: int,
+    num_hidden_layers: int,
+    out_dim: int,
+    implementation: Literal["auto", "tcnn", "torch"] = "torch",
+) -> nn.Module:
+    """An MLP head: ``num_hidden_layers`` hidden ReLU layers of width ``hidden_dim``, then a linear output.
+
+    ``implementation="torch"`` builds ``nn.Sequential`` of ``nn.Linear``/``nn.ReLU``. ``"auto"``/``"tcnn"``
+    build tinycudann's FullyFusedMLP (widths 16-128) or CutlassMLP (other widths) when tinycudann imports and
+    CUDA is present (``"tcnn"`` warns when it falls back to torch). The two have different parameter layouts
+    (tcnn: one flat, padded ``params``), so their state_dicts do not interchange.
+
+    Args:
+        in_dim: input width.
+        hidden_dim: width of each hidden layer.
+        num_hidden_layers: number of hidden layers (0: a single linear layer).
+        out_dim: output width.
+        implementation: "auto", "tcnn" or "torch".
+
+    Returns:
+        A module mapping [..., in_dim] to [..., out_dim] (float32).
+    """
+    if min(in_dim, hidden_dim, out_dim) < 1 or num_hidden_layers < 0:
+        raise HashGridConfigError(
+            f"{_THIS_FILE}: make_mlp needs positive widths and num_hidden_layers >= 0, got in_dim={in_dim}, "
+            f"hidden_dim={hidden_dim}, num_hidden_layers={num_hidden_layers}, out_dim={out_dim}."
+        )
+    if implementation not in ("auto", "tcnn", "torch"):
+        raise HashGridConfigError(
+            f"{_THIS_FILE}: make_mlp implementation must be auto, tcnn or torch, got {implementation!r}."
+        )
+    if implementation in ("auto", "tcnn") and num_hidden_layers >= 1:
+        if tcnn_available():
+            network_config = {
+                "otype": "FullyFusedMLP" if hidden_dim in (16, 32, 64, 128) else "CutlassMLP",
+                "activation": "ReLU",
+                "output_activation": "None",
+                "n_neurons": hidden_dim,
+                "n_hidden_layers": num_hidden_layers,
+            }
+            return _TcnnMLP(_import_tcnn().Network(in_dim, out_dim, network_config))
+        if implementation == "tcnn":
+            warnings.warn(
+                f"{_THIS_FILE}: make_mlp(implementation='tcnn') but tinycudann is unusable "
+                f"({_TCNN_IMPORT_ERROR or 'torch sees no CUDA device'}); building a torch MLP.",
+                stacklevel=2,
+            )
+    layers: List[nn.Module] = []
+    width = in_dim
+    for _ in range(num_hidden_layers):
+        layers += [nn.Linear(width, hidden_dim), nn.ReLU(inplace=True)]
+        width = hidden_dim
+    layers.append(nn.Linear(width, out_dim))
+    return nn.Sequential(*layers)
