@@ -561,8 +561,10 @@ class CacheWriter:
         self.stage_hashes: Dict[str, str] = {}
         for stage, config in self.stage_configs.items():
             depends = {d: self.stage_hashes[d] for d in STAGE_DEPENDENCIES.get(stage, ()) if d in self.stage_hashes}
-            self.stage_hashes[stage] = config_hash({"stage": stage, "clip_dim": self.clip_dim,
-                                                    "dino_dim": self.dino_dim, **config}, depends)
+            # Each stage hashes only the width it stores, so a new DINO width does not rerun SAM.
+            dims = ({"clip_dim": self.clip_dim} if stage in ("clip", "pyramid")
+                    else {"dino_dim": self.dino_dim} if stage == "dino" else {})
+            self.stage_hashes[stage] = config_hash({"stage": stage, **dims, **config}, depends)
 
         manifest_path = self.root / MANIFEST_NAME
         self._previous_views: Dict[str, Any] = {}

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# One GPU session's measurements (docs/performance.md): run on the device machine from the repo root with .gpu/
+# carried (../shared/gpu copied there, plus data/lego-400 and data/gsplat_test_garden.npz). Logs go to $OUT.
+#   ITERS (default 5000): iterations of the splatfacto / ilov3splat RGB comparison
+#   JOINT_ITERS (default 1000): iterations of the joint model on lego with a random cache of realistic size
+set -uo pipefail
+. .gpu/prelude.sh || exit 1
+export PYTHONPATH=$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
+export NERFSTUDIO_METHOD_CONFIGS="ilov3splat=ilov3splat_ns.ilov3splat_config:ilov3splat_method"
+OUT=${OUT:-/tmp/gpu_out}; mkdir -p "$OUT"
+ITERS=${ITERS:-5000}; JOINT_ITERS=${JOINT_ITERS:-1000}
+nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
+cat "$OUT/gpu.txt"
+
+echo "== tests on CUDA"
+python -m pytest -q -m gpu tests/ -p no:cacheprovider > "$OUT/pytest_gpu.log" 2>&1; tail -3 "$OUT/pytest_gpu.log"
+
+echo "== garden: reference vs gsplat"
+python benchmarks/reference_vs_gsplat_garden.py --fixture .gpu/data/gsplat_test_garden.npz --out "$OUT/garden.json" \
+    > "$OUT/garden.log" 2>&1; tail -12 "$OUT/garden.log"
+
+echo "== lego: splatfacto vs ilov3splat (RGB)"
+lego=/tmp/lego-400; rm -rf $lego; cp -r .gpu/data/lego-400 $lego
+python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$ITERS" --methods splatfacto ilov3splat \
+    --extra-args ilov3splat="--pipeline.model.semantics False --pipeline.datamanager.require-semantics False" \
+    --out "$OUT/lego_rgb.json" > "$OUT/lego_rgb.log" 2>&1; tail -6 "$OUT/lego_rgb.log"
+
+echo "== lego: joint model with a random cache of realistic size"
+python benchmarks/random_cache.py --data $lego > "$OUT/random_cache.log" 2>&1; tail -1 "$OUT/random_cache.log"
+python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$JOINT_ITERS" --methods splatfacto ilov3splat \
+    --extra-args ilov3splat="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
+    --output-dir /tmp/bench_joint --out "$OUT/lego_joint.json" > "$OUT/lego_joint.log" 2>&1; tail -6 "$OUT/lego_joint.log"

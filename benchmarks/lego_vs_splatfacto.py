@@ -1,0 +1,101 @@
+"""ilov3splat vs splatfacto on the same scene and iteration count: test PSNR, ms/iteration, peak GPU memory.
+
+Runs `ns-train <method> ... blender-data --data LEGO` then `ns-eval` for each method, one after the other in the
+same process tree (same GPU), and reads nerfstudio's own logged "Train Iter (time)" and "GPU Memory (MB)" scalars
+from the tensorboard event files. Prints a table and writes JSON.
+
+    python benchmarks/lego_vs_splatfacto.py --data ../shared/data/lego-400 --iterations 7000 --out results.json
+
+Meant for a CUDA machine (see docs/performance.md for measured numbers); `--methods` picks a subset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List
+
+
+def _scalars(run_dir: Path, tag: str) -> List[float]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    values: List[float] = []
+    for events in sorted(run_dir.glob("events.out.tfevents.*")):
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        if tag in accumulator.Tags().get("scalars", []):
+            values += [event.value for event in accumulator.Scalars(tag)]
+    return values
+
+
+def run_method(method: str, data: Path, iterations: int, output_dir: Path, log_dir: Path, extra: str = "") -> Dict:
+    env = dict(os.environ, TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD="1", PYTHONUNBUFFERED="1")
+    train = [sys.executable, "-m", "nerfstudio.scripts.train", method, "--vis", "tensorboard"]
+    train += ["--viewer.quit-on-train-completion", "True", "--max-num-iterations", str(iterations)]
+    train += ["--steps-per-save", str(iterations), "--output-dir", str(output_dir), "--experiment-name", "bench"]
+    train += ["--timestamp", method, "--logging.steps-per-log", "100", *shlex.split(extra)]
+    train += ["blender-data", "--data", str(data)]
+    start = time.perf_counter()
+    with open(log_dir / f"train_{method}.log", "w") as log:
+        subprocess.run(train, stdout=log, stderr=subprocess.STDOUT, env=env, check=True)
+    wall = time.perf_counter() - start
+    run_dir = output_dir / "bench" / method / method
+    eval_json = log_dir / f"eval_{method}.json"
+    with open(log_dir / f"eval_{method}.log", "w") as log:
+        evaluate = [sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(run_dir / "config.yml")]
+        subprocess.run(evaluate + ["--output-path", str(eval_json)], stdout=log, stderr=subprocess.STDOUT, env=env,
+                       check=True)  # fmt: skip
+    metrics = json.loads(eval_json.read_text())["results"]
+    # "Train Iter (time)" is logged in seconds, averaged over the steps since the previous log; skip the first
+    # logs, which include start-up and compilation.
+    iteration_s = _scalars(run_dir, "Train Iter (time)")
+    steady = iteration_s[len(iteration_s) // 10 :] or iteration_s
+    memory_mb = _scalars(run_dir, "GPU Memory (MB)")
+    return {
+        "method": method,
+        "iterations": iterations,
+        "test_psnr": metrics["psnr"],
+        "test_ssim": metrics["ssim"],
+        "ms_per_iteration": 1000.0 * sum(steady) / max(len(steady), 1),
+        "peak_gpu_memory_mb": max(memory_mb) if memory_mb else None,
+        "train_wall_s": wall,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("../shared/data/lego-400"), help="blender-format scene")
+    parser.add_argument("--iterations", type=int, default=7000, help="training iterations per method")
+    parser.add_argument("--methods", nargs="+", default=["splatfacto", "ilov3splat"], help="methods to compare")
+    parser.add_argument("--extra-args", nargs="*", default=[], help="METHOD='ns-train flags' for one method")
+    parser.add_argument("--output-dir", type=Path, default=Path("/tmp/bench_outputs"), help="nerfstudio runs")
+    parser.add_argument("--out", type=Path, default=Path("lego_vs_splatfacto.json"), help="JSON results")
+    args = parser.parse_args()
+    if not (args.data / "transforms_train.json").exists():
+        raise SystemExit(f"error: {args.data} is not a blender-format scene (no transforms_train.json); pass --data")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    extra = dict(item.split("=", 1) for item in args.extra_args)
+    results = [run_method(m, args.data, args.iterations, args.output_dir, args.out.parent, extra.get(m, ""))
+               for m in args.methods]  # fmt: skip
+    for r in results:
+        r["extra_args"] = extra.get(r["method"], "")
+    import torch
+
+    report = {"device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu", "results": results}
+    args.out.write_text(json.dumps(report, indent=2))
+    print(f"device: {report['device']}")
+    print("| method | test PSNR | ms/iter | peak GPU MB | train wall s |")
+    print("| --- | --- | --- | --- | --- |")
+    for r in results:
+        print(f"| {r['method']} | {r['test_psnr']:.2f} | {r['ms_per_iteration']:.2f} | {r['peak_gpu_memory_mb']} "
+              f"| {r['train_wall_s']:.0f} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

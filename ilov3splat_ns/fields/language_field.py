@@ -1,0 +1,58 @@
+"""Language field: a hash-grid encoding at each Gaussian's mean, squeezed to a compact per-Gaussian code.
+
+The code, not the 96-d encoding, is what gets rasterised: rendering cost grows with the channel count (METHOD.md
+§9), so the per-pixel `LanguageDecoder` sees a low-dimensional code and lifts it to CLIP space.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Type
+
+import torch
+from nerfstudio.configs.base_config import InstantiateConfig
+from torch import Tensor, nn
+
+from ilov3splat_ns.kernels.hash_grid import MultiGridConfig, MultiGridEncoding, contract_to_unit_cube, make_mlp
+
+
+@dataclass
+class LanguageFieldConfig(InstantiateConfig):
+    """Hash grid(s) at the Gaussian means followed by a small MLP to a compact code."""
+
+    _target: Type = field(default_factory=lambda: LanguageField)
+    grids: MultiGridConfig = field(default_factory=MultiGridConfig)
+    """Hash grids evaluated at the contracted means; the default is the authors' two grids (96-d)."""
+    code_dim: int = 16
+    """Width of the rasterised per-Gaussian code (the main lever on speed; authors rasterise the 96-d encoding)."""
+    hidden_dim: int = 64
+    """Hidden width of the encoding-to-code MLP."""
+    num_hidden_layers: int = 1
+    """Hidden layers of the encoding-to-code MLP."""
+    contract: bool = False
+    """Fold space outside the scene box with the L-inf scene contraction instead of clamping to the box."""
+
+
+class LanguageField(nn.Module):
+    """Per-Gaussian language code from positions.
+
+    Args:
+        config: the field's configuration.
+    """
+
+    def __init__(self, config: LanguageFieldConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoding = MultiGridEncoding(config.grids)
+        self.to_code = make_mlp(
+            in_dim=self.encoding.out_dim,
+            hidden_dim=config.hidden_dim,
+            num_hidden_layers=config.num_hidden_layers,
+            out_dim=config.code_dim,
+            implementation="torch",
+        )
+
+    def forward(self, means: Tensor, aabb: Tensor) -> Tensor:
+        """[N, 3] world-space means, [2, 3] scene box → [N, code_dim] codes."""
+        unit = contract_to_unit_cube(means, aabb, contract=self.config.contract)
+        return self.to_code(self.encoding(unit))

@@ -1,0 +1,129 @@
+"""The semantic heads of Ilov3Splat and their losses at sampled pixels (METHOD.md §3–5).
+
+Per Gaussian: a language code (hash grid at the mean, `LanguageField`), a learnable instance feature and a
+learnable DINO feature (both stored with the Gaussians so densification splits, duplicates and prunes them). The
+three are concatenated into one feature vector and rasterised together; the rendered map is split back into its
+parts, decoded per sampled pixel (language: scale-conditioned MLP to CLIP space; DINO: small MLP) and compared
+with the view's cached supervision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, NamedTuple, Optional
+
+import torch
+from torch import Tensor, nn
+
+from ilov3splat_ns.fields.decoders import DinoDecoder, LanguageDecoder
+from ilov3splat_ns.fields.language_field import LanguageField, LanguageFieldConfig
+from ilov3splat_ns.losses import dino_loss, instance_contrastive_loss, language_huber_loss
+
+
+@dataclass
+class SemanticLossWeights:
+    """Loss weights and shapes of the semantic terms (the model config carries them)."""
+
+    language: float
+    instance: float
+    dino: float
+    huber_delta: float
+    margin: float
+    neg_weight: float
+    reduction: str
+
+
+class FeatureSlices(NamedTuple):
+    """The parts of a rendered (or per-Gaussian) semantic feature vector."""
+
+    language_code: Tensor
+    instance: Tensor
+    dino: Tensor
+
+
+class SemanticHeads(nn.Module):
+    """Language field, language decoder and DINO decoder.
+
+    Args:
+        language_field: config of the per-Gaussian language code.
+        clip_dim: D_CLIP of the cached embeddings.
+        instance_dim: width of the per-Gaussian instance feature.
+        dino_code_dim: width of the per-Gaussian DINO feature.
+        dino_dim: width of the cached DINO features.
+        decoder_hidden_dim: hidden width of the per-pixel language decoder.
+        decoder_hidden_layers: hidden layers of the per-pixel language decoder.
+    """
+
+    def __init__(
+        self,
+        language_field: LanguageFieldConfig,
+        clip_dim: int,
+        instance_dim: int,
+        dino_code_dim: int,
+        dino_dim: int,
+        decoder_hidden_dim: int,
+        decoder_hidden_layers: int,
+    ) -> None:
+        super().__init__()
+        self.language_field = LanguageField(language_field)
+        self.language_decoder = LanguageDecoder(
+            code_dim=language_field.code_dim,
+            clip_dim=clip_dim,
+            hidden_dim=decoder_hidden_dim,
+            num_hidden_layers=decoder_hidden_layers,
+            scale_conditioned=True,
+        )
+        self.dino_decoder = DinoDecoder(in_dim=dino_code_dim, dino_dim=dino_dim)
+        self.widths = (language_field.code_dim, instance_dim, dino_code_dim)
+
+    @property
+    def feature_dim(self) -> int:
+        """Channels rasterised for the semantic heads."""
+        return sum(self.widths)
+
+    def gaussian_features(self, means: Tensor, instance: Tensor, dino: Tensor, aabb: Tensor) -> Tensor:
+        """[N, feature_dim] per-Gaussian feature vector: language code | instance feature | DINO feature."""
+        return torch.cat([self.language_field(means, aabb), instance, dino], dim=-1)
+
+    def split(self, features: Tensor) -> FeatureSlices:
+        """Split [..., feature_dim] into its three parts."""
+        return FeatureSlices(*torch.split(features, list(self.widths), dim=-1))
+
+    def losses(
+        self,
+        pixel_features: Tensor,
+        clip_target: Tensor,
+        clip_valid: Tensor,
+        mask_ids: Tensor,
+        dino_target: Optional[Tensor],
+        scale: Tensor,
+        weights: SemanticLossWeights,
+        instance_factor: float,
+    ) -> Dict[str, Tensor]:
+        """Weighted semantic losses at P sampled pixels.
+
+        Args:
+            pixel_features: [P, feature_dim] rendered features at the pixels.
+            clip_target: [P, D_CLIP] hybrid CLIP target.
+            clip_valid: [P] bool, pixels that have a CLIP target.
+            mask_ids: [P] int64 "whole" mask id per pixel, -1 = none.
+            dino_target: [P, D_DINO] or None when the cache has no DINO stage.
+            scale: [P] tile fraction the targets were taken at (the decoder is conditioned on it).
+            weights: loss weights.
+            instance_factor: ramp factor in [0, 1] of the instance loss.
+        """
+        parts = self.split(pixel_features)
+        language = self.language_decoder(parts.language_code, scale[:, None]).embedding
+        out = {
+            "language_loss": weights.language
+            * language_huber_loss(language, clip_target, clip_valid, delta=weights.huber_delta)
+        }
+        if instance_factor > 0:
+            terms = instance_contrastive_loss(
+                parts.instance, mask_ids, gamma=weights.margin, neg_weight=weights.neg_weight,
+                reduction=weights.reduction,  # type: ignore[arg-type]
+            )  # fmt: skip
+            out["instance_loss"] = weights.instance * instance_factor * terms.total
+        if dino_target is not None and weights.dino > 0:
+            out["dino_loss"] = weights.dino * dino_loss(self.dino_decoder(parts.dino), dino_target)
+        return out

@@ -1,0 +1,360 @@
+"""Ilov3Splat model: splatfacto's Gaussians, rendered by gsplat on CUDA or by the pure-PyTorch reference elsewhere.
+
+This file wires components; the kernels live in `ilov3splat_ns.kernels`, the semantic heads in
+`ilov3splat_ns.fields` and their losses in `ilov3splat_ns.losses`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass, field
+from typing import Dict, Literal, Optional, Tuple, Type, Union
+
+import torch
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from ilov3splat_ns.fields.language_field import LanguageFieldConfig
+from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
+from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics
+from ilov3splat_ns.losses import SemanticLossSchedule
+
+# torchvision's AlexNet checkpoint that torchmetrics' LPIPS downloads when it is constructed.
+_LPIPS_ALEXNET_CHECKPOINT = "alexnet-owt-7be5be79.pth"
+
+
+def lpips_weights_available() -> bool:
+    """Whether LPIPS can be built without a download (its AlexNet backbone is in the torch hub cache)."""
+    return os.path.exists(os.path.join(torch.hub.get_dir(), "checkpoints", _LPIPS_ALEXNET_CHECKPOINT))
+
+
+class _DisabledLPIPS(torch.nn.Module):
+    """Stands in for LPIPS when its weights cannot be had; its value is dropped from the metrics."""
+
+    def forward(self, *args, **kwargs) -> torch.Tensor:
+        return torch.tensor(float("nan"))
+
+
+@contextlib.contextmanager
+def _lpips_disabled():
+    """Make splatfacto's `populate_modules` build `_DisabledLPIPS` instead of downloading AlexNet."""
+    import torchmetrics.image.lpip as lpip_module
+
+    original = lpip_module.LearnedPerceptualImagePatchSimilarity
+    lpip_module.LearnedPerceptualImagePatchSimilarity = lambda *args, **kwargs: _DisabledLPIPS()  # type: ignore
+    try:
+        yield
+    finally:
+        lpip_module.LearnedPerceptualImagePatchSimilarity = original
+
+
+@dataclass
+class Ilov3SplatModelConfig(SplatfactoModelConfig):
+    """Ilov3Splat: splatfacto with a selectable rasterizer and (next) language, instance and DINO heads."""
+
+    _target: Type = field(default_factory=lambda: Ilov3SplatModel)
+    rasterizer_backend: Literal["auto", "gsplat", "reference"] = "auto"
+    """Rasterizer: gsplat's CUDA kernels, the pure-PyTorch reference, or auto (gsplat on CUDA, reference otherwise)."""
+    lpips_metric: Literal["auto", "on", "off"] = "auto"
+    """LPIPS in eval metrics: auto = only when its AlexNet weights are already cached (no download is attempted)."""
+    semantics: bool = True
+    """Train the language, instance and DINO heads where the data manager supplies semantics (off: RGB only)."""
+    language_field: LanguageFieldConfig = field(default_factory=LanguageFieldConfig)
+    """Hash grid at the Gaussian means and its compact, rasterised code."""
+    clip_dim: int = 512
+    """D_CLIP of the cached embeddings (and of the text encoder used at query time)."""
+    instance_dim: int = 8
+    """Width of the per-Gaussian instance feature (METHOD.md: 8)."""
+    dino_code_dim: int = 8
+    """Width of the per-Gaussian feature decoded to the DINO map."""
+    dino_dim: int = 16
+    """Width of the cached DINO features (authors' settings: PCA to 16)."""
+    decoder_hidden_dim: int = 256
+    """Hidden width of the per-pixel language decoder (authors' settings: 256)."""
+    decoder_hidden_layers: int = 3
+    """Hidden layers of the per-pixel language decoder (authors' settings: 3)."""
+    semantic_start_step: int = 10000
+    """Step at which the semantic losses start (authors' settings: 10k of 30k); before it, RGB only."""
+    instance_ramp_steps: int = 2000
+    """Steps over which the instance loss ramps in after the start (authors' settings: 2k)."""
+    language_loss_weight: float = 0.1
+    """Weight of the language Huber loss (authors' settings 0.1; the paper says 0.5)."""
+    huber_delta: float = 1.25
+    """Huber delta of the language loss (authors' settings)."""
+    instance_loss_weight: float = 1.0
+    """Weight of the instance contrastive loss (paper and authors: 1.0)."""
+    instance_margin: float = 1.0
+    """Margin gamma of the negative term (paper and authors: 1.0)."""
+    instance_neg_weight: float = 1.0
+    """Weight of the negative term (authors' settings 1.0 with mean reduction; the paper: 0.1 with sums)."""
+    instance_reduction: Literal["mean", "paper"] = "mean"
+    """Means over masks/pairs (authors' settings) or the paper's sums."""
+    dino_loss_weight: float = 0.1
+    """Weight of the DINO regulariser (authors' settings 0.1; the paper says 0.5)."""
+    semantic_pixels: int = 4096
+    """Pixels sampled per iteration for the per-pixel decoders and semantic losses."""
+    train_scale_range: Tuple[float, float] = (0.05, 0.5)
+    """Range of the tile fraction drawn per pixel to condition the language decoder (authors' settings)."""
+
+
+class Ilov3SplatModel(SplatfactoModel):
+    """Ilov3Splat model. RGB path of splatfacto, runnable on CPU and CUDA.
+
+    Args:
+        config: Ilov3Splat configuration to instantiate the model.
+    """
+
+    config: Ilov3SplatModelConfig
+
+    def populate_modules(self) -> None:
+        self.lpips_enabled = self._resolve_lpips()
+        # splatfacto builds the SH colours of seed points with a hard-coded `.cuda()`: hand it no colours and
+        # initialise them here instead, on whatever device the model lives.
+        seed_colors: Optional[torch.Tensor] = None
+        if self.seed_points is not None and not self.config.random_init and self.seed_points[1].shape[0] > 0:
+            seed_colors = self.seed_points[1]
+            self.seed_points = (self.seed_points[0], seed_colors[:0])
+        with contextlib.nullcontext() if self.lpips_enabled else _lpips_disabled():
+            super().populate_modules()
+        if seed_colors is not None:
+            self.seed_points = (self.seed_points[0], seed_colors)
+            self._init_colors_from_seed(seed_colors)
+        self.info: Dict = {}
+        # Set by the data manager callback: whether any view has semantic supervision.
+        self.semantic_supervision = False
+        self.semantic_heads: Optional[SemanticHeads] = None
+        if self.config.semantics:
+            self._populate_semantic_modules()
+
+    def _populate_semantic_modules(self) -> None:
+        cfg = self.config
+        num_points = self.gauss_params["means"].shape[0]
+        # Random, not zero: identical prototypes give the margin term no direction to separate them.
+        self.gauss_params["instance_features"] = torch.nn.Parameter(torch.randn(num_points, cfg.instance_dim) * 0.5)
+        self.gauss_params["dino_features"] = torch.nn.Parameter(torch.zeros(num_points, cfg.dino_code_dim))
+        self.semantic_heads = SemanticHeads(
+            language_field=cfg.language_field,
+            clip_dim=cfg.clip_dim,
+            instance_dim=cfg.instance_dim,
+            dino_code_dim=cfg.dino_code_dim,
+            dino_dim=cfg.dino_dim,
+            decoder_hidden_dim=cfg.decoder_hidden_dim,
+            decoder_hidden_layers=cfg.decoder_hidden_layers,
+        )
+        self.semantic_schedule = SemanticLossSchedule(start_step=cfg.semantic_start_step, ramp_steps=0)
+        self.instance_schedule = SemanticLossSchedule(
+            start_step=cfg.semantic_start_step, ramp_steps=cfg.instance_ramp_steps
+        )
+        self.loss_weights = SemanticLossWeights(
+            language=cfg.language_loss_weight,
+            instance=cfg.instance_loss_weight,
+            dino=cfg.dino_loss_weight,
+            huber_delta=cfg.huber_delta,
+            margin=cfg.instance_margin,
+            neg_weight=cfg.instance_neg_weight,
+            reduction=cfg.instance_reduction,
+        )
+
+    def _resolve_lpips(self) -> bool:
+        if self.config.lpips_metric == "on":
+            return True
+        if self.config.lpips_metric == "auto" and not lpips_weights_available():
+            CONSOLE.log(
+                "[yellow]LPIPS disabled: its AlexNet weights are not in the torch hub cache and cannot be downloaded "
+                "(pass --pipeline.model.lpips-metric on once they are)."
+            )
+            return False
+        return self.config.lpips_metric != "off"
+
+    @torch.no_grad()
+    def _init_colors_from_seed(self, seed_colors: torch.Tensor) -> None:
+        """Splatfacto's colour initialisation from seed point colours (uint8-valued, [N, 3])."""
+        rgb = seed_colors.float() / 255.0
+        if self.config.sh_degree > 0:
+            self.gauss_params["features_dc"].data.copy_(RGB2SH(rgb))
+        else:
+            CONSOLE.log("use color only optimization with sigmoid activation")
+            self.gauss_params["features_dc"].data.copy_(torch.logit(rgb, eps=1e-10))
+        self.gauss_params["features_rest"].data.zero_()
+
+    def get_gaussian_param_groups(self) -> Dict[str, list]:
+        return {name: [param] for name, param in self.gauss_params.items()}
+
+    def get_param_groups(self) -> Dict[str, list]:
+        groups = super().get_param_groups()
+        if self.semantic_heads is not None:
+            groups["language_grid"] = list(self.semantic_heads.language_field.encoding.parameters())
+            groups["semantic_mlps"] = (
+                list(self.semantic_heads.language_field.to_code.parameters())
+                + list(self.semantic_heads.language_decoder.parameters())
+                + list(self.semantic_heads.dino_decoder.parameters())
+            )
+        return groups
+
+    def get_training_callbacks(self, training_callback_attributes):
+        datamanager = training_callback_attributes.pipeline.datamanager  # type: ignore[union-attr]
+        self.semantic_supervision = getattr(datamanager, "semantic_source", None) is not None
+        if self.config.semantics and not self.semantic_supervision:
+            CONSOLE.log("[yellow]No semantic supervision from the data manager: training the RGB model only.")
+        return super().get_training_callbacks(training_callback_attributes)
+
+    def semantics_active(self) -> bool:
+        """Whether this training step renders and supervises the semantic features."""
+        return (
+            self.training
+            and self.semantic_heads is not None
+            and self.semantic_supervision
+            and self.semantic_schedule.active(self.step)
+        )
+
+    def _gaussians_in_view(self) -> Dict[str, torch.Tensor]:
+        """The Gaussian parameters to render, restricted to the crop box when one is set (viewer)."""
+        crop_ids = None
+        if self.crop_box is not None and not self.training:
+            crop_ids = self.crop_box.within(self.means).squeeze()
+        params = dict(self.gauss_params.items())
+        if crop_ids is not None:
+            params = {name: value[crop_ids] for name, value in params.items()}
+        return params
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, list]]:
+        """Render one camera: RGB, accumulation and (at eval, or when asked) expected depth.
+
+        Mirrors `SplatfactoModel.get_outputs` so the gsplat path costs the same; differs in the backend switch
+        and in moving intrinsics to the model's device instead of `.cuda()`.
+        """
+        if not isinstance(camera, Cameras):
+            CONSOLE.log("[red]get_outputs needs a Cameras object")
+            return {}
+        if self.training:
+            assert camera.shape[0] == 1, "Only one camera at a time"
+            camera_to_world = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            camera_to_world = camera.camera_to_worlds
+
+        params = self._gaussians_in_view()
+        if params["means"].shape[0] == 0:
+            return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+
+        scale_factor = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale_factor)
+        viewmat = get_viewmat(camera_to_world)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (H, W)
+        camera.rescale_output_resolution(scale_factor)  # type: ignore
+
+        if self.config.rasterize_mode not in ["antialiased", "classic"]:
+            raise ValueError(f"Unknown rasterize_mode: {self.config.rasterize_mode}")
+        render_mode = "RGB+ED" if (self.config.output_depth_during_training or not self.training) else "RGB"
+
+        colors = torch.cat((params["features_dc"][:, None, :], params["features_rest"]), dim=1)
+        if self.config.sh_degree > 0:
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        else:
+            colors = torch.sigmoid(colors).squeeze(1)  # [N, 1, 3] -> [N, 3]
+            sh_degree = None
+        backend = resolve_backend(self.config.rasterizer_backend, self.device)  # the model moves after setup
+
+        render_semantics = self.semantics_active()
+        if render_semantics:
+            # One rasterisation for colour and features: evaluate the view's SH colours first (as gsplat does
+            # inside `rasterization`), then render them as plain channels next to the semantic features.
+            if sh_degree is not None:
+                camera_center = torch.linalg.inv(viewmat)[:, :3, 3]  # [1, 3]
+                colors = spherical_harmonics(sh_degree, params["means"] - camera_center, colors, backend=backend)
+                colors = torch.clamp_min(colors + 0.5, 0.0)
+                sh_degree = None
+            assert self.semantic_heads is not None
+            features = self.semantic_heads.gaussian_features(
+                params["means"], params["instance_features"], params["dino_features"], self.scene_box.aabb
+            )
+            colors = torch.cat([colors, features], dim=-1)
+
+        render, alpha, self.info = rasterize(
+            means=params["means"],
+            quats=params["quats"],
+            scales=torch.exp(params["scales"]),
+            opacities=torch.sigmoid(params["opacities"]).squeeze(-1),
+            colors=colors,
+            viewmats=viewmat,  # [1, 4, 4]
+            Ks=K,  # [1, 3, 3]
+            width=W,
+            height=H,
+            packed=False,
+            near_plane=0.01,
+            far_plane=1e10,
+            render_mode=render_mode,
+            sh_degree=sh_degree,
+            sparse_grad=False,
+            absgrad=self.strategy.absgrad,
+            rasterize_mode=self.config.rasterize_mode,
+            backend=backend,
+        )
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+
+        background = self._get_background_color()
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training:
+            if camera.metadata is not None and "cam_idx" in camera.metadata:
+                rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
+
+        depth = None
+        if render_mode == "RGB+ED":
+            depth = render[..., -1:]
+            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
+
+        if background.shape[0] == 3 and not self.training:
+            background = background.expand(H, W, 3)
+
+        outputs: Dict[str, Union[torch.Tensor, list]] = {
+            "rgb": rgb.squeeze(0),
+            "depth": depth,  # type: ignore[dict-item]
+            "accumulation": alpha.squeeze(0),
+            "background": background,
+        }
+        if render_semantics:
+            outputs["semantic_features"] = render[0, ..., 3 : 3 + self.semantic_heads.feature_dim]  # [H, W, C]
+        return outputs
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if "semantic_features" in outputs and "semantics" in batch:
+            loss_dict.update(self._semantic_losses(outputs["semantic_features"], batch["semantics"]))
+        return loss_dict
+
+    def _semantic_losses(self, feature_map: torch.Tensor, semantics) -> Dict[str, torch.Tensor]:
+        """Semantic losses at `semantic_pixels` random pixels of the rendered [H, W, C] feature map."""
+        from ilov3splat_ns.data.targets import pixel_centers_uv
+
+        assert self.semantic_heads is not None
+        H, W = feature_map.shape[:2]
+        count = min(self.config.semantic_pixels, H * W)
+        pixels = torch.randperm(H * W, device=self.device)[:count]
+        rows, cols = pixels // W, pixels % W
+        low, high = self.config.train_scale_range
+        scale = low + (high - low) * torch.rand(count, device=self.device)
+        # Normalised pixel centres: the cache is sampled at the render's resolution, whatever the downscale.
+        targets = semantics.sample(pixel_centers_uv(rows, cols, H, W).to(self.device), scale)
+        return self.semantic_heads.losses(
+            feature_map[rows, cols],
+            targets.clip_target.to(self.device),
+            targets.clip_valid.to(self.device),
+            targets.mask_ids.to(self.device),
+            None if targets.dino_target is None else targets.dino_target.to(self.device),
+            scale,
+            self.loss_weights,
+            instance_factor=self.instance_schedule.factor(self.step),
+        )
+
+    def get_image_metrics_and_images(
+        self, outputs: Dict[str, torch.Tensor], batch: Dict[str, torch.Tensor]
+    ) -> Tuple[Dict[str, float], Dict[str, torch.Tensor]]:
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        if not self.lpips_enabled:
+            metrics.pop("lpips", None)
+            metrics.pop("cc_lpips", None)
+        return metrics, images

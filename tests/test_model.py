@@ -1,0 +1,140 @@
+"""Ilov3SplatModel on the CPU: the RGB path, the fused semantic render, and densification of the semantic fields."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.data.scene_box import SceneBox
+
+from ilov3splat_ns.fields.language_field import LanguageFieldConfig
+from ilov3splat_ns.ilov3splat_model import Ilov3SplatModel, Ilov3SplatModelConfig
+from ilov3splat_ns.kernels.hash_grid import HashGridConfig, MultiGridConfig
+
+
+def small_language_field() -> LanguageFieldConfig:
+    grid = HashGridConfig(num_levels=4, features_per_level=2, log2_hashmap_size=12, base_resolution=4, max_resolution=32)
+    return LanguageFieldConfig(grids=MultiGridConfig(grids=(grid,)), code_dim=6, hidden_dim=16)
+
+
+def make_model(num_points: int = 200, seed: int = 0, **overrides) -> Ilov3SplatModel:
+    generator = torch.Generator().manual_seed(seed)
+    points = (torch.rand(num_points, 3, generator=generator) - 0.5) * 0.6
+    colors = torch.randint(0, 256, (num_points, 3), generator=generator).float()
+    config = Ilov3SplatModelConfig(
+        language_field=small_language_field(),
+        clip_dim=12,
+        dino_dim=5,
+        dino_code_dim=3,
+        decoder_hidden_dim=16,
+        decoder_hidden_layers=1,
+        semantic_start_step=0,
+        sh_degree=1,
+        background_color="black",  # training draws a random background per render otherwise
+        **overrides,
+    )
+    model = config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4,
+                         seed_points=(points, colors))  # fmt: skip
+    model.semantic_supervision = True
+    return model
+
+
+def camera(width: int = 40, height: int = 30) -> Cameras:
+    # Looks down -z from z = 2 (nerfstudio / OpenGL convention), at the origin.
+    c2w = torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2.0]])[None]
+    return Cameras(camera_to_worlds=c2w, fx=40.0, fy=40.0, cx=width / 2, cy=height / 2, width=width, height=height,
+                   camera_type=CameraType.PERSPECTIVE)  # fmt: skip
+
+
+def test_seed_colours_initialise_sh_on_cpu() -> None:
+    model = make_model()
+    # splatfacto's own initialisation calls .cuda(); ours must give the same SH DC values on the CPU.
+    points_rgb = model.seed_points[1] / 255
+    expected = (points_rgb - 0.5) / 0.28209479177387814
+    assert torch.allclose(model.gauss_params["features_dc"], expected, atol=1e-6)
+    assert torch.count_nonzero(model.gauss_params["features_rest"]) == 0
+
+
+def test_feature_channels_do_not_change_rgb() -> None:
+    model = make_model()
+    model.train()
+    model.step = 1500  # SH degree 1 active
+    model.optimizers = {}
+    model.strategy.step_pre_backward = lambda *args, **kwargs: None
+    with torch.no_grad():
+        model.gauss_params["features_rest"].normal_(0, 0.3)  # view dependence matters
+        fused = model.get_outputs(camera())
+        model.semantic_supervision = False  # same model, colour-only render through gsplat's SH path
+        plain = model.get_outputs(camera())
+    assert "semantic_features" in fused and "semantic_features" not in plain
+    assert fused["semantic_features"].shape == (30 // 4, 40 // 4, model.semantic_heads.feature_dim)
+    torch.testing.assert_close(fused["rgb"], plain["rgb"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(fused["accumulation"], plain["accumulation"], atol=1e-6, rtol=0)
+
+
+def test_rendered_feature_equals_gaussian_feature_under_one_opaque_gaussian() -> None:
+    model = make_model(num_points=4)  # splatfacto's k-NN scale initialisation needs 4 points
+    model.train()
+    model.step = 6000  # full resolution
+    model.optimizers = {}
+    model.strategy.step_pre_backward = lambda *args, **kwargs: None
+    with torch.no_grad():
+        model.gauss_params["means"].zero_()
+        model.gauss_params["means"][1:, 0] = 50.0  # the others far outside the view
+        model.gauss_params["scales"].fill_(math.log(0.3))  # large: covers the centre pixel fully
+        model.gauss_params["opacities"].fill_(20.0)  # sigmoid -> 1, alpha clamps at 0.99
+        out = model.get_outputs(camera(41, 31))
+        per_gaussian = model.semantic_heads.gaussian_features(
+            model.gauss_params["means"], model.gauss_params["instance_features"],
+            model.gauss_params["dino_features"], model.scene_box.aabb,
+        )[0]  # fmt: skip
+    centre = out["semantic_features"][15, 20]
+    # The mean projects onto the centre pixel's centre, where alpha is gsplat's cap min(0.999, o) = 0.999.
+    torch.testing.assert_close(centre, 0.999 * per_gaussian, atol=1e-5, rtol=1e-4)
+
+
+def test_semantic_fields_follow_densification() -> None:
+    model = make_model(num_points=50, warmup_length=0, refine_every=1, densify_grad_thresh=0.0, cull_alpha_thresh=0.1)
+    model.train()
+    with torch.no_grad():
+        model.gauss_params["instance_features"].copy_(torch.arange(50.0)[:, None].expand(50, model.config.instance_dim))
+    params = model.gauss_params
+    before_instance = params["instance_features"].detach().clone()
+    before_means = params["means"].detach().clone()
+    optimizers = {
+        name: torch.optim.Adam([param], lr=1e-3) for name, param in model.get_gaussian_param_groups().items()
+        for param in param
+    }  # fmt: skip
+    model.optimizers = optimizers
+    model.step = 10  # past the strategy's pause after an opacity reset (num_train_data + refine_every steps)
+    out = model.get_outputs(camera())
+    (out["rgb"].sum() + out["semantic_features"].sum()).backward()
+    # Prune Gaussian 0 explicitly and let the strategy grow the others (every visible one passes grad thresh 0).
+    with torch.no_grad():
+        params["opacities"].fill_(0.0)  # sigmoid 0.5: kept
+        params["opacities"][0] = -20.0  # below cull_alpha_thresh: pruned, with everything grown from it
+    model.strategy.refine_start_iter = 0
+    model.strategy_state["grad2d"] = torch.ones(50)
+    model.strategy_state["count"] = torch.ones(50)
+    model.step_post_backward(10)
+    n = params["means"].shape[0]
+    assert n > 50
+    assert params["instance_features"].shape == (n, model.config.instance_dim)
+    assert params["dino_features"].shape == (n, model.config.dino_code_dim)
+    # Every surviving or new Gaussian carries the instance feature of the Gaussian it came from: match each to
+    # its parent by the instance feature (unique per parent) and check the parent's mean is close.
+    parents = params["instance_features"][:, 0].round().long()
+    assert 0 not in parents.tolist(), "the pruned Gaussian's feature survived"
+    assert torch.equal(params["instance_features"].detach(), before_instance[parents])
+    assert (params["means"].detach() - before_means[parents]).norm(dim=-1).max() < 1.0
+    assert set(parents.tolist()) == set(range(1, 50)), "every kept Gaussian keeps its feature"
+
+
+@pytest.mark.parametrize("backend", ["gsplat"])
+def test_gsplat_backend_refused_on_cpu(backend: str) -> None:
+    model = make_model(rasterizer_backend=backend)
+    model.eval()
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        model.get_outputs(camera())

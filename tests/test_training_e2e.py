@@ -1,0 +1,66 @@
+"""`ns-train ilov3splat` → `ns-eval` → resume, as a user runs them, on a small synthetic scene (CPU)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytestmark = pytest.mark.slow
+
+
+def _ns(script: str, *args: str) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", f"nerfstudio.scripts.{script}", *args]
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, f"{' '.join(command)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+def _train(scene: Path, output_dir: Path, iterations: int, *extra: str) -> Path:
+    _ns(
+        "train",
+        "ilov3splat",
+        "--output-dir", str(output_dir),
+        "--experiment-name", "e2e",
+        "--timestamp", "run",
+        "--max-num-iterations", str(iterations),
+        "--steps-per-save", "10",
+        "--vis", "tensorboard",
+        "--pipeline.model.warmup-length", "5",
+        "--pipeline.model.refine-every", "5",
+        *extra,
+        "nerfstudio-data", "--data", str(scene),
+    )  # fmt: skip
+    return output_dir / "e2e" / "ilov3splat" / "run"
+
+
+def test_ns_train_lists_the_method() -> None:
+    result = _ns("train", "--help")
+    assert "ilov3splat" in result.stdout
+    result = _ns("train", "ilov3splat", "--help")
+    assert "rasterizer-backend" in result.stdout
+
+
+def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
+    run_dir = _train(small_scene, tmp_path, 20)
+    checkpoints = sorted((run_dir / "nerfstudio_models").glob("step-*.ckpt"))
+    assert checkpoints and checkpoints[-1].name == "step-000000019.ckpt"
+
+    eval_json = tmp_path / "eval.json"
+    _ns("eval", "--load-config", str(run_dir / "config.yml"), "--output-path", str(eval_json))
+    results = json.loads(eval_json.read_text())["results"]
+    # 20 iterations from the coloured point cloud already reproduce the scene coarsely.
+    assert results["psnr"] > 12.0
+    assert "lpips" not in results  # no AlexNet weights offline: switched off, not reported as a number
+
+    # Resume: continues from step 19 to 30 with the saved Gaussians (densification changed their count).
+    state = torch.load(checkpoints[-1], map_location="cpu", weights_only=False)
+    num_saved = state["pipeline"]["_model.gauss_params.means"].shape[0]
+    resumed = _train(small_scene, tmp_path / "resumed", 30, "--load-dir", str(run_dir / "nerfstudio_models"))
+    names = [p.name for p in (resumed / "nerfstudio_models").glob("step-*.ckpt")]
+    assert "step-000000029.ckpt" in names and "step-000000009.ckpt" not in names
+    assert num_saved > 0
