@@ -1,0 +1,110 @@
+"""Choice between gsplat's CUDA rasterizer and the pure-PyTorch reference, with one call surface.
+
+`rasterize(..., backend=...)` takes exactly the arguments of `gsplat.rendering.rasterization` (1.4.0) and forwards
+them unchanged to the chosen implementation. gsplat is imported only when it is used, so CPU-only code paths (tests,
+the synthetic scene tools) never touch its CUDA extension.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional, Tuple, Union
+
+import torch
+from torch import Tensor
+from typing_extensions import Literal
+
+BackendName = Literal["auto", "gsplat", "reference"]
+BACKENDS = ("auto", "gsplat", "reference")
+
+
+class RasterizerBackendError(ValueError):
+    """Unknown backend name, or a backend that cannot run on the requested device."""
+
+
+def resolve_backend(name: str, device: Union[str, torch.device]) -> Literal["gsplat", "reference"]:
+    """Map a backend name to the implementation that will run on `device`.
+
+    "auto" picks gsplat on CUDA devices and the reference rasterizer otherwise; "gsplat" on a non-CUDA device is
+    an error (its kernels are CUDA-only).
+    """
+    if name not in BACKENDS:
+        raise RasterizerBackendError(f"rasterizer backend {name!r} is unknown; use one of {', '.join(BACKENDS)}")
+    device_type = torch.device(device).type
+    if name == "auto":
+        return "gsplat" if device_type == "cuda" else "reference"
+    if name == "gsplat" and device_type != "cuda":
+        raise RasterizerBackendError(
+            f"rasterizer backend 'gsplat' needs a CUDA device but the Gaussians are on {device_type!r}; "
+            "use backend 'reference' (or 'auto') on this device"
+        )
+    return name  # type: ignore[return-value]
+
+
+def rasterize(
+    means: Tensor,  # [N, 3]
+    quats: Tensor,  # [N, 4]
+    scales: Tensor,  # [N, 3]
+    opacities: Tensor,  # [N]
+    colors: Tensor,  # [(C,) N, D] or [(C,) N, K, 3]
+    viewmats: Tensor,  # [C, 4, 4]
+    Ks: Tensor,  # [C, 3, 3]
+    width: int,
+    height: int,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    radius_clip: float = 0.0,
+    eps2d: float = 0.3,
+    sh_degree: Optional[int] = None,
+    packed: bool = False,
+    tile_size: int = 16,
+    backgrounds: Optional[Tensor] = None,
+    render_mode: Literal["RGB", "D", "ED", "RGB+D", "RGB+ED"] = "RGB",
+    sparse_grad: bool = False,
+    absgrad: bool = False,
+    rasterize_mode: Literal["classic", "antialiased"] = "classic",
+    channel_chunk: int = 32,
+    backend: BackendName = "auto",
+) -> Tuple[Tensor, Tensor, Dict]:
+    """`gsplat.rendering.rasterization` on the chosen backend (see that function for the arguments).
+
+    `packed` defaults to False (the layout splatfacto uses and the only one the reference supports), and is passed
+    explicitly so both backends return [C, N, ...] meta tensors.
+
+    Returns:
+        render_colors [C, height, width, X], render_alphas [C, height, width, 1], meta dict.
+    """
+    kwargs = dict(
+        means=means, quats=quats, scales=scales, opacities=opacities, colors=colors, viewmats=viewmats, Ks=Ks,
+        width=width, height=height, near_plane=near_plane, far_plane=far_plane, radius_clip=radius_clip,
+        eps2d=eps2d, sh_degree=sh_degree, packed=packed, tile_size=tile_size, backgrounds=backgrounds,
+        render_mode=render_mode, sparse_grad=sparse_grad, absgrad=absgrad, rasterize_mode=rasterize_mode,
+        channel_chunk=channel_chunk,
+    )
+    if resolve_backend(backend, means.device) == "gsplat":
+        from gsplat.rendering import rasterization
+
+        return rasterization(**kwargs)
+    from ilov3splat_ns.kernels.reference_rasterizer import reference_rasterization
+
+    return reference_rasterization(**kwargs)
+
+
+def spherical_harmonics(degree: int, dirs: Tensor, coeffs: Tensor, backend: BackendName = "auto") -> Tensor:
+    """View-dependent colour from SH coefficients on the chosen backend (gsplat's `spherical_harmonics` or the
+    reference's), for callers that evaluate colours before rasterising them as plain channels.
+
+    Args:
+        degree: SH degree to use (coefficients beyond it are ignored).
+        dirs: [..., 3] view directions (camera centre to Gaussian; normalised inside).
+        coeffs: [..., K, 3] SH coefficients.
+
+    Returns:
+        [..., 3] colours (without gsplat's +0.5 offset and clamp, which the caller applies).
+    """
+    if resolve_backend(backend, coeffs.device) == "gsplat":
+        from gsplat import spherical_harmonics as gsplat_spherical_harmonics
+
+        return gsplat_spherical_harmonics(degree, dirs, coeffs)
+    from ilov3splat_ns.kernels.reference_rasterizer import spherical_harmonics as reference_spherical_harmonics
+
+    return reference_spherical_harmonics(degree, dirs, coeffs)
