@@ -276,8 +276,12 @@ def test_depth_unprojects_onto_the_labelled_primitive_and_colours_match(scene_di
             hits += mine.sum()
         # Backdrop pixels (depth 0) are labelled background.
         assert (labels[depth == 0] == 0).all()
-        rgb = np.asarray(Image.open(scene_dir / frame["file_path"])).astype(np.float64)
-        assert rgb.shape == (meta["h"], meta["w"], 3)
+        rgba = np.asarray(Image.open(scene_dir / frame["file_path"])).astype(np.float64)
+        assert rgba.shape == (meta["h"], meta["w"], 4)
+        # Transparent exactly where no sub-pixel ray hits; the pixel-centre ray of a hit pixel implies coverage.
+        assert (rgba[..., 3][depth > 0] > 0).all()
+        assert (rgba[..., 3] < 255).sum() > 0 and (rgba[..., 3] == 0).sum() > 0
+        rgb = rgba[..., :3]
         # Interior pixels of an object (4-neighbours share its label) have the hue of its albedo.
         padded = np.pad(labels, 1, constant_values=0)
         interior = ((padded[1:-1, 1:-1] == padded[:-2, 1:-1]) & (padded[1:-1, 1:-1] == padded[2:, 1:-1])

@@ -130,6 +130,8 @@ class SyntheticSceneConfig:
     """Ambient term; the Lambertian term is scaled by 1 - ambient."""
     shadows: bool = True
     """Cast hard shadows from the directional light."""
+    transparent_backdrop: bool = True
+    """Write RGBA images whose backdrop is transparent: nothing is there, so nothing should be reconstructed."""
     supersample: int = 2
     """Colour rays per pixel side (anti-aliasing); depth and instance maps use the pixel-centre ray only."""
     num_sparse_points: int = 3000
@@ -373,7 +375,7 @@ class RenderedView:
     """Outputs of one view."""
 
     rgb: np.ndarray
-    """[H, W, 3] uint8."""
+    """[H, W, 4] uint8 RGBA (alpha 0 on the backdrop), or [H, W, 3] with an opaque backdrop."""
     depth: np.ndarray
     """[H, W] float32 camera z depth, 0 where nothing is hit."""
     instance: np.ndarray
@@ -402,7 +404,16 @@ def render_view(config: SyntheticSceneConfig, objects: Sequence[SceneObject], ca
     if hit.any():
         points = origins[hit] + t[hit, None] * directions[hit]
         color[hit] = shade(config, objects, points, normals[hit], index[hit])
-    color = color.reshape(n * n, h * w, 3).mean(axis=0).reshape(h, w, 3)
+    if config.transparent_backdrop:
+        # RGBA: alpha = covered fraction of the pixel, colour = mean over the covering samples (straight alpha,
+        # what nerfstudio composites onto its background).
+        covered = hit.reshape(n * n, h * w, 1)
+        alpha = covered.mean(axis=0)
+        color = (color.reshape(n * n, h * w, 3) * covered).sum(axis=0) / np.maximum(covered.sum(axis=0), 1)
+        color = np.where(alpha > 0, color, np.asarray(config.backdrop_color)[None])
+        color = np.concatenate([color, alpha], axis=-1).reshape(h, w, 4)
+    else:
+        color = color.reshape(n * n, h * w, 3).mean(axis=0).reshape(h, w, 3)
     rgb = np.round(color * 255.0).astype(np.uint8)
     return RenderedView(rgb=rgb, depth=depth, instance=instance)
 
