@@ -27,6 +27,8 @@ from typing import Dict, List
 
 import tyro
 
+from ilov3splat_ns.data.caches import CacheError, SemanticCache
+from ilov3splat_ns.data.oracle import OracleCacheConfig, build_oracle_cache
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.utils.io import atomic_write_text
 
@@ -39,6 +41,8 @@ class DemoConfig:
     """Folder for the scene, the run, the renders and the summary."""
     max_num_iterations: int = 600
     """Training iterations (the CPU default trains in a few minutes)."""
+    semantic_start_step: int = 200
+    """Step at which the language, instance and DINO losses start."""
     seed: int = 0
     """Seed of the synthetic scene."""
     overwrite: bool = False
@@ -74,6 +78,13 @@ def run_demo(config: DemoConfig) -> Dict:
         generate_scene(SyntheticSceneConfig(seed=config.seed), scene_dir, overwrite=True)
         timings["generate_scene_s"] = time.perf_counter() - start
 
+    try:
+        SemanticCache.open(scene_dir)
+    except CacheError:
+        start = time.perf_counter()
+        build_oracle_cache(OracleCacheConfig(data=scene_dir))  # synthetic supervision from the ground truth
+        timings["oracle_cache_s"] = time.perf_counter() - start
+
     run_dir = out / "runs" / "synthetic" / "ilov3splat" / "run"
     checkpoints = run_dir / "nerfstudio_models"
     last_checkpoint = checkpoints / f"step-{config.max_num_iterations - 1:09d}.ckpt"
@@ -82,6 +93,16 @@ def run_demo(config: DemoConfig) -> Dict:
         train += ["--output-dir", str(out / "runs"), "--experiment-name", "synthetic", "--timestamp", "run"]
         train += ["--max-num-iterations", str(config.max_num_iterations), "--steps-per-save", "200"]
         train += ["--vis", "tensorboard", "--viewer.quit-on-train-completion", "True"]
+        train += ["--pipeline.model.semantic-start-step", str(config.semantic_start_step)]
+        train += ["--pipeline.model.instance-ramp-steps", "100"]
+        # A small scene: smaller hash tables (2^15) and pixel sample keep a CPU iteration short.
+        for grid in (0, 1):
+            train += [f"--pipeline.model.language-field.grids.grids.{grid}.log2-hashmap-size", "15"]
+        train += ["--pipeline.model.semantic-pixels", "2048"]
+        # Few iterations: full resolution from the start and densification from step 100 (splatfacto's schedule
+        # is tuned for 30k iterations).
+        train += ["--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "100"]
+        train += ["--pipeline.model.refine-every", "50"]
         if not config.overwrite and any(checkpoints.glob("step-*.ckpt")):
             train += ["--load-dir", str(checkpoints)]  # an interrupted run continues from its last checkpoint
         train += ["nerfstudio-data", "--data", str(scene_dir)]

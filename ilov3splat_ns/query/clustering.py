@@ -1,0 +1,596 @@
+"""Decoding instances from the per-Gaussian instance features (METHOD.md §6, stages 1 and 2).
+
+Stage 1 clusters the instance features ``f_inst`` with HDBSCAN (the "semantic" clusters). Stage 2 runs DBSCAN over
+the 3D means of each stage-1 cluster, so that two objects with the same features but apart in space (several chairs)
+become separate instances; DBSCAN noise is dropped. See docs/instances.md for the reduction used on large scenes and
+the choice of the DBSCAN radius.
+
+Everything here takes plain arrays: ``torch.Tensor`` (CPU or CUDA) or ``numpy.ndarray``. Outputs are tensors on the
+device of ``instance_features``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+from dataclasses import dataclass, field
+from typing import Dict, Literal, Optional, Tuple, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+ArrayLike = Union[Tensor, np.ndarray]
+
+NOISE = -1
+"""Label of Gaussians that belong to no cluster / instance."""
+
+
+class ClusteringInputError(ValueError):
+    """The clustering received arrays of the wrong shape / values, or a backend that is not installed."""
+
+
+@dataclass
+class ClusteringConfig:
+    """Stage-1 HDBSCAN, the large-scene reduction and stage-2 DBSCAN (METHOD.md §6)."""
+
+    min_cluster_size: int = 50
+    """HDBSCAN: fewest Gaussians that form a stage-1 cluster (authors' settings 50; paper: 20-100 by scene)."""
+    min_samples: Optional[int] = None
+    """HDBSCAN core-distance neighbours, the point itself not counted (as cuML); None = min_cluster_size."""
+    backend: Literal["auto", "cuml", "hdbscan", "sklearn"] = "auto"
+    """HDBSCAN library; auto: cuML if importable and features on CUDA, else hdbscan if importable, else sklearn."""
+    num_jobs: int = 2
+    """CPU threads for core distances and nearest-neighbour queries (-1: all cores)."""
+    max_points: int = 100_000
+    """Above this many Gaussians, both stages run on a subsample this big; the rest is assigned by nearest neighbour."""
+    min_opacity: float = 0.05
+    """Reduction: Gaussians below this opacity stay out of the subsample (they are still assigned a label)."""
+    assign_references: int = 25_000
+    """Reduction on CPU: subsample Gaussians the rest is matched against (KD-tree cost; CUDA uses all of them)."""
+    seed: int = 0
+    """Seed of the subsample (same seed and input, same labels)."""
+    spatial_refine: bool = True
+    """Stage-2 DBSCAN split (project default on; the authors' published defaults leave it off; paper: +9.9 mIoU)."""
+    spatial_eps: Optional[float] = None
+    """DBSCAN radius in scene units for every cluster; None: per cluster from its density (spatial_core_fraction)."""
+    spatial_core_fraction: float = 0.95
+    """Automatic radius: smallest one at which this fraction of a cluster's Gaussians are DBSCAN core points."""
+    spatial_eps_factor: float = 1.0
+    """Multiplier on the automatic radius (> 1 merges more, < 1 splits more)."""
+    spatial_min_samples: int = 10
+    """DBSCAN: Gaussians within spatial_eps (the point itself included) that make a core point."""
+    gpu_chunk_elements: int = 1 << 28
+    """CUDA nearest-neighbour search: distance-matrix entries per chunk (2^28 float32 = 1 GiB)."""
+
+
+@dataclass
+class InstanceLabels:
+    """Result of :func:`cluster_instances`. ``K`` instances, ids 0..K-1 numbered by their first Gaussian."""
+
+    labels: Tensor
+    """[N] int64 instance id per Gaussian, -1 = noise (stage-1 noise or stage-2 DBSCAN noise)."""
+    semantic_labels: Tensor
+    """[N] int64 stage-1 (HDBSCAN) cluster per Gaussian, -1 = noise; equals labels when spatial_refine is off."""
+    instance_semantic: Tensor
+    """[K] int64 stage-1 cluster each instance came from."""
+    counts: Tensor
+    """[K] int64 Gaussians per instance."""
+    centroids: Tensor
+    """[K, 3] float32 mean position per instance."""
+    bbox_min: Tensor
+    """[K, 3] float32 axis-aligned box, lower corner."""
+    bbox_max: Tensor
+    """[K, 3] float32 axis-aligned box, upper corner."""
+    spatial_eps: Optional[Tensor]
+    """[C] float64 DBSCAN radius per stage-1 cluster (inf: too small to split); None if stage 2 was off / idle."""
+    backend: str
+    """HDBSCAN backend that ran."""
+    num_clustered: int
+    """Gaussians HDBSCAN saw (N, or the reduction's subsample size)."""
+    timings: Dict[str, float] = field(default_factory=dict)
+    """Seconds per step (hdbscan, assign_features, dbscan, assign_spatial), for benchmarks."""
+
+    @property
+    def num_instances(self) -> int:
+        """K."""
+        return int(self.counts.shape[0])
+
+    @property
+    def num_semantic(self) -> int:
+        """Number of stage-1 clusters."""
+        return int(self.semantic_labels.max().item()) + 1 if self.semantic_labels.numel() else 0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Input handling
+
+
+def _to_numpy(name: str, array: ArrayLike, dtype) -> np.ndarray:
+    if isinstance(array, Tensor):
+        array = array.detach().cpu().numpy()
+    elif not isinstance(array, np.ndarray):
+        raise ClusteringInputError(
+            f"ilov3splat_ns/query/clustering.py: `{name}` must be a torch.Tensor or numpy.ndarray, "
+            f"got {type(array).__name__}."
+        )
+    return np.ascontiguousarray(array, dtype=dtype)
+
+
+def _check_inputs(features: np.ndarray, positions: np.ndarray, opacities: Optional[np.ndarray]) -> None:
+    where = "ilov3splat_ns/query/clustering.py"
+    if features.ndim != 2:
+        raise ClusteringInputError(f"{where}: `instance_features` must be [N, D], got {features.shape}.")
+    n = features.shape[0]
+    if positions.shape != (n, 3):
+        raise ClusteringInputError(
+            f"{where}: `positions` must be [N, 3] with N={n} (one mean per Gaussian), got {positions.shape}."
+        )
+    if not (np.isfinite(features).all() and np.isfinite(positions).all()):
+        raise ClusteringInputError(
+            f"{where}: `instance_features` / `positions` hold NaN or Inf; drop those Gaussians first "
+            f"(mask = isfinite(...).all(-1))."
+        )
+    if opacities is not None:
+        if opacities.shape != (n,):
+            raise ClusteringInputError(f"{where}: `opacities` must be [N] with N={n}, got {opacities.shape}.")
+        if n and (opacities.min() < 0.0 or opacities.max() > 1.0 or not np.isfinite(opacities).all()):
+            raise ClusteringInputError(
+                f"{where}: `opacities` must be in [0, 1]; pass torch.sigmoid(model.opacities), not the logits."
+            )
+
+
+def _importable(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def resolve_backend(backend: str, on_cuda: bool) -> str:
+    """The HDBSCAN implementation ``backend`` stands for on this machine (see ClusteringConfig.backend)."""
+    where = "ilov3splat_ns/query/clustering.py"
+    if backend == "auto":
+        if on_cuda and _importable("cuml"):
+            return "cuml"
+        return "hdbscan" if _importable("hdbscan") else "sklearn"
+    if backend == "cuml" and not _importable("cuml"):
+        raise ClusteringInputError(
+            f"{where}: backend='cuml' needs RAPIDS cuML (pip install cuml-cu12 from pypi.nvidia.com); "
+            f"or use backend='auto'."
+        )
+    if backend == "hdbscan" and not _importable("hdbscan"):
+        raise ClusteringInputError(f"{where}: backend='hdbscan' needs `pip install hdbscan`; or use backend='auto'.")
+    if backend not in ("cuml", "hdbscan", "sklearn"):
+        raise ClusteringInputError(
+            f"{where}: unknown backend {backend!r}; use 'auto', 'cuml', 'hdbscan' or 'sklearn'."
+        )
+    return backend
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Small array helpers
+
+
+def relabel_by_first_index(labels: np.ndarray) -> np.ndarray:
+    """Renumber the non-negative labels 0..K-1 in order of their first occurrence; -1 stays -1.
+
+    Makes the labelling canonical: two label arrays describing the same partition become equal arrays.
+    """
+    out = np.full(labels.shape, NOISE, dtype=np.int64)
+    valid = labels >= 0
+    if not valid.any():
+        return out
+    _, first, inverse = np.unique(labels[valid], return_index=True, return_inverse=True)
+    rank = np.empty(first.shape[0], dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(first.shape[0])
+    out[valid] = rank[inverse.reshape(-1)]
+    return out
+
+
+def nearest_neighbors(
+    queries: ArrayLike,
+    references: ArrayLike,
+    max_distance: Optional[float] = None,
+    num_jobs: int = 2,
+    chunk_elements: int = 1 << 28,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Index of the nearest reference point of each query point (exact, Euclidean).
+
+    CUDA tensors: chunked brute force with ``torch.cdist`` on the GPU (differences, not the matmul expansion, so
+    small distances between far-from-origin points stay exact). Otherwise a SciPy KD-tree.
+
+    Args:
+        queries: [Q, D].
+        references: [R, D], R ≥ 1.
+        max_distance: queries with no reference within this distance get index -1.
+        num_jobs: KD-tree query threads.
+        chunk_elements: CUDA path, distance-matrix entries computed at once.
+
+    Returns:
+        indices [Q] int64 (-1 where none within max_distance), distances [Q] float64 (inf there).
+    """
+    if isinstance(queries, Tensor) and queries.is_cuda:
+        refs = references if isinstance(references, Tensor) else torch.from_numpy(np.asarray(references))
+        refs = refs.to(queries.device, torch.float32)
+        queries = queries.to(torch.float32)
+        chunk = max(1, chunk_elements // max(1, refs.shape[0]))
+        index_parts, dist_parts = [], []
+        for start in range(0, queries.shape[0], chunk):
+            dist = torch.cdist(
+                queries[start : start + chunk], refs, compute_mode="donot_use_mm_for_euclid_dist"
+            )
+            best_dist, best_index = dist.min(dim=1)
+            index_parts.append(best_index)
+            dist_parts.append(best_dist)
+        if not index_parts:
+            return np.zeros(0, np.int64), np.zeros(0, np.float64)
+        indices = torch.cat(index_parts).cpu().numpy().astype(np.int64)
+        distances = torch.cat(dist_parts).double().cpu().numpy()
+        if max_distance is not None:
+            far = distances > max_distance
+            indices[far] = NOISE
+            distances[far] = np.inf
+        return indices, distances
+
+    from scipy.spatial import cKDTree
+
+    query_np = _to_numpy("queries", queries, np.float64)
+    ref_np = _to_numpy("references", references, np.float64)
+    tree = cKDTree(ref_np)
+    bound = np.inf if max_distance is None else max_distance * (1.0 + 1e-12)
+    distances, indices = tree.query(query_np, k=1, distance_upper_bound=bound, workers=num_jobs)
+    indices = indices.astype(np.int64)
+    indices[~np.isfinite(distances)] = NOISE
+    return indices, distances
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage 1
+
+
+def _run_hdbscan(features: np.ndarray, config: ClusteringConfig, backend: str) -> np.ndarray:
+    """HDBSCAN labels [S] (-1 noise) of ``features`` [S, D] with the same parameters on every backend."""
+    num_points = features.shape[0]
+    min_samples = config.min_cluster_size if config.min_samples is None else config.min_samples
+    if num_points <= max(min_samples + 1, config.min_cluster_size):
+        # Too few points for one cluster; the libraries raise instead.
+        return np.full(num_points, NOISE, dtype=np.int64)
+    if backend == "cuml":
+        from cuml.cluster import HDBSCAN as CumlHDBSCAN  # type: ignore[import-not-found]
+
+        model = CumlHDBSCAN(
+            min_cluster_size=config.min_cluster_size, min_samples=min_samples, output_type="numpy"
+        )
+        labels = model.fit_predict(features.astype(np.float32))
+    elif backend == "hdbscan":
+        import hdbscan
+
+        model = hdbscan.HDBSCAN(
+            min_cluster_size=config.min_cluster_size,
+            min_samples=min_samples,
+            core_dist_n_jobs=config.num_jobs,
+            approx_min_span_tree=False,  # exact, like scikit-learn (same cost here; approx changes ~2 % of labels)
+        )
+        labels = model.fit_predict(features)
+    else:
+        from sklearn.cluster import HDBSCAN as SklearnHDBSCAN
+
+        # scikit-learn counts the point itself in min_samples, the other two do not.
+        model = SklearnHDBSCAN(
+            min_cluster_size=config.min_cluster_size, min_samples=min_samples + 1, n_jobs=config.num_jobs,
+            copy=False,  # `features` is already a private copy
+        )
+        labels = model.fit_predict(features)
+    return np.asarray(labels, dtype=np.int64)
+
+
+def _reduction_indices(num_points: int, opacities: Optional[np.ndarray], config: ClusteringConfig) -> np.ndarray:
+    """Sorted indices [S] of the Gaussians HDBSCAN / DBSCAN see (all of them up to max_points)."""
+    if num_points <= config.max_points:
+        return np.arange(num_points)
+    candidates = np.arange(num_points)
+    if opacities is not None:
+        opaque = np.flatnonzero(opacities >= config.min_opacity)
+        # A filter that leaves too few to form a cluster is ignored rather than returning all noise.
+        if opaque.shape[0] > config.min_cluster_size:
+            candidates = opaque
+    if candidates.shape[0] <= config.max_points:
+        return candidates
+    rng = np.random.default_rng(config.seed)
+    return np.sort(rng.choice(candidates, size=config.max_points, replace=False))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage 2
+
+
+def _auto_spatial_eps(positions: np.ndarray, semantic: np.ndarray, config: ClusteringConfig) -> np.ndarray:
+    """Per stage-1 cluster: the radius at which ``spatial_core_fraction`` of its Gaussians are DBSCAN core points.
+
+    That is the ``spatial_core_fraction`` quantile, over the cluster, of the distance to the
+    ``spatial_min_samples``-th nearest neighbour of the same cluster (the point itself counted first, as DBSCAN
+    counts it), times ``spatial_eps_factor``. Density-adaptive: a sparse background object and a dense table top
+    get their own radius, and at most 1 − core_fraction of a cluster can end up as noise.
+
+    Returns:
+        [C] radius per stage-1 cluster id 0..C-1 (inf for a cluster smaller than spatial_min_samples).
+    """
+    from scipy.spatial import cKDTree
+
+    num_clusters = int(semantic.max()) + 1
+    k = max(1, config.spatial_min_samples)
+    extent = float(np.linalg.norm(positions.max(0) - positions.min(0)))
+    # Along a 4th axis the clusters lie further apart than any two points of one cluster, so the neighbours found
+    # in 4D are of the same cluster while there are enough of them: one KD-tree query, no loop over clusters.
+    separation = 2.0 * extent + 1.0
+    lifted = np.concatenate([positions, (semantic * separation)[:, None]], axis=1)
+    distances, _ = cKDTree(lifted).query(lifted, k=min(k, positions.shape[0]), workers=config.num_jobs)
+    kth = distances.reshape(positions.shape[0], -1)[:, -1]
+    if k > positions.shape[0]:
+        kth = np.full(positions.shape[0], np.inf)
+    kth = np.where(kth < separation, kth, np.inf)
+    # Quantile per cluster from one sort by (cluster, distance).
+    order = np.lexsort((kth, semantic))
+    counts = np.bincount(semantic, minlength=num_clusters)
+    starts = np.cumsum(counts) - counts
+    pick = starts + np.floor(config.spatial_core_fraction * np.maximum(counts - 1, 0)).astype(np.int64)
+    eps = np.full(num_clusters, np.inf)
+    present = counts > 0
+    eps[present] = kth[order[pick[present]]] * config.spatial_eps_factor
+    # Coincident Gaussians (radius 0) still need a positive radius for DBSCAN.
+    floor = 1e-9 * max(extent, 1.0)
+    return np.where(np.isfinite(eps), np.maximum(eps, floor), np.inf)
+
+
+def _run_dbscan(points: np.ndarray, config: ClusteringConfig, use_cuml: bool) -> np.ndarray:
+    """DBSCAN labels with radius 1 (the caller scaled ``points`` by each cluster's radius)."""
+    if use_cuml:
+        from cuml.cluster import DBSCAN as CumlDBSCAN  # type: ignore[import-not-found]
+
+        model = CumlDBSCAN(eps=1.0, min_samples=config.spatial_min_samples, output_type="numpy")
+        return np.asarray(model.fit_predict(points.astype(np.float32)), dtype=np.int64)
+    from sklearn.cluster import DBSCAN
+
+    model = DBSCAN(eps=1.0, min_samples=config.spatial_min_samples, n_jobs=config.num_jobs)
+    return np.asarray(model.fit_predict(points), dtype=np.int64)
+
+
+_LIFT = 4.0
+"""Gap, in units of the cluster radius, between stage-1 clusters along the lifted 4th axis (> 1 = never linked)."""
+
+
+def _lift(positions: np.ndarray, semantic: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """[n, 4]: positions divided by their cluster's radius, cluster id × _LIFT as a 4th coordinate."""
+    return np.concatenate([positions / eps[semantic][:, None], (semantic * _LIFT)[:, None]], axis=1)
+
+
+def _spatial_refine(
+    positions: np.ndarray, semantic: np.ndarray, config: ClusteringConfig, use_cuml: bool
+) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """Stage-2 labels [S] (-1 noise) splitting each stage-1 cluster into its DBSCAN components, and the radii."""
+    out = np.full(semantic.shape, NOISE, dtype=np.int64)
+    clustered = np.flatnonzero(semantic >= 0)
+    if clustered.shape[0] == 0:
+        return out, None
+    pos = positions[clustered]
+    sem = semantic[clustered]
+    if config.spatial_eps is not None:
+        eps = np.full(int(sem.max()) + 1, float(config.spatial_eps))
+    else:
+        eps = _auto_spatial_eps(pos, sem, config)
+    usable = np.isfinite(eps[sem])  # clusters too small for a core point stay noise
+    # One DBSCAN for all clusters: scaled by their own radius, DBSCAN runs with radius 1, and the lifted 4th
+    # coordinate keeps clusters ≥ _LIFT apart, so every component lies inside one stage-1 cluster.
+    if usable.any():
+        out[clustered[usable]] = _run_dbscan(_lift(pos[usable], sem[usable], eps), config, use_cuml)
+    return out, eps
+
+
+def _assign_spatial(
+    query_pos: ArrayLike,
+    query_sem: np.ndarray,
+    ref_pos: ArrayLike,
+    ref_sem: np.ndarray,
+    ref_labels: np.ndarray,
+    eps: np.ndarray,
+    config: ClusteringConfig,
+) -> np.ndarray:
+    """Stage-2 label of each query Gaussian: that of its nearest subsample Gaussian of the same stage-1 cluster
+    within the cluster's radius (-1 if none, as DBSCAN would call an isolated point noise)."""
+    out = np.full(query_sem.shape, NOISE, dtype=np.int64)
+    query_keep = np.flatnonzero((query_sem >= 0) & np.isfinite(eps[np.maximum(query_sem, 0)]))
+    ref_keep = np.flatnonzero((ref_sem >= 0) & np.isfinite(eps[np.maximum(ref_sem, 0)]))
+    if query_keep.shape[0] == 0 or ref_keep.shape[0] == 0:
+        return out
+    if isinstance(query_pos, Tensor) and query_pos.is_cuda:
+        device = query_pos.device
+        eps_t = torch.from_numpy(eps).to(device, torch.float32)
+
+        def lift_t(pos: Tensor, sem: np.ndarray, keep: np.ndarray) -> Tensor:
+            sem_t = torch.from_numpy(sem[keep]).to(device)
+            scaled = pos[torch.from_numpy(keep).to(device)].float() / eps_t[sem_t][:, None]
+            # Within a cluster the 4th coordinates are equal floats, their difference exactly 0 even in float32.
+            return torch.cat([scaled, (sem_t.float() * _LIFT)[:, None]], dim=1)
+
+        ref_t = ref_pos if isinstance(ref_pos, Tensor) else torch.from_numpy(np.asarray(ref_pos))
+        nearest, _ = nearest_neighbors(
+            lift_t(query_pos, query_sem, query_keep),
+            lift_t(ref_t.to(device), ref_sem, ref_keep),
+            max_distance=1.0,
+            chunk_elements=config.gpu_chunk_elements,
+        )
+    else:
+        qp = _to_numpy("positions", query_pos, np.float64)[query_keep]
+        rp = _to_numpy("positions", ref_pos, np.float64)[ref_keep]
+        nearest, _ = nearest_neighbors(
+            _lift(qp, query_sem[query_keep], eps),
+            _lift(rp, ref_sem[ref_keep], eps),
+            max_distance=1.0,
+            num_jobs=config.num_jobs,
+        )
+    found = nearest >= 0
+    out[query_keep[found]] = ref_labels[ref_keep[nearest[found]]]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Summaries
+
+
+def _summaries(labels: np.ndarray, positions: np.ndarray, semantic: np.ndarray):
+    """counts [K], centroids [K,3], bbox_min [K,3], bbox_max [K,3], instance_semantic [K] of labels 0..K-1."""
+    valid = np.flatnonzero(labels >= 0)
+    num_instances = int(labels.max()) + 1 if valid.shape[0] else 0
+    if num_instances == 0:
+        empty3 = np.zeros((0, 3), np.float32)
+        return np.zeros(0, np.int64), empty3, empty3, empty3.copy(), np.zeros(0, np.int64)
+    lab = labels[valid]
+    order = valid[np.argsort(lab, kind="stable")]
+    counts = np.bincount(lab, minlength=num_instances).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    sorted_pos = positions[order]
+    sums = np.add.reduceat(sorted_pos.astype(np.float64), starts, axis=0)
+    centroids = (sums / counts[:, None]).astype(np.float32)
+    bbox_min = np.minimum.reduceat(sorted_pos, starts, axis=0).astype(np.float32)
+    bbox_max = np.maximum.reduceat(sorted_pos, starts, axis=0).astype(np.float32)
+    instance_semantic = semantic[order[starts]].astype(np.int64)
+    return counts, centroids, bbox_min, bbox_max, instance_semantic
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Entry point
+
+
+def cluster_instances(
+    instance_features: ArrayLike,
+    positions: ArrayLike,
+    opacities: Optional[ArrayLike] = None,
+    config: Optional[ClusteringConfig] = None,
+) -> InstanceLabels:
+    """Per-Gaussian instance labels from the instance features and the Gaussian means (METHOD.md §6).
+
+    Stage 1: HDBSCAN over the features. Stage 2 (``config.spatial_refine``): DBSCAN over the 3D means inside each
+    stage-1 cluster; every spatial component is its own instance, DBSCAN noise becomes -1.
+
+    Large scenes (N > ``config.max_points``): both stages run on a subsample (Gaussians with opacity ≥
+    ``min_opacity`` when opacities are given, then a seeded uniform random subsample of ``max_points``); every other
+    Gaussian takes the stage-1 cluster of its nearest subsample Gaussian in feature space, and the stage-2 instance
+    of its nearest subsample Gaussian of that cluster in 3D (noise if none lies within the DBSCAN radius).
+
+    Args:
+        instance_features: [N, D_inst] learned instance features f_inst.
+        positions: [N, 3] Gaussian means.
+        opacities: [N] opacities in [0, 1] (sigmoid of the logits), used only by the reduction; or None.
+        config: parameters; defaults to ``ClusteringConfig()``.
+
+    Returns:
+        :class:`InstanceLabels` on the device of ``instance_features``. Deterministic: the same input and config
+        give the same labels.
+    """
+    config = config if config is not None else ClusteringConfig()
+    on_cuda = isinstance(instance_features, Tensor) and instance_features.is_cuda
+    device = instance_features.device if isinstance(instance_features, Tensor) else torch.device("cpu")
+    features_np = _to_numpy("instance_features", instance_features, np.float64)
+    positions_np = _to_numpy("positions", positions, np.float64)
+    opacities_np = None if opacities is None else _to_numpy("opacities", opacities, np.float64).reshape(-1)
+    _check_inputs(features_np, positions_np, opacities_np)
+    backend = resolve_backend(config.backend, on_cuda)
+    num_points = features_np.shape[0]
+
+    timings: Dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = now - clock
+        clock = now
+
+    sample = _reduction_indices(num_points, opacities_np, config)
+    reduced = sample.shape[0] < num_points
+    sample_semantic = relabel_by_first_index(_run_hdbscan(features_np[sample], config, backend))
+    lap("hdbscan")
+
+    rest = None
+    if reduced:
+        rest = np.setdiff1d(np.arange(num_points), sample, assume_unique=True)
+        semantic = np.empty(num_points, dtype=np.int64)
+        semantic[sample] = sample_semantic
+        if on_cuda:
+            feats_t = instance_features.detach()
+            idx_rest = torch.from_numpy(rest).to(device)
+            idx_sample = torch.from_numpy(sample).to(device)
+            nearest, _ = nearest_neighbors(
+                feats_t[idx_rest], feats_t[idx_sample], chunk_elements=config.gpu_chunk_elements
+            )
+            reference_labels = sample_semantic
+        else:
+            references = np.arange(sample.shape[0])
+            if sample.shape[0] > config.assign_references:
+                rng = np.random.default_rng(config.seed + 1)
+                references = np.sort(rng.choice(sample.shape[0], size=config.assign_references, replace=False))
+            nearest, _ = nearest_neighbors(
+                features_np[rest], features_np[sample[references]], num_jobs=config.num_jobs
+            )
+            reference_labels = sample_semantic[references]
+        semantic[rest] = reference_labels[nearest]
+        lap("assign_features")
+    else:
+        semantic = sample_semantic
+
+    eps: Optional[np.ndarray] = None
+    if config.spatial_refine:
+        use_cuml = on_cuda and _importable("cuml")
+        sample_pos = positions_np[sample]
+        sample_instances, eps = _spatial_refine(sample_pos, sample_semantic, config, use_cuml)
+        lap("dbscan")
+        if reduced and eps is not None:
+            instances = np.empty(num_points, dtype=np.int64)
+            instances[sample] = sample_instances
+            if on_cuda and isinstance(positions, Tensor):
+                pos_dev = positions.detach().to(device)
+                query_pos: ArrayLike = pos_dev[torch.from_numpy(rest).to(device)]
+                ref_pos: ArrayLike = pos_dev[torch.from_numpy(sample).to(device)]
+            else:
+                query_pos, ref_pos = positions_np[rest], sample_pos
+            instances[rest] = _assign_spatial(
+                query_pos, semantic[rest], ref_pos, sample_semantic, sample_instances, eps, config
+            )
+            lap("assign_spatial")
+        elif reduced:
+            instances = np.full(num_points, NOISE, dtype=np.int64)
+        else:
+            instances = sample_instances
+        labels = relabel_by_first_index(instances)
+
+    # Subsample order numbered the stage-1 clusters; renumber over all Gaussians so labels are canonical.
+    renumbered = relabel_by_first_index(semantic)
+    if eps is not None:
+        valid = semantic >= 0
+        new_id = np.zeros(eps.shape[0], dtype=np.int64)
+        new_id[semantic[valid]] = renumbered[valid]
+        eps_renumbered = np.empty_like(eps)
+        eps_renumbered[new_id] = eps
+        eps = eps_renumbered
+    semantic = renumbered
+    if not config.spatial_refine:
+        labels = semantic.copy()
+    counts, centroids, bbox_min, bbox_max, instance_semantic = _summaries(labels, positions_np, semantic)
+
+    def to_t(array: np.ndarray) -> Tensor:
+        return torch.from_numpy(np.ascontiguousarray(array)).to(device)
+
+    return InstanceLabels(
+        labels=to_t(labels),
+        semantic_labels=to_t(semantic),
+        instance_semantic=to_t(instance_semantic),
+        counts=to_t(counts),
+        centroids=to_t(centroids),
+        bbox_min=to_t(bbox_min),
+        bbox_max=to_t(bbox_max),
+        spatial_eps=None if eps is None else to_t(eps),
+        backend=backend,
+        num_clustered=int(sample.shape[0]),
+        timings=timings,
+    )

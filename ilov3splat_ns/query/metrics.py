@@ -1,0 +1,207 @@
+"""Evaluation metrics of METHOD.md §7 (protocols written out in docs/instances.md).
+
+3D, class-agnostic instance segmentation on points (ScanNet): GT points take the label of their nearest Gaussian;
+each GT instance is matched to one predicted instance; mIoU = mean best IoU over GT instances, mAcc@0.25 = fraction
+of GT instances with IoU > 0.25.
+
+2D, 3D object selection (LERF-OVS): one binary mask IoU per (frame, category) pair; mIoU and mAcc@0.25 over the
+pairs of a scene, then the mean of the scene values.
+
+All scores are fractions in [0, 1] (the paper prints them × 100).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Mapping, NamedTuple, Optional, Sequence, Union
+
+import numpy as np
+from torch import Tensor
+
+ArrayLike = Union[Tensor, np.ndarray]
+
+_WHERE = "ilov3splat_ns/query/metrics.py"
+
+
+class MetricsInputError(ValueError):
+    """A metric received arrays of the wrong shape, or nothing to score."""
+
+
+def _np(array: ArrayLike, dtype=None) -> np.ndarray:
+    if isinstance(array, Tensor):
+        array = array.detach().cpu().numpy()
+    return np.asarray(array) if dtype is None else np.asarray(array, dtype=dtype)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 3D instance segmentation
+
+
+class InstanceScores(NamedTuple):
+    """Output of :func:`instance_segmentation_scores`; G = number of GT instances."""
+
+    gt_ids: np.ndarray
+    """[G] GT instance ids (> 0), sorted."""
+    best_iou: np.ndarray
+    """[G] IoU of each GT instance with its matched prediction (0 when no prediction overlaps it)."""
+    matched_pred: np.ndarray
+    """[G] matched predicted instance id, -1 when none overlaps."""
+    miou: float
+    """Mean of best_iou."""
+    macc: float
+    """Fraction of GT instances with best_iou > iou_threshold (mAcc@0.25 by default)."""
+
+
+def instance_segmentation_scores(
+    pred_labels_at_gt: ArrayLike,
+    gt_instance: ArrayLike,
+    iou_threshold: float = 0.25,
+    match: Literal["iou", "overlap"] = "iou",
+) -> InstanceScores:
+    """Class-agnostic instance segmentation scores on the GT points.
+
+    Evaluated points: all with ``gt_instance >= 0``. Points with id 0 (background, e.g. ScanNet wall / floor /
+    ceiling / unannotated mapped to 0 by the loader) are no GT instance, so they are not scored, but they stay in
+    the evaluated set: a prediction that spills onto them is larger, and its IoU lower. Points with a negative
+    id are ignored entirely. IoU = |P ∩ G| / |P ∪ G| counted in evaluated points.
+
+    Matching: each GT instance takes the predicted instance with the highest IoU (``match="iou"``, the default, the
+    "best IoU" of METHOD.md), or the one with the most common points (``match="overlap"``; ties by IoU). Several
+    GT instances may match the same prediction (a merged prediction scores low on each).
+
+    Args:
+        pred_labels_at_gt: [M] predicted instance id at each GT point (-1 = noise / no Gaussian).
+        gt_instance: [M] GT instance id (0 background, < 0 ignored).
+        iou_threshold: the mAcc threshold (strict: IoU > threshold).
+        match: "iou" or "overlap".
+    """
+    pred = _np(pred_labels_at_gt, np.int64).reshape(-1)
+    gt = _np(gt_instance, np.int64).reshape(-1)
+    if pred.shape != gt.shape:
+        raise MetricsInputError(
+            f"{_WHERE}: `pred_labels_at_gt` {pred.shape} and `gt_instance` {gt.shape} must both be [M]; map the "
+            f"predictions to the GT points first (map_gt_points_to_gaussians)."
+        )
+    if match not in ("iou", "overlap"):
+        raise MetricsInputError(f"{_WHERE}: `match` must be 'iou' or 'overlap', got {match!r}.")
+    evaluated = gt >= 0
+    pred, gt = pred[evaluated], gt[evaluated]
+    gt_ids, gt_index = np.unique(gt[gt > 0], return_inverse=True)
+    if gt_ids.shape[0] == 0:
+        raise MetricsInputError(f"{_WHERE}: no GT instance (every id ≤ 0); nothing to score.")
+    pred_ids, pred_index = np.unique(pred[pred >= 0], return_inverse=True)
+    gt_size = np.bincount(gt_index.reshape(-1), minlength=gt_ids.shape[0])
+    pred_size = np.bincount(pred_index.reshape(-1), minlength=pred_ids.shape[0])
+
+    best_iou = np.zeros(gt_ids.shape[0], np.float64)
+    matched = np.full(gt_ids.shape[0], -1, np.int64)
+    both = (gt > 0) & (pred >= 0)
+    if both.any():
+        g = np.searchsorted(gt_ids, gt[both])
+        p = np.searchsorted(pred_ids, pred[both])
+        pair, intersection = np.unique(g * pred_ids.shape[0] + p, return_counts=True)
+        g_pair, p_pair = np.divmod(pair, pred_ids.shape[0])
+        iou = intersection / (gt_size[g_pair] + pred_size[p_pair] - intersection)
+        # Best pair per GT instance: sort by (gt, key, iou) and take each gt's last row.
+        primary = iou if match == "iou" else intersection.astype(np.float64)
+        order = np.lexsort((iou, primary, g_pair))
+        last = np.flatnonzero(np.r_[g_pair[order][1:] != g_pair[order][:-1], True])
+        chosen = order[last]
+        best_iou[g_pair[chosen]] = iou[chosen]
+        matched[g_pair[chosen]] = pred_ids[p_pair[chosen]]
+    return InstanceScores(
+        gt_ids=gt_ids,
+        best_iou=best_iou,
+        matched_pred=matched,
+        miou=float(best_iou.mean()),
+        macc=float((best_iou > iou_threshold).mean()),
+    )
+
+
+def map_gt_points_to_gaussians(
+    gt_points: ArrayLike, gaussian_means: ArrayLike, max_distance: Optional[float] = None, num_jobs: int = 2
+) -> np.ndarray:
+    """Nearest Gaussian of every GT point (GT → Gaussians direction, KD-tree over the Gaussian means).
+
+    Args:
+        gt_points: [M, 3] GT vertices, in the Gaussians' coordinate frame.
+        gaussian_means: [N, 3].
+        max_distance: GT points with no Gaussian this close get -1 (they then count as unpredicted), or None.
+        num_jobs: query threads.
+
+    Returns:
+        [M] int64 Gaussian index, -1 where none within max_distance.
+    """
+    from scipy.spatial import cKDTree
+
+    points = _np(gt_points, np.float64)
+    means = _np(gaussian_means, np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or means.ndim != 2 or means.shape[1] != 3 or means.shape[0] == 0:
+        raise MetricsInputError(
+            f"{_WHERE}: `gt_points` must be [M, 3] and `gaussian_means` [N ≥ 1, 3], "
+            f"got {points.shape} and {means.shape}."
+        )
+    bound = np.inf if max_distance is None else max_distance * (1.0 + 1e-12)
+    distances, indices = cKDTree(means).query(points, k=1, distance_upper_bound=bound, workers=num_jobs)
+    indices = indices.astype(np.int64)
+    indices[~np.isfinite(distances)] = -1
+    return indices
+
+
+def labels_at_points(labels: ArrayLike, gaussian_indices: ArrayLike) -> np.ndarray:
+    """[M] the Gaussian labels [N] gathered at ``gaussian_indices`` [M] (-1 where the index is -1)."""
+    lab = _np(labels, np.int64).reshape(-1)
+    idx = _np(gaussian_indices, np.int64).reshape(-1)
+    out = np.full(idx.shape, -1, np.int64)
+    found = idx >= 0
+    out[found] = lab[idx[found]]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 2D selection (LERF-OVS)
+
+
+def mask_iou(pred: ArrayLike, gt: ArrayLike) -> float:
+    """IoU of two bool [H, W] masks (1.0 when both are empty)."""
+    p = _np(pred).astype(bool)
+    g = _np(gt).astype(bool)
+    if p.shape != g.shape or p.ndim != 2:
+        raise MetricsInputError(
+            f"{_WHERE}: masks must both be [H, W] of the same size, got {p.shape} and {g.shape}; render the "
+            f"selection at the label image's resolution."
+        )
+    union = int(np.logical_or(p, g).sum())
+    if union == 0:
+        return 1.0
+    return int(np.logical_and(p, g).sum()) / union
+
+
+class SelectionScores(NamedTuple):
+    """mIoU and mAcc over (frame, category) pairs."""
+
+    miou: float
+    """Mean IoU over the pairs."""
+    macc: float
+    """Fraction of pairs with IoU > the threshold."""
+    count: int
+    """Number of pairs."""
+
+
+def selection_scores(ious: Union[Sequence[float], np.ndarray], iou_threshold: float = 0.25) -> SelectionScores:
+    """mIoU and mAcc@0.25 of one scene from its per-(frame, category) IoUs (OpenGaussian's LERF-OVS protocol)."""
+    values = np.asarray(ious, dtype=np.float64).reshape(-1)
+    if values.shape[0] == 0:
+        raise MetricsInputError(f"{_WHERE}: no IoUs to score; the scene has no annotated (frame, category) pair.")
+    return SelectionScores(float(values.mean()), float((values > iou_threshold).mean()), int(values.shape[0]))
+
+
+def mean_over_scenes(per_scene: Mapping[str, SelectionScores]) -> SelectionScores:
+    """Unweighted mean of the scene scores (the paper's "mean" column); count = all pairs."""
+    if not per_scene:
+        raise MetricsInputError(f"{_WHERE}: no scenes to average.")
+    scores = list(per_scene.values())
+    return SelectionScores(
+        float(np.mean([s.miou for s in scores])),
+        float(np.mean([s.macc for s in scores])),
+        int(sum(s.count for s in scores)),
+    )

@@ -1,0 +1,217 @@
+"""Instance decoding (METHOD.md §6): stage-1 HDBSCAN, stage-2 DBSCAN, the large-scene reduction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import adjusted_rand_score
+
+from ilov3splat_ns.query.clustering import (
+    ClusteringConfig,
+    ClusteringInputError,
+    cluster_instances,
+    nearest_neighbors,
+    relabel_by_first_index,
+)
+
+# Blob k: features of feature-blob FEATURE_OF[k], position around CENTRE[k]. Objects 4 and 5 share features but
+# lie 12 units apart: only stage 2 can tell them apart.
+FEATURE_OF = [0, 1, 2, 3, 4, 4]
+CENTRES = np.array([[0, 0, 0], [6, 0, 0], [0, 6, 0], [6, 6, 0], [0, 0, 6], [12, 12, 12]], dtype=np.float64)
+
+
+def make_blobs(per_object: int = 300, num_noise: int = 60, seed: int = 0):
+    """features [N, 8], positions [N, 3], gt object [N] (-1 for the uniform noise Gaussians)."""
+    rng = np.random.default_rng(seed)
+    feature_centres = rng.normal(scale=3.0, size=(5, 8))
+    feats, pos, gt = [], [], []
+    for k, (f, c) in enumerate(zip(FEATURE_OF, CENTRES)):
+        feats.append(feature_centres[f] + 0.1 * rng.normal(size=(per_object, 8)))
+        pos.append(c + 0.5 * rng.normal(size=(per_object, 3)))
+        gt += [k] * per_object
+    feats.append(rng.uniform(-12, 12, size=(num_noise, 8)))
+    pos.append(rng.uniform(-2, 14, size=(num_noise, 3)))
+    gt += [-1] * num_noise
+    # Shuffle so that nothing depends on objects being contiguous.
+    perm = rng.permutation(len(gt))
+    return np.concatenate(feats)[perm], np.concatenate(pos)[perm], np.array(gt)[perm]
+
+
+@pytest.fixture(scope="module")
+def blobs():
+    return make_blobs()
+
+
+def test_stage2_splits_objects_that_share_features(blobs):
+    feats, pos, gt = blobs
+    result = cluster_instances(torch.from_numpy(feats).float(), torch.from_numpy(pos).float())
+    labels = result.labels.numpy()
+    objects = gt >= 0
+    assert result.num_semantic == 5  # stage 1 cannot separate objects 4 and 5
+    assert result.num_instances == 6
+    assert adjusted_rand_score(gt[objects], labels[objects]) > 0.98
+    # Objects 4 and 5: one stage-1 cluster, two instances.
+    sem = result.semantic_labels.numpy()
+    assert len(set(sem[gt == 4]) | set(sem[gt == 5]) - {-1}) == 1
+    assert set(labels[gt == 4]) - {-1} != set(labels[gt == 5]) - {-1}
+    # Uniform noise in feature space is dropped, and stage 2 drops few object Gaussians.
+    assert (labels[~objects] == -1).mean() > 0.95
+    assert (labels[objects] == -1).mean() < 0.03
+    assert result.labels.dtype == torch.int64 and result.labels.shape == (gt.shape[0],)
+
+
+def test_without_stage2_instances_are_the_stage1_clusters(blobs):
+    feats, pos, gt = blobs
+    result = cluster_instances(feats, pos, config=ClusteringConfig(spatial_refine=False))
+    assert result.num_instances == 5
+    assert torch.equal(result.labels, result.semantic_labels)
+    assert result.spatial_eps is None
+
+
+def test_stage2_never_merges_different_stage1_clusters():
+    # Two feature clusters filling the same ball in space: stage 2 must keep them apart (the lifted 4th axis).
+    rng = np.random.default_rng(1)
+    n = 400
+    feats = np.concatenate([rng.normal(0, 0.1, (n, 8)), rng.normal(5, 0.1, (n, 8))])
+    pos = rng.normal(0, 1.0, (2 * n, 3))
+    gt = np.repeat([0, 1], n)
+    labels = cluster_instances(feats, pos).labels.numpy()
+    kept = labels >= 0
+    assert kept.mean() > 0.95
+    assert adjusted_rand_score(gt[kept], labels[kept]) == pytest.approx(1.0)
+
+
+def test_summaries_match_numpy(blobs):
+    feats, pos, _ = blobs
+    result = cluster_instances(feats, pos)
+    labels = result.labels.numpy()
+    for k in range(result.num_instances):
+        members = pos[labels == k]
+        assert int(result.counts[k]) == members.shape[0]
+        np.testing.assert_allclose(result.centroids[k].numpy(), members.mean(0), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(result.bbox_min[k].numpy(), members.min(0), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(result.bbox_max[k].numpy(), members.max(0), rtol=1e-6, atol=1e-6)
+        assert set(result.semantic_labels.numpy()[labels == k]) == {int(result.instance_semantic[k])}
+    # Canonical numbering: instance ids appear in order of their first Gaussian.
+    first = [np.flatnonzero(labels == k)[0] for k in range(result.num_instances)]
+    assert first == sorted(first)
+
+
+def test_deterministic(blobs):
+    feats, pos, _ = blobs
+    a = cluster_instances(feats, pos).labels
+    b = cluster_instances(feats.copy(), pos.copy()).labels
+    assert torch.equal(a, b)
+
+
+def test_fixed_spatial_eps(blobs):
+    feats, pos, gt = blobs
+    # A radius wider than the scene joins everything of one stage-1 cluster: objects 4 and 5 merge again.
+    merged = cluster_instances(feats, pos, config=ClusteringConfig(spatial_eps=100.0))
+    assert merged.num_instances == 5
+    assert torch.allclose(merged.spatial_eps, torch.full((5,), 100.0, dtype=torch.float64))
+
+
+def test_sklearn_and_hdbscan_backends_agree(blobs):
+    pytest.importorskip("hdbscan")
+    feats, pos, _ = blobs
+    for refine in (False, True):
+        a = cluster_instances(feats, pos, config=ClusteringConfig(backend="sklearn", spatial_refine=refine))
+        b = cluster_instances(feats, pos, config=ClusteringConfig(backend="hdbscan", spatial_refine=refine))
+        assert (a.backend, b.backend) == ("sklearn", "hdbscan")
+        # Same min_samples convention on both (scikit-learn gets +1): the very same partition, noise included.
+        assert torch.equal(a.labels, b.labels)
+
+
+def test_backends_agree_where_min_samples_convention_matters():
+    pytest.importorskip("hdbscan")
+    # Overlapping blobs in heavy noise: here scikit-learn's min_samples = k (instead of k + 1) would mark 6 (k=5)
+    # and 2 (k=10) fewer Gaussians as noise than the hdbscan package, and its approx MST would change ~2 %.
+    rng = np.random.default_rng(0)
+    feats = np.concatenate([rng.normal(0, 1, (300, 3)), rng.normal(4, 1, (300, 3)), rng.uniform(-4, 8, (150, 3))])
+    pos = rng.normal(size=(750, 3))
+    for min_samples, expected_noise in ((5, 112), (10, 129)):
+        kwargs = dict(min_cluster_size=20, min_samples=min_samples, spatial_refine=False)
+        a = cluster_instances(feats, pos, config=ClusteringConfig(backend="sklearn", **kwargs)).labels
+        b = cluster_instances(feats, pos, config=ClusteringConfig(backend="hdbscan", **kwargs)).labels
+        assert int((b == -1).sum()) == expected_noise
+        assert torch.equal(a, b)
+
+
+def test_reduction_agrees_with_direct_path_and_is_deterministic():
+    feats, pos, gt = make_blobs(per_object=1000, num_noise=200, seed=2)
+    rng = np.random.default_rng(3)
+    opacities = rng.uniform(0.0, 1.0, size=gt.shape[0])  # ~5 % below min_opacity: left out of the subsample
+    direct = cluster_instances(feats, pos, opacities, ClusteringConfig(max_points=10**9))
+    config = ClusteringConfig(max_points=2500, assign_references=1500, seed=7)
+    reduced = cluster_instances(feats, pos, opacities, config)
+    assert direct.num_clustered == gt.shape[0] and reduced.num_clustered == 2500
+    assert reduced.num_instances == 6
+    # Noise counted as one more class: the two labellings agree on the partition.
+    assert adjusted_rand_score(direct.labels.numpy(), reduced.labels.numpy()) >= 0.95
+    objects = gt >= 0
+    assert adjusted_rand_score(gt[objects], reduced.labels.numpy()[objects]) > 0.95
+    # Gaussians left out of the subsample (transparent ones included) still get their object's label.
+    transparent = (opacities < config.min_opacity) & objects
+    assert (reduced.labels.numpy()[transparent] >= 0).mean() > 0.9
+    again = cluster_instances(feats, pos, opacities, config)
+    assert torch.equal(reduced.labels, again.labels)
+    assert torch.equal(reduced.semantic_labels, again.semantic_labels)
+
+
+def test_too_few_points_is_all_noise():
+    result = cluster_instances(np.zeros((10, 8)), np.zeros((10, 3)))
+    assert result.num_instances == 0 and bool((result.labels == -1).all())
+    empty = cluster_instances(np.zeros((0, 8)), np.zeros((0, 3)))
+    assert empty.labels.shape == (0,) and empty.num_instances == 0
+
+
+def test_bad_inputs_raise_one_clear_error():
+    feats = np.zeros((100, 8))
+    with pytest.raises(ClusteringInputError, match=r"positions.*\[N, 3\]"):
+        cluster_instances(feats, np.zeros((99, 3)))
+    with pytest.raises(ClusteringInputError, match="sigmoid"):
+        cluster_instances(feats, np.zeros((100, 3)), opacities=np.full(100, -3.0))
+    with pytest.raises(ClusteringInputError, match="NaN"):
+        bad = feats.copy()
+        bad[3, 2] = np.nan
+        cluster_instances(bad, np.zeros((100, 3)))
+    with pytest.raises(ClusteringInputError, match="unknown backend"):
+        cluster_instances(feats, np.zeros((100, 3)), config=ClusteringConfig(backend="faiss"))  # type: ignore[arg-type]
+
+
+def test_relabel_by_first_index():
+    labels = np.array([7, 7, -1, 3, 9, 3, -1, 7])
+    np.testing.assert_array_equal(relabel_by_first_index(labels), [0, 0, -1, 1, 2, 1, -1, 0])
+
+
+def test_nearest_neighbors_matches_brute_force():
+    rng = np.random.default_rng(4)
+    refs = rng.normal(size=(300, 5))
+    queries = rng.normal(size=(200, 5))
+    dist = np.linalg.norm(queries[:, None] - refs[None], axis=-1)
+    idx, d = nearest_neighbors(queries, refs)
+    np.testing.assert_array_equal(idx, dist.argmin(1))
+    np.testing.assert_allclose(d, dist.min(1), rtol=1e-10)
+    cut = float(np.median(dist.min(1)))
+    idx_cut, _ = nearest_neighbors(queries, refs, max_distance=cut)
+    np.testing.assert_array_equal(idx_cut, np.where(dist.min(1) <= cut, dist.argmin(1), -1))
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_paths_match_cpu():
+    rng = np.random.default_rng(5)
+    refs = rng.normal(size=(3000, 8)) * 50.0 + 1000.0  # far from the origin: the matmul expansion would be inexact
+    queries = refs[rng.integers(0, 3000, 500)] + rng.normal(scale=1e-3, size=(500, 8))
+    idx_cpu, _ = nearest_neighbors(queries, refs)
+    idx_gpu, _ = nearest_neighbors(torch.from_numpy(queries).float().cuda(), torch.from_numpy(refs).float().cuda())
+    np.testing.assert_array_equal(idx_cpu, idx_gpu)
+
+    feats, pos, _ = make_blobs(per_object=1000, num_noise=200, seed=2)
+    config = ClusteringConfig(max_points=2500, assign_references=2500, backend="sklearn")
+    cpu = cluster_instances(feats, pos, None, config)
+    gpu = cluster_instances(torch.from_numpy(feats).float().cuda(), torch.from_numpy(pos).float().cuda(), None, config)
+    assert gpu.labels.is_cuda
+    assert adjusted_rand_score(cpu.labels.numpy(), gpu.labels.cpu().numpy()) > 0.99
