@@ -1,12 +1,15 @@
 """`ilov3splat-demo`: the README's main job, end to end on the embedded synthetic table-top scene.
 
-Generates the scene (once), trains `ns-train ilov3splat` on it, evaluates the checkpoint with `ns-eval`, and leaves
-rendered eval views and a summary under the output folder:
+Generates the scene and its oracle semantic cache (once), trains `ns-train ilov3splat` on it, evaluates the
+checkpoint with `ns-eval`, decodes instances, answers a text query and scores instance segmentation and text
+selection against the ground truth, leaving under the output folder:
 
     OUTPUT/scene/                      the generated scene (nerfstudio format + ground truth)
     OUTPUT/runs/synthetic/ilov3splat/run/config.yml   the run (checkpoints in nerfstudio_models/)
     OUTPUT/renders/                    ns-eval's rendered eval views (ground truth | render)
     OUTPUT/eval.json                   ns-eval metrics
+    OUTPUT/query/                      the query's summary.json, <query>.ply and per-view masks <query>/<view>.png
+    OUTPUT/eval_instances.json, eval_selection.json   instance and text-selection scores
     OUTPUT/summary.md, summary.json    what ran, how long it took, the metrics
 
 Every step is a separate nerfstudio command, printed before it runs, so the demo doubles as a recipe. A finished
@@ -43,6 +46,8 @@ class DemoConfig:
     """Training iterations (the CPU default trains in a few minutes)."""
     semantic_start_step: int = 200
     """Step at which the language, instance and DINO losses start."""
+    query: str = "red ball"
+    """Text query run on the trained scene (the demo scene has two red balls)."""
     seed: int = 0
     """Seed of the synthetic scene."""
     overwrite: bool = False
@@ -114,12 +119,31 @@ def run_demo(config: DemoConfig) -> Dict:
     timings["eval_s"] = _run(evaluate, logs / "eval.log")
 
     metrics = json.loads(eval_json.read_text(encoding="utf8"))["results"]
+
+    # Instances and a text query: the two "red ball"s must come back as two instances.
+    config_yml = str(run_dir / "config.yml")
+    tools = [sys.executable, "-m", "ilov3splat_ns.query.cli"]
+    query = tools + ["query", "--load-config", config_yml, "--output-dir", str(out / "query"), config.query]
+    timings["query_s"] = _run(query, logs / "query.log")
+    timings["eval_instances_s"] = _run(tools + ["eval-instances", "--load-config", config_yml,
+                                                "--output-path", str(out / "eval_instances.json")],
+                                       logs / "eval_instances.log")  # fmt: skip
+    timings["eval_selection_s"] = _run(tools + ["eval-selection", "--load-config", config_yml,
+                                                "--output-path", str(out / "eval_selection.json")],
+                                       logs / "eval_selection.log")  # fmt: skip
+    query_summary = json.loads((out / "query" / "summary.json").read_text(encoding="utf8"))["queries"][0]
+    instances = json.loads((out / "eval_instances.json").read_text(encoding="utf8"))
+    selection = json.loads((out / "eval_selection.json").read_text(encoding="utf8"))
     summary = {
         "scene": str(scene_dir),
         "config": str(run_dir / "config.yml"),
         "iterations": config.max_num_iterations,
         "renders": str(out / "renders"),
         "metrics": metrics,
+        "query": query_summary,
+        "instance_segmentation": {"miou": instances["miou"], "macc": instances["macc"]},
+        "text_selection": {"miou": selection["miou"], "macc": selection["macc"],
+                           "per_category": selection["per_category"]},
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
@@ -133,7 +157,18 @@ def run_demo(config: DemoConfig) -> Dict:
         "| metric | value |",
         "| --- | --- |",
     ]
-    lines += [f"| {name} | {value:.4g} |" for name, value in metrics.items() if isinstance(value, (int, float))]
+    lines += [f"| {name} | {metrics[name]:.4g} |" for name in ("psnr", "ssim") if name in metrics]
+    lines += [
+        f"| instance segmentation mIoU / mAcc@0.25 (3D, vs gt_points) | {instances['miou']:.3f} / "
+        f"{instances['macc']:.3f} |",
+        f"| text selection mIoU / mAcc@0.25 (eval views, one query per category) | {selection['miou']:.3f} / "
+        f"{selection['macc']:.3f} |",
+        "",
+        f"Query {config.query!r}: {len(query_summary['instances'])} instance(s)"
+        + "".join(f"\n- #{i['id']}: {i['num_gaussians']} Gaussians, score {i['score']:.3f}, centroid {i['centroid']}"
+                  for i in query_summary["instances"])
+        + f"\n  masks of the eval views: `{out / 'query'}`, Gaussians: `{query_summary.get('ply', '-')}`",
+    ]
     lines += ["", "Timings: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items())]
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -131,8 +131,9 @@ class Ilov3SplatModel(SplatfactoModel):
     def _populate_semantic_modules(self) -> None:
         cfg = self.config
         num_points = self.gauss_params["means"].shape[0]
-        # Random, not zero: identical prototypes give the margin term no direction to separate them.
-        self.gauss_params["instance_features"] = torch.nn.Parameter(torch.randn(num_points, cfg.instance_dim) * 0.5)
+        # Near zero: a pixel's feature is a blend of many Gaussians, so per-Gaussian noise is never corrected and
+        # would blur the clusters; a little noise still breaks the symmetry the margin term cannot break.
+        self.gauss_params["instance_features"] = torch.nn.Parameter(torch.randn(num_points, cfg.instance_dim) * 0.01)
         self.gauss_params["dino_features"] = torch.nn.Parameter(torch.zeros(num_points, cfg.dino_code_dim))
         self.semantic_heads = SemanticHeads(
             language_field=cfg.language_field,
@@ -219,6 +220,34 @@ class Ilov3SplatModel(SplatfactoModel):
             params = {name: value[crop_ids] for name, value in params.items()}
         return params
 
+    def _camera_matrices(
+        self, camera: Cameras, camera_to_world: torch.Tensor
+    ) -> Tuple[torch.Tensor, torch.Tensor, int, int]:
+        """gsplat's world-to-camera [1, 4, 4] and intrinsics [1, 3, 3] at the current training resolution, W, H."""
+        scale_factor = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale_factor)
+        viewmat = get_viewmat(camera_to_world)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        camera.rescale_output_resolution(scale_factor)  # type: ignore
+        return viewmat, K, W, H
+
+    @torch.no_grad()
+    def render_channels(self, camera: Cameras, values: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Composite arbitrary per-Gaussian values [N, C] into one camera: ([H, W, C], alpha [H, W, 1]).
+
+        The same geometry and compositing as the RGB render; used for selection masks and per-instance renders.
+        """
+        camera = camera.to(self.device)
+        viewmat, K, W, H = self._camera_matrices(camera, camera.camera_to_worlds)
+        render, alpha, _ = rasterize(
+            means=self.means, quats=self.quats, scales=torch.exp(self.scales),
+            opacities=torch.sigmoid(self.opacities).squeeze(-1), colors=values.to(self.device).float(),
+            viewmats=viewmat, Ks=K, width=W, height=H, packed=False, rasterize_mode=self.config.rasterize_mode,
+            backend=resolve_backend(self.config.rasterizer_backend, self.device),
+        )  # fmt: skip
+        return render[0], alpha[0]
+
     def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, list]]:
         """Render one camera: RGB, accumulation and (at eval, or when asked) expected depth.
 
@@ -238,13 +267,8 @@ class Ilov3SplatModel(SplatfactoModel):
         if params["means"].shape[0] == 0:
             return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
 
-        scale_factor = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale_factor)
-        viewmat = get_viewmat(camera_to_world)
-        K = camera.get_intrinsics_matrices().to(self.device)
-        W, H = int(camera.width.item()), int(camera.height.item())
+        viewmat, K, W, H = self._camera_matrices(camera, camera_to_world)
         self.last_size = (H, W)
-        camera.rescale_output_resolution(scale_factor)  # type: ignore
 
         if self.config.rasterize_mode not in ["antialiased", "classic"]:
             raise ValueError(f"Unknown rasterize_mode: {self.config.rasterize_mode}")

@@ -14,9 +14,12 @@ os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
 
 @pytest.fixture(scope="session")
 def small_scene(tmp_path_factory) -> Path:
-    """A 12-view 64×48 synthetic table-top scene (the smallest that nerfstudio splits into train/eval)."""
+    """A 12-view 64×48 synthetic table-top scene (the smallest that nerfstudio splits into train/eval), with its
+    oracle semantic cache."""
+    from ilov3splat_ns.data.oracle import OracleCacheConfig, build_oracle_cache
     from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 
     out = tmp_path_factory.mktemp("scenes") / "small"
     generate_scene(SyntheticSceneConfig(seed=3, num_views=12, width=64, height=48), out)
+    build_oracle_cache(OracleCacheConfig(data=out))
     return out

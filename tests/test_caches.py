@@ -355,8 +355,24 @@ def write_ground_truth_scene(scene: Path, num_views: int = 3) -> dict:
 def oracle_scene(tmp_path):
     gt = write_ground_truth_scene(tmp_path)
     config = OracleCacheConfig(data=tmp_path, clip_dim=32, dino_dim=6, pyramid_scales=(0.25, 0.5),
-                               pyramid_grid_long_side=8, dino_long_side=8, seed=5)
+                               pyramid_grid_long_side=8, dino_long_side=8, seed=5, background_mask=False)
     return tmp_path, gt, config, build_oracle_cache(config)
+
+
+def test_oracle_background_mask(tmp_path):
+    gt = write_ground_truth_scene(tmp_path)
+    cache = build_oracle_cache(OracleCacheConfig(data=tmp_path, clip_dim=32, pyramid=False, dino=False))
+    encoder = OracleTextEncoder.from_cache(tmp_path)
+    background = encoder.encode_text(["background"])[0].numpy()
+    for stem, instance_map in gt["maps"].items():
+        view = cache.view(stem)
+        masks = np.asarray(view.masks)
+        # No depth maps in this scene: every background pixel belongs to the background mask, the last one.
+        assert (masks >= 0).all()
+        k = view.num_masks - 1
+        np.testing.assert_array_equal(masks == k, instance_map == 0)
+        np.testing.assert_allclose(view.clip[k].astype(np.float32), background, atol=1e-3)
+        assert float(np.abs(view.clip[:k].astype(np.float32) @ background).max()) < 0.5
 
 
 def test_oracle_masks_and_embeddings(oracle_scene):
@@ -420,7 +436,7 @@ def test_oracle_pyramid_and_dino_values(oracle_scene):
     # A cell straddling two instances is the area-weighted mean of their vectors (plus the same position code).
     other = build_oracle_cache(OracleCacheConfig(data=scene, clip_dim=32, dino_dim=6, pyramid=False,
                                                  dino_long_side=8, seed=5, dino_position_weight=0.0,
-                                                 cache_dir_name="no_position"))
+                                                 cache_dir_name="no_position", background_mask=False))
     cell = other.view("frame_00001").dino[2, 0].astype(np.float32)  # rows 8..11, cols 0..3: cols 3 rows 8-9 mug
     fraction_mug = 2 / 16
     expected_cell = fraction_mug * instance_feature(1, 6, 5) + (1 - fraction_mug) * instance_feature(0, 6, 5)

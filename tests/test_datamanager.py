@@ -72,7 +72,7 @@ def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("dm_scene")
     maps = make_scene(root)
     build_oracle_cache(OracleCacheConfig(data=root, clip_dim=16, dino_dim=4, pyramid_scales=(0.1, 0.3),
-                                         pyramid_grid_long_side=8, dino_long_side=8))
+                                         pyramid_grid_long_side=8, dino_long_side=8, background_mask=False))
     return root, maps
 
 
@@ -202,7 +202,7 @@ def test_synthetic_scene_end_to_end(small_scene):
 
     cache_dir_name = "test_datamanager_oracle_cache"  # the session scene is shared: keep out of the default name
     build_oracle_cache(OracleCacheConfig(data=small_scene, clip_dim=16, dino_dim=4, pyramid_grid_long_side=8,
-                                         dino_long_side=8, cache_dir_name=cache_dir_name))
+                                         dino_long_side=8, cache_dir_name=cache_dir_name, background_mask=False))
     gt = load_ground_truth(small_scene, require_points=False)
     datamanager = make_datamanager(small_scene, cache_dir_name=cache_dir_name)
     encoder = OracleTextEncoder.from_cache(small_scene, cache_dir_name)

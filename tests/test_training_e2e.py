@@ -32,6 +32,9 @@ def _train(scene: Path, output_dir: Path, iterations: int, *extra: str) -> Path:
         "--vis", "tensorboard",
         "--pipeline.model.warmup-length", "5",
         "--pipeline.model.refine-every", "5",
+        "--pipeline.model.semantic-start-step", "5",  # the joint model, not only RGB
+        "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size", "12",
+        "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "12",
         *extra,
         "nerfstudio-data", "--data", str(scene),
     )  # fmt: skip
@@ -53,7 +56,8 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
     eval_json = tmp_path / "eval.json"
     _ns("eval", "--load-config", str(run_dir / "config.yml"), "--output-path", str(eval_json))
     results = json.loads(eval_json.read_text())["results"]
-    # 20 iterations from the coloured point cloud already reproduce the scene coarsely.
+    # 20 iterations at 1/4 resolution from the coloured point cloud reproduce the scene coarsely (an untrained
+    # model, opacity 0.1 everywhere, scores below 9 dB here).
     assert results["psnr"] > 12.0
     assert "lpips" not in results  # no AlexNet weights offline: switched off, not reported as a number
 

@@ -43,6 +43,8 @@ __all__ = [
 ]
 
 ORACLE_PRODUCER = "oracle"
+BACKGROUND_CATEGORY = "background"
+"""Category of the visible background's pseudo-instance (the table) in oracle caches."""
 EMBEDDING_SCHEME = "oracle-category-hash-v1"
 SYNTHETIC_NOTE = ("SYNTHETIC oracle semantics from ground-truth instances: not SAM/CLIP/DINO outputs; results "
                   "measure the 3D pipeline only")
@@ -74,6 +76,9 @@ class OracleCacheConfig:
     """Cells of the low-resolution DINO map along the image's longer side."""
     dino_position_weight: float = 0.1
     """Scale of the linear position code added to the per-instance DINO vectors."""
+    background_mask: bool = True
+    """Give the visible background (id 0 where depth > 0: the table) a mask and a "background" embedding, as
+    SAM and CLIP would; off: background pixels get no mask and no language target."""
 
 
 def normalize_category(name: str) -> str:
@@ -283,9 +288,14 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
         raise CacheError(f"--clip-dim must be >= 2 and --dino-dim >= 1, got {config.clip_dim}, {config.dino_dim}")
     gt = load_ground_truth(scene_dir, require_points=False, require_instance_maps=True, check_maps=False)
     stems = _scene_stems(scene_dir, gt.instance_map_paths)
-    categories = sorted({normalize_category(c) for c in gt.instance_categories.values()})
+    instance_categories = dict(gt.instance_categories)
+    background_id = max(instance_categories, default=0) + 1
+    if config.background_mask:
+        instance_categories[background_id] = BACKGROUND_CATEGORY
+    categories = sorted({normalize_category(c) for c in instance_categories.values()})
+    background_rule = "own mask where depth > 0" if config.background_mask else "no mask"
     stage_configs: Dict[str, Dict[str, object]] = {
-        "masks": {"source": "ground-truth instance maps", "background": "no mask", "mask_order": "instance id"},
+        "masks": {"source": "ground-truth instance maps", "background": background_rule, "mask_order": "instance id"},
         "clip": {"embedding": EMBEDDING_SCHEME, "seed": config.seed, "categories": categories},
     }
     if config.pyramid:
@@ -303,8 +313,12 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
                                                                sorted(gt.instance_categories.items())}},
     )
     for stem in stems:
+        instance_map = gt.instance_map(stem)
+        if config.background_mask:
+            visible = gt.depth(stem) > 0 if stem in gt.depth_paths else np.ones(instance_map.shape, dtype=bool)
+            instance_map = np.where((instance_map == 0) & visible, background_id, instance_map)
         try:
-            arrays = oracle_view_arrays(gt.instance_map(stem), gt.instance_categories, config)
+            arrays = oracle_view_arrays(instance_map, instance_categories, config)
         except CacheError as err:
             raise CacheError(f"{gt.instance_map_paths[stem]}: {err}") from None
         writer.write_view("masks", stem, arrays["masks"], instance_ids=arrays["instance_ids"])

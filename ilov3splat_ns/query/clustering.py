@@ -60,6 +60,8 @@ class ClusteringConfig:
     """Multiplier on the automatic radius (> 1 merges more, < 1 splits more)."""
     spatial_min_samples: int = 10
     """DBSCAN: Gaussians within spatial_eps (the point itself included) that make a core point."""
+    min_instance_size: int = 25
+    """Stage-2 pieces with fewer Gaussians become noise (floaters, slivers split off an object); 0 keeps all."""
     gpu_chunk_elements: int = 1 << 28
     """CUDA nearest-neighbour search: distance-matrix entries per chunk (2^28 float32 = 1 GiB)."""
 
@@ -562,6 +564,9 @@ def cluster_instances(
             instances = np.full(num_points, NOISE, dtype=np.int64)
         else:
             instances = sample_instances
+        if config.min_instance_size > 0:
+            ids, sizes = np.unique(instances[instances >= 0], return_counts=True)
+            instances = np.where(np.isin(instances, ids[sizes < config.min_instance_size]), NOISE, instances)
         labels = relabel_by_first_index(instances)
 
     # Subsample order numbered the stage-1 clusters; renumber over all Gaussians so labels are canonical.

@@ -1,0 +1,237 @@
+"""Command-line tools on trained runs.
+
+    ilov3splat-query --load-config RUN/config.yml "red toy chair" "mug"
+    ilov3splat-eval-instances --load-config RUN/config.yml --gt SCENE/gt_points.npz
+    ilov3splat-eval-selection --load-config RUN/config.yml
+
+Bad input (missing run, empty text, a run without instance features, missing ground truth) prints one line and
+exits 1. Outputs are written atomically.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Tuple
+
+import numpy as np
+import tyro
+
+from ilov3splat_ns.query.clustering import ClusteringConfig
+from ilov3splat_ns.query.scene_query import QueryError, TrainedRun, write_json
+
+
+@dataclass
+class TextEncoderOptions:
+    """Which text encoder embeds the queries."""
+
+    kind: Literal["auto", "oracle", "clip"] = "auto"
+    """auto: the oracle encoder for synthetic oracle caches, else open_clip."""
+    clip_model: str = "ViT-B-16"
+    """open_clip model (must be the one the cache's image embeddings came from)."""
+    clip_pretrained: str = "laion2b_s34b_b88k"
+    """open_clip pretrained tag or local checkpoint file."""
+
+
+@dataclass
+class QueryConfig:
+    """Select the instances matching text queries; write masks, a PLY and a JSON summary."""
+
+    queries: tyro.conf.Positional[Tuple[str, ...]] = ()
+    """Text queries, e.g. "red toy chair"."""
+    load_config: Path = Path("config.yml")
+    """The run's config.yml."""
+    negatives: Tuple[str, ...] = ()
+    """Negative prompts: clusters closer to one of these than to the query are dropped."""
+    threshold: float = 0.85
+    """Keep clusters with mean relevancy >= threshold (absolute) or >= threshold x the best (relative)."""
+    threshold_mode: Literal["relative", "absolute"] = "relative"
+    """How threshold is read (authors' settings: relative 0.85)."""
+    min_score: float = 0.5
+    """Clusters below this mean relevancy never match (0.5: closer to the query than to "object", "stuff"...)."""
+    output_dir: Optional[Path] = None
+    """Output folder; default RUN/queries/."""
+    masks: Literal["eval", "none"] = "eval"
+    """Write the rendered selection mask of each eval camera."""
+    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
+    """Two-stage clustering settings (cached per checkpoint and settings)."""
+    text: TextEncoderOptions = field(default_factory=TextEncoderOptions)
+    """Text encoder."""
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "query"
+
+
+def _encoder(run: TrainedRun, options: TextEncoderOptions):
+    from ilov3splat_ns.query.text_encoders import text_encoder_for_scene
+
+    return text_encoder_for_scene(run.scene_dir, options.kind, options.clip_model, options.clip_pretrained,
+                                  run.model.device)  # fmt: skip
+
+
+def run_query(config: QueryConfig) -> Dict:
+    """`ilov3splat-query`; returns the JSON summary."""
+    from ilov3splat_ns.query.export import write_mask_png
+
+    if not config.queries or any(not q.strip() for q in config.queries):
+        raise QueryError('empty query text: pass one or more non-empty queries, e.g. ilov3splat-query '
+                         '--load-config RUN/config.yml "red toy chair"')  # fmt: skip
+    run = TrainedRun.load(config.load_config)
+    out = config.output_dir or config.load_config.parent / "queries"
+    start = time.perf_counter()
+    labels = run.instances(config.clustering)
+    cluster_s = time.perf_counter() - start
+    start = time.perf_counter()
+    results = run.query(list(config.queries), _encoder(run, config.text), config.negatives, config.threshold,
+                        config.threshold_mode, clustering=config.clustering, min_score=config.min_score)  # fmt: skip
+    query_s = time.perf_counter() - start
+    summary: Dict = {"config": str(config.load_config), "checkpoint": str(run.checkpoint),
+                     "num_gaussians": int(labels.shape[0]), "num_instances": int(labels.max() + 1),
+                     "clustering_s": round(cluster_s, 3), "query_s": round(query_s, 3), "queries": []}  # fmt: skip
+    for result in results:
+        entry = result.summary()
+        name = _slug(result.text)
+        if not result.selection.is_empty:
+            entry["ply"] = str(out / f"{name}.ply")
+            run.write_ply(out / f"{name}.ply", result.selection.mask)
+            if config.masks == "eval":
+                for stem, mask in run.render_selection(result.selection.mask).items():
+                    write_mask_png(out / name / f"{stem}.png", mask)
+                entry["masks"] = str(out / name)
+        summary["queries"].append(entry)
+        found = ", ".join(f"#{i['id']} ({i['num_gaussians']} Gaussians, score {i['score']:.3f})"
+                          for i in entry["instances"])  # fmt: skip
+        print(f"{result.text!r}: " + (f"{len(entry['instances'])} instance(s): {found}" if found else "no match"))
+    write_json(out / "summary.json", summary)
+    print(f"Summary: {out / 'summary.json'}")
+    return summary
+
+
+@dataclass
+class EvalInstancesConfig:
+    """Class-agnostic 3D instance segmentation against labelled GT points (docs/instances.md)."""
+
+    load_config: Path = Path("config.yml")
+    """The run's config.yml."""
+    gt: Optional[Path] = None
+    """gt_points.npz (points [M,3] in the scene's frame, instance [M]); default SCENE/gt_points.npz."""
+    output_path: Optional[Path] = None
+    """JSON results; default RUN/eval_instances.json."""
+    iou_threshold: float = 0.25
+    """mAcc counts GT instances with IoU above this."""
+    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
+    """Two-stage clustering settings."""
+    write_renders: bool = True
+    """Also write per-instance colour renders of the eval views to RUN/instances/."""
+
+
+def eval_instances(config: EvalInstancesConfig) -> Dict:
+    """`ilov3splat-eval-instances`."""
+    from PIL import Image
+
+    from ilov3splat_ns.query.metrics import instance_segmentation_scores, labels_at_points, map_gt_points_to_gaussians
+    from ilov3splat_ns.utils.io import atomic_write_bytes
+
+    run = TrainedRun.load(config.load_config)
+    gt_path = config.gt or run.scene_dir / "gt_points.npz"
+    if not gt_path.is_file():
+        raise QueryError(f"--gt {gt_path}: no such file; pass a gt_points.npz (docs/ground_truth.md)")
+    try:
+        with np.load(gt_path, allow_pickle=False) as gt:
+            points, instance = gt["points"], gt["instance"]
+    except (OSError, ValueError, KeyError) as err:
+        raise QueryError(f"--gt {gt_path}: not a gt_points.npz with 'points' and 'instance' ({err})") from None
+    labels = run.instances(config.clustering)
+    nearest = map_gt_points_to_gaussians(points, run.gaussians_in_scene_frame())
+    scores = instance_segmentation_scores(labels_at_points(labels, nearest), instance, config.iou_threshold)
+    results = {"config": str(config.load_config), "gt": str(gt_path), "miou": scores.miou, "macc": scores.macc,
+               "iou_threshold": config.iou_threshold, "num_instances": int(labels.max() + 1),
+               "per_instance": {int(g): {"iou": float(i), "matched": int(m)}
+                                for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip
+    write_json(config.output_path or config.load_config.parent / "eval_instances.json", results)
+    if config.write_renders:
+        import io
+
+        for stem, image in run.render_instances(labels).items():
+            buffer = io.BytesIO()
+            Image.fromarray(image).save(buffer, format="PNG")
+            atomic_write_bytes(config.load_config.parent / "instances" / f"{stem}.png", buffer.getvalue())
+    print(f"instance segmentation: mIoU {scores.miou:.4f}, mAcc@{config.iou_threshold} {scores.macc:.4f} over "
+          f"{len(scores.gt_ids)} GT instances ({int(labels.max() + 1)} predicted)")  # fmt: skip
+    return results
+
+
+@dataclass
+class EvalSelectionConfig:
+    """Text selection IoU against SCENE/instances/*.png of the eval views: one query per category."""
+
+    load_config: Path = Path("config.yml")
+    """The run's config.yml."""
+    output_path: Optional[Path] = None
+    """JSON results; default RUN/eval_selection.json."""
+    threshold: float = 0.85
+    """Relative selection threshold (see ilov3splat-query)."""
+    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
+    """Two-stage clustering settings."""
+    text: TextEncoderOptions = field(default_factory=TextEncoderOptions)
+    """Text encoder."""
+
+
+def eval_selection(config: EvalSelectionConfig) -> Dict:
+    """`ilov3splat-eval-selection`: per (eval view, category) IoU, then mIoU and mAcc@0.25."""
+    from ilov3splat_ns.query.metrics import mask_iou, selection_scores
+    from ilov3splat_ns.synthetic.ground_truth import load_ground_truth
+
+    run = TrainedRun.load(config.load_config)
+    gt = load_ground_truth(run.scene_dir, require_points=False)
+    categories = list(gt.categories)
+    results = run.query(categories, _encoder(run, config.text), threshold=config.threshold,
+                        clustering=config.clustering)  # fmt: skip
+    pairs: List[Dict] = []
+    for category, result in zip(categories, results):
+        ids = list(gt.instances_of_category(category))
+        for stem, mask in run.render_selection(result.selection.mask).items():
+            target = np.isin(gt.instance_map(stem), ids)
+            if target.shape != mask.shape:
+                raise QueryError(f"instances/{stem}.png is {target.shape} but the render is {mask.shape}")
+            if not target.any():
+                continue  # category not visible in this view
+            pairs.append({"view": stem, "category": category, "iou": mask_iou(mask, target)})
+    scores = selection_scores([p["iou"] for p in pairs])
+    per_category = {c: float(np.mean([p["iou"] for p in pairs if p["category"] == c] or [0.0])) for c in categories}
+    output = {"config": str(config.load_config), "miou": scores.miou, "macc": scores.macc, "pairs": pairs,
+              "per_category": per_category}  # fmt: skip
+    write_json(config.output_path or config.load_config.parent / "eval_selection.json", output)
+    print(f"text selection: mIoU {scores.miou:.4f}, mAcc@0.25 {scores.macc:.4f} over {scores.count} "
+          f"(view, category) pairs; " + ", ".join(f"{c} {v:.3f}" for c, v in per_category.items()))  # fmt: skip
+    return output
+
+
+def _main(function, config_type) -> None:
+    config = tyro.cli(config_type)
+    try:
+        function(config)
+    except (QueryError, ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
+def query_entrypoint() -> None:
+    _main(run_query, QueryConfig)
+
+
+def eval_instances_entrypoint() -> None:
+    _main(eval_instances, EvalInstancesConfig)
+
+
+def eval_selection_entrypoint() -> None:
+    _main(eval_selection, EvalSelectionConfig)
+
+
+if __name__ == "__main__":
+    {"query": query_entrypoint, "eval-instances": eval_instances_entrypoint,
+     "eval-selection": eval_selection_entrypoint}[sys.argv.pop(1)]()  # fmt: skip
