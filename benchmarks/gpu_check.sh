@@ -3,6 +3,7 @@
 # carried (../shared/gpu copied there, plus data/lego-400 and data/gsplat_test_garden.npz). Logs go to $OUT.
 #   ITERS (default 5000): iterations of the splatfacto / ilov3splat RGB comparison
 #   JOINT_ITERS (default 1000): iterations of the joint model on lego with a random cache of realistic size
+#   QUICK=1: garden + the RGB comparison only (no CUDA tests, no joint model)
 set -uo pipefail
 . .gpu/prelude.sh || exit 1
 export PYTHONPATH=$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
@@ -12,8 +13,10 @@ ITERS=${ITERS:-5000}; JOINT_ITERS=${JOINT_ITERS:-1000}
 nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"
 
-echo "== tests on CUDA"
-python -m pytest -q -m gpu tests/ -p no:cacheprovider > "$OUT/pytest_gpu.log" 2>&1; tail -3 "$OUT/pytest_gpu.log"
+if [ -z "${QUICK:-}" ]; then
+    echo "== tests on CUDA"
+    python -m pytest -q -m gpu tests/ -p no:cacheprovider > "$OUT/pytest_gpu.log" 2>&1; tail -3 "$OUT/pytest_gpu.log"
+fi
 
 echo "== garden: reference vs gsplat"
 python benchmarks/reference_vs_gsplat_garden.py --fixture .gpu/data/gsplat_test_garden.npz --out "$OUT/garden.json" \
@@ -25,6 +28,7 @@ python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$ITERS" --met
     --extra-args ilov3splat="--pipeline.model.semantics False --pipeline.datamanager.require-semantics False" \
     --out "$OUT/lego_rgb.json" > "$OUT/lego_rgb.log" 2>&1; tail -6 "$OUT/lego_rgb.log"
 
+[ -n "${QUICK:-}" ] && exit 0
 echo "== lego: joint model with a random cache of realistic size"
 python benchmarks/random_cache.py --data $lego > "$OUT/random_cache.log" 2>&1; tail -1 "$OUT/random_cache.log"
 python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$JOINT_ITERS" --methods splatfacto ilov3splat \

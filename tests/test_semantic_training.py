@@ -1,0 +1,160 @@
+"""The joint model trained on a synthetic scene with oracle supervision (CPU), then decoded and queried.
+
+One `ns-train ilov3splat` run per test session (a few minutes on 2 cores); every test reads it. Thresholds are the
+issues' acceptance bars; the values reached are printed (run pytest with -s to see them).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ilov3splat_ns.data.oracle import OracleCacheConfig, OracleTextEncoder, build_oracle_cache
+from ilov3splat_ns.query.cli import EvalInstancesConfig, EvalSelectionConfig, eval_instances, eval_selection
+from ilov3splat_ns.query.scene_query import QueryError, TrainedRun
+from ilov3splat_ns.synthetic.ground_truth import load_ground_truth
+from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
+
+pytestmark = pytest.mark.slow
+
+ITERATIONS = 500
+SEMANTIC_START = 150
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> TrainedRun:
+    root = tmp_path_factory.mktemp("semantic_run")
+    scene = root / "scene"
+    generate_scene(SyntheticSceneConfig(seed=0, num_views=20, width=112, height=84), scene)
+    build_oracle_cache(OracleCacheConfig(data=scene))
+    command = [
+        sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat",
+        "--output-dir", str(root), "--experiment-name", "s", "--timestamp", "run",
+        "--max-num-iterations", str(ITERATIONS), "--steps-per-save", str(ITERATIONS), "--vis", "tensorboard",
+        "--pipeline.model.semantic-start-step", str(SEMANTIC_START), "--pipeline.model.instance-ramp-steps", "100",
+        "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size", "15",
+        "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "15",
+        "--pipeline.model.semantic-pixels", "2048", "--pipeline.model.num-downscales", "0",
+        "--pipeline.model.warmup-length", "100", "--pipeline.model.refine-every", "50",
+        "nerfstudio-data", "--data", str(scene),
+    ]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return TrainedRun.load(root / "s" / "ilov3splat" / "run" / "config.yml")
+
+
+def _gt_views(run: TrainedRun):
+    gt = load_ground_truth(run.scene_dir, require_points=False)
+    return gt, [(stem, camera, gt.instance_map(stem)) for stem, camera in run.eval_views()]
+
+
+def test_rendered_instance_features_separate_instances(trained: TrainedRun) -> None:
+    gt, views = _gt_views(trained)
+    features = trained.model.gauss_params["instance_features"].detach()
+    intra, prototypes = [], {}
+    for _, camera, instance_map in views:
+        rendered, _ = trained.model.render_channels(camera, features)
+        instance_map = torch.from_numpy(instance_map.astype(np.int64))
+        for instance_id in gt.instance_ids:
+            pixels = rendered[instance_map == instance_id]
+            if len(pixels) < 5:
+                continue
+            prototype = pixels.mean(dim=0)
+            intra.append((pixels - prototype).norm(dim=-1).mean())
+            prototypes.setdefault(instance_id, []).append(prototype)
+    centres = torch.stack([torch.stack(p).mean(dim=0) for p in prototypes.values()])
+    inter = torch.pdist(centres).mean()
+    ratio = float(torch.stack(intra).mean() / inter)
+    print(f"instance features: mean intra-instance distance / mean inter-prototype distance = {ratio:.3f}")
+    assert len(prototypes) >= 4
+    assert ratio < 0.35
+
+
+def test_decoded_language_matches_category_embedding(trained: TrainedRun) -> None:
+    gt, views = _gt_views(trained)
+    encoder = OracleTextEncoder.from_cache(trained.scene_dir)
+    heads = trained.model.semantic_heads
+    with torch.no_grad():
+        codes = trained.language_codes()
+    cosines = []
+    for _, camera, instance_map in views:
+        rendered, alpha = trained.model.render_channels(camera, codes)
+        for instance_id in gt.instance_ids:
+            mask = torch.from_numpy(instance_map == instance_id) & (alpha[..., 0] > 0.5)
+            if mask.sum() == 0:
+                continue
+            with torch.no_grad():
+                decoded = heads.language_decoder(rendered[mask], 0.05).embedding
+            target = encoder.encode_text([gt.instance_categories[instance_id]])[0]
+            cosines.append(decoded @ target)
+    mean_cosine = float(torch.cat(cosines).mean())
+    print(f"decoded language map at GT pixels: mean cosine with the category embedding = {mean_cosine:.3f}")
+    assert mean_cosine >= 0.8
+
+
+def test_same_category_instances_stay_apart_and_selection_is_accurate(trained: TrainedRun, tmp_path: Path) -> None:
+    gt = load_ground_truth(trained.scene_dir, require_points=False)
+    encoder = OracleTextEncoder.from_cache(trained.scene_dir)
+    results = trained.query(list(gt.categories), encoder)
+    for category, result in zip(gt.categories, results):
+        assert not result.selection.is_empty, category
+    red = results[list(gt.categories).index("red ball")]
+    print("red ball instances:", [(i.id, int(i.gaussian_indices.numel())) for i in red.selection.instances])
+    centroids = torch.stack([i.centroid for i in red.selection.instances if i.gaussian_indices.numel() >= 100])
+    assert len(centroids) == 2, "the two red balls are two instances"
+    selection = eval_selection(EvalSelectionConfig(load_config=trained.config_path, output_path=tmp_path / "s.json"))
+    print("text selection IoU per category:", selection["per_category"])
+    assert min(selection["per_category"].values()) >= 0.7
+
+
+def test_instance_segmentation_against_gt_points(trained: TrainedRun, tmp_path: Path) -> None:
+    results = eval_instances(EvalInstancesConfig(load_config=trained.config_path, output_path=tmp_path / "i.json",
+                                                 write_renders=False))  # fmt: skip
+    print(f"instance segmentation vs gt_points: mIoU {results['miou']:.3f}, mAcc@0.25 {results['macc']:.3f}")
+    assert results["miou"] >= 0.7
+
+
+def test_query_bad_inputs(trained: TrainedRun, tmp_path: Path) -> None:
+    encoder = OracleTextEncoder.from_cache(trained.scene_dir)
+    with pytest.raises(QueryError, match="empty query"):
+        trained.query(["  "], encoder)
+    assert trained.query(["purple elephant"], encoder)[0].selection.is_empty  # no match: empty, not an error
+    with pytest.raises(QueryError, match="no such file"):
+        TrainedRun.load(tmp_path / "missing" / "config.yml")
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.yml").write_text("")
+    with pytest.raises(QueryError, match="no checkpoint"):
+        TrainedRun.load(tmp_path / "run" / "config.yml")
+    trained.model.semantic_heads, heads = None, trained.model.semantic_heads
+    try:
+        with pytest.raises(QueryError, match="no instance/language features"):
+            TrainedRun(trained.config_path, trained.pipeline, trained.checkpoint)
+    finally:
+        trained.model.semantic_heads = heads
+
+
+def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: Path) -> None:
+    from ilov3splat_ns.query.export import read_gaussians_ply
+
+    out = tmp_path / "q"
+    command = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--load-config", str(trained.config_path),
+               "--output-dir", str(out), "blue box", "purple elephant"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "'purple elephant': no match" in result.stdout
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    box, absent = summary["queries"]
+    assert box["matched"] and not absent["matched"]
+    ply = read_gaussians_ply(out / "blue_box.ply")
+    assert len(ply["means"]) == sum(i["num_gaussians"] for i in box["instances"])
+    masks = sorted((out / "blue_box").glob("*.png"))
+    assert len(masks) == len(trained.eval_views())
+    empty = subprocess.run(command[:-2] + [""], capture_output=True, text=True, check=False)
+    assert empty.returncode == 1 and "empty query" in empty.stderr and "Traceback" not in empty.stderr
