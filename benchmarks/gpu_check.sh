@@ -34,3 +34,13 @@ python benchmarks/random_cache.py --data $lego > "$OUT/random_cache.log" 2>&1; t
 python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$JOINT_ITERS" --methods splatfacto ilov3splat \
     --extra-args ilov3splat="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
     --output-dir /tmp/bench_joint --out "$OUT/lego_joint.json" > "$OUT/lego_joint.log" 2>&1; tail -6 "$OUT/lego_joint.log"
+
+# Preprocessing and clustering need open_clip_torch, segment-anything (and hdbscan, plyfile for clustering), which
+# the GPU machine lacks: carry py3.12 wheels in .whl/ (see the device README) to run these.
+if python -c "import open_clip, segment_anything" 2>/dev/null; then
+    echo "== preprocessing stages per 1000x750 image (random weights)"
+    python benchmarks/preprocess_speed.py --device cuda --json "$OUT/preprocess.json" > "$OUT/preprocess.log" 2>&1
+    tail -8 "$OUT/preprocess.log"
+fi
+echo "== clustering and query time vs number of Gaussians"
+python benchmarks/clustering_speed.py --device cuda > "$OUT/clustering.log" 2>&1; tail -8 "$OUT/clustering.log"

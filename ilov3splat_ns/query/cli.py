@@ -50,8 +50,8 @@ class QueryConfig:
     """Keep clusters with mean relevancy >= threshold (absolute) or >= threshold x the best (relative)."""
     threshold_mode: Literal["relative", "absolute"] = "relative"
     """How threshold is read (authors' settings: relative 0.85)."""
-    min_score: float = 0.5
-    """Clusters below this mean relevancy never match (0.5: closer to the query than to "object", "stuff"...)."""
+    min_score: float = 0.55
+    """Clusters below this mean relevancy never match (0.5 is a tie with the canonical negatives "object", ...)."""
     output_dir: Optional[Path] = None
     """Output folder; default RUN/queries/."""
     masks: Literal["eval", "none"] = "eval"

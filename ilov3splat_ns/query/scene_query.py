@@ -173,12 +173,13 @@ class TrainedRun:
         threshold_mode: Literal["relative", "absolute"] = "relative",
         scales: Optional[Sequence[float]] = None,
         clustering: Optional[ClusteringConfig] = None,
-        min_score: float = 0.5,
+        min_score: float = 0.55,
     ) -> List[QueryResult]:
         """Answer text queries: LERF relevancy of every Gaussian at the best scale, kept instances.
 
-        `min_score` 0.5: a cluster must be closer to the query than to the canonical negatives on average, so a
-        query about something absent returns nothing instead of the least bad cluster.
+        `min_score` 0.55: a cluster must be clearly closer to the query than to the canonical negatives on average
+        (relevancy 0.5 is a tie; unrelated queries score 0.5 +- 0.01), so a query about something absent returns
+        nothing instead of the least bad cluster.
         """
         texts = [t.strip() for t in texts]
         if not texts or any(not t for t in texts):
