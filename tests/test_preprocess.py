@@ -18,11 +18,10 @@ import pytest
 import torch
 from PIL import Image
 
-from ilov3splat_ns.data.caches import CacheNotFoundError, SemanticCache
+from ilov3splat_ns.data.caches import CacheNotFoundError, SemanticCache, grid_shape
 from ilov3splat_ns.preprocess import MissingWeightsError, PreprocessConfig, PreprocessError, preprocess_scene
 from ilov3splat_ns.preprocess.cli import PreprocessWarning, entrypoint, scene_views
 from ilov3splat_ns.preprocess.clip_embeddings import (
-    grid_shape,
     iter_tile_crops,
     mask_boxes,
     mask_crops,

@@ -88,6 +88,18 @@ class TextEncoder(Protocol):
         ...
 
 
+def grid_shape(height: int, width: int, long_side: int) -> Tuple[int, int]:
+    """(rows, cols) of a grid with `long_side` cells along the image's longer side, the other in proportion, at
+    most one per pixel: the pyramid's tile-centre grid and the oracle's DINO grid (every producer uses this rule)."""
+    if width >= height:
+        cols = min(long_side, width)
+        rows = min(height, max(1, round(cols * height / width)))
+    else:
+        rows = min(long_side, height)
+        cols = min(width, max(1, round(rows * width / height)))
+    return rows, cols
+
+
 def config_hash(config: Mapping[str, Any], depends_on: Optional[Mapping[str, str]] = None) -> str:
     """Stable short hash of a JSON-serialisable stage config (and of the hashes of the stages it indexes)."""
     payload = {"config": config, "depends_on": dict(depends_on or {})}

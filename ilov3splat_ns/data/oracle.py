@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from ilov3splat_ns.data.caches import (
+    grid_shape,
     DEFAULT_CACHE_DIR_NAME,
     CacheError,
     CacheWriter,
@@ -164,17 +165,6 @@ class OracleTextEncoder:
 # Per-view arrays
 
 
-def _grid_shape(height: int, width: int, long_side: int) -> Tuple[int, int]:
-    """(rows, cols) of a grid with `long_side` cells along the image's longer side, at most one per pixel."""
-    if width >= height:
-        cols = min(long_side, width)
-        rows = min(height, max(1, round(cols * height / width)))
-    else:
-        rows = min(long_side, height)
-        cols = min(width, max(1, round(rows * width / height)))
-    return rows, cols
-
-
 def _box_counts(label_map: np.ndarray, labels: Sequence[int], y0, y1, x0, x1) -> np.ndarray:
     """Pixels of each label inside each box [y0, y1) × [x0, x1): [len(labels), *box shape] float64."""
     counts = []
@@ -224,7 +214,7 @@ def oracle_view_arrays(
     out: Dict[str, object] = {"masks": masks, "clip": clip, "instance_ids": instance_ids}
 
     if config.pyramid:
-        gh, gw = _grid_shape(height, width, config.pyramid_grid_long_side)
+        gh, gw = grid_shape(height, width, config.pyramid_grid_long_side)
         cx = (np.arange(gw) + 0.5) * width / gw
         cy = (np.arange(gh) + 0.5) * height / gh
         pyramid = np.zeros((len(config.pyramid_scales), gh, gw, config.clip_dim), dtype=np.float32)
@@ -239,7 +229,7 @@ def oracle_view_arrays(
         out["pyramid"] = pyramid
 
     if config.dino:
-        h, w = _grid_shape(height, width, config.dino_long_side)
+        h, w = grid_shape(height, width, config.dino_long_side)
         y_edges = (np.arange(h + 1) * height) // h
         x_edges = (np.arange(w + 1) * width) // w
         all_ids = [0] + instance_ids

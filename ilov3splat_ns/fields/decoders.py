@@ -12,20 +12,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ilov3splat_ns.kernels.hash_grid import make_mlp
+
 
 class DecoderInputError(ValueError):
     """A decoder received an input of the wrong shape."""
-
-
-def _mlp(in_dim: int, out_dim: int, hidden_dim: int, num_hidden_layers: int) -> nn.Sequential:
-    """``num_hidden_layers`` hidden ReLU layers of width ``hidden_dim``, then a linear output layer."""
-    layers: list[nn.Module] = []
-    width = in_dim
-    for _ in range(num_hidden_layers):
-        layers += [nn.Linear(width, hidden_dim), nn.ReLU(inplace=True)]
-        width = hidden_dim
-    layers.append(nn.Linear(width, out_dim))
-    return nn.Sequential(*layers)
 
 
 def _check_last_dim(name: str, tensor: Tensor, expected: int) -> None:
@@ -76,7 +67,7 @@ class LanguageDecoder(nn.Module):
         self.scale_conditioned = scale_conditioned
         in_dim = code_dim + 1 if scale_conditioned else code_dim
         out_dim = clip_dim if scale_conditioned else clip_dim + 1
-        self.mlp = _mlp(in_dim, out_dim, hidden_dim, num_hidden_layers)
+        self.mlp = make_mlp(in_dim, hidden_dim, num_hidden_layers, out_dim, implementation="torch")
 
     def forward(self, code: Tensor, scale: Union[Tensor, float, None] = None) -> LanguageOutput:
         """Decode codes to unit-norm CLIP embeddings.
@@ -129,7 +120,7 @@ class DinoDecoder(nn.Module):
         super().__init__()
         self.in_dim = in_dim
         self.dino_dim = dino_dim
-        self.mlp = _mlp(in_dim, dino_dim, hidden_dim, num_hidden_layers=1)
+        self.mlp = make_mlp(in_dim, hidden_dim, 1, dino_dim, implementation="torch")
 
     def forward(self, features: Tensor) -> Tensor:
         """[..., in_dim] -> [..., dino_dim] (not normalised: the targets are PCA coordinates)."""

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Type
 
-import torch
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 

@@ -29,12 +29,12 @@ from ilov3splat_ns.data.caches import (
     CacheWriter,
     SemanticCache,
     check_stem,
+    grid_shape,
 )
 from ilov3splat_ns.preprocess.clip_embeddings import (
     BACKGROUNDS,
     embed_masks,
     embed_pyramid,
-    grid_shape,
     pyramid_scales,
 )
 from ilov3splat_ns.preprocess.dino_features import (

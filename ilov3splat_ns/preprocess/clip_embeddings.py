@@ -27,20 +27,6 @@ BACKGROUNDS = {"black": 0.0, "grey": 0.5}
 """Value (RGB in [0, 1]) of suppressed / padded pixels. LangSplat: black."""
 
 
-def grid_shape(height: int, width: int, long_side: int) -> Tuple[int, int]:
-    """(gh, gw) of a grid with `long_side` cells along the image's longer side, the other in proportion.
-
-    Same rule as the oracle cache, so both producers give the same grid for the same image size.
-    """
-    if width >= height:
-        cols = min(long_side, width)
-        rows = min(height, max(1, round(cols * height / width)))
-    else:
-        rows = min(long_side, height)
-        cols = min(width, max(1, round(rows * width / height)))
-    return rows, cols
-
-
 def pyramid_scales(num_scales: int, min_scale: float, max_scale: float) -> Tuple[float, ...]:
     """`num_scales` tile sides evenly spaced in [min_scale, max_scale] (fractions of the image height)."""
     if num_scales == 1:
