@@ -6,6 +6,8 @@
 #   QUICK=1: garden + the RGB comparison only (no CUDA tests, no joint model)
 set -uo pipefail
 . .gpu/prelude.sh || exit 1
+# Extra wheels for the preprocessing/clustering parts (benchmarks/gpu_wheels.sh), when carried as .whl/.
+[ -d .whl ] && python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site .whl/*.whl
 export PYTHONPATH=$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
 export NERFSTUDIO_METHOD_CONFIGS="ilov3splat=ilov3splat_ns.ilov3splat_config:ilov3splat_method"
 OUT=${OUT:-/tmp/gpu_out}; mkdir -p "$OUT"
@@ -35,8 +37,8 @@ python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$JOINT_ITERS"
     --extra-args ilov3splat="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
     --output-dir /tmp/bench_joint --out "$OUT/lego_joint.json" > "$OUT/lego_joint.log" 2>&1; tail -6 "$OUT/lego_joint.log"
 
-# Preprocessing and clustering need open_clip_torch, segment-anything (and hdbscan, plyfile for clustering), which
-# the GPU machine lacks: carry py3.12 wheels in .whl/ (see the device README) to run these.
+# Preprocessing and clustering need open_clip_torch, segment-anything, hdbscan and plyfile, which the GPU machine
+# lacks: run benchmarks/gpu_wheels.sh here first and carry .whl (and .gpu) with the command.
 if python -c "import open_clip, segment_anything" 2>/dev/null; then
     echo "== preprocessing stages per 1000x750 image (random weights)"
     python benchmarks/preprocess_speed.py --device cuda --json "$OUT/preprocess.json" > "$OUT/preprocess.log" 2>&1
