@@ -215,3 +215,19 @@ def test_cuda_paths_match_cpu():
     gpu = cluster_instances(torch.from_numpy(feats).float().cuda(), torch.from_numpy(pos).float().cuda(), None, config)
     assert gpu.labels.is_cuda
     assert adjusted_rand_score(cpu.labels.numpy(), gpu.labels.cpu().numpy()) > 0.99
+
+
+def test_small_spatial_pieces_become_noise(blobs):
+    feats, pos, gt = blobs
+    # A 15-Gaussian sliver with object 0's features, far from it in 3D: stage 2 makes it a piece of its own.
+    rng = np.random.default_rng(1)
+    sliver_feats = feats[gt == 0][:15] + 0.01 * rng.normal(size=(15, 8))
+    sliver_pos = np.array([30.0, 30.0, 30.0]) + 0.1 * rng.normal(size=(15, 3))
+    feats2, pos2 = np.concatenate([feats, sliver_feats]), np.concatenate([pos, sliver_pos])
+    kept = cluster_instances(feats2, pos2, config=ClusteringConfig(min_instance_size=0)).labels.numpy()
+    dropped = cluster_instances(feats2, pos2, config=ClusteringConfig(min_instance_size=25)).labels.numpy()
+    sliver = slice(len(feats), None)
+    assert len(set(kept[sliver]) - {-1}) == 1 and set(kept[sliver]).isdisjoint(set(kept[: len(feats)]))
+    assert (dropped[sliver] == -1).all()
+    # Everything else keeps its partition (labels renumbered, same grouping).
+    assert adjusted_rand_score(kept[: len(feats)], dropped[: len(feats)]) == 1.0
