@@ -16,6 +16,7 @@ from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from ilov3splat_ns.data.targets import pixel_centers_uv
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
 from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics
@@ -352,8 +353,6 @@ class Ilov3SplatModel(SplatfactoModel):
 
     def _semantic_losses(self, feature_map: torch.Tensor, semantics) -> Dict[str, torch.Tensor]:
         """Semantic losses at `semantic_pixels` random pixels of the rendered [H, W, C] feature map."""
-        from ilov3splat_ns.data.targets import pixel_centers_uv
-
         assert self.semantic_heads is not None
         H, W = feature_map.shape[:2]
         count = min(self.config.semantic_pixels, H * W)

@@ -10,6 +10,7 @@ exits 1. Outputs are written atomically.
 
 from __future__ import annotations
 
+import io
 import re
 import sys
 import time
@@ -154,8 +155,6 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
                                 for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip
     write_json(config.output_path or config.load_config.parent / "eval_instances.json", results)
     if config.write_renders:
-        import io
-
         for stem, image in run.render_instances(labels).items():
             buffer = io.BytesIO()
             Image.fromarray(image).save(buffer, format="PNG")

@@ -11,6 +11,7 @@ The CLIs in `ilov3splat_ns.query.cli` are thin wrappers around this.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -147,8 +148,6 @@ class TrainedRun:
             config,
         )
         labels = result.labels.cpu().numpy().astype(np.int64)
-        import io
-
         buffer = io.BytesIO()
         np.savez(buffer, labels=labels, key=np.array(key))
         atomic_write_bytes(path, buffer.getvalue())
