@@ -96,7 +96,10 @@ def run_demo(config: DemoConfig) -> Dict:
     if config.overwrite or not last_checkpoint.exists():
         train = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat"]
         train += ["--output-dir", str(out / "runs"), "--experiment-name", "synthetic", "--timestamp", "run"]
-        train += ["--max-num-iterations", str(config.max_num_iterations), "--steps-per-save", "200"]
+        saved = sorted(checkpoints.glob("step-*.ckpt")) if not config.overwrite else []
+        # nerfstudio resumes at the saved step + 1 and then runs --max-num-iterations more steps.
+        done = int(saved[-1].stem.split("-")[1]) + 1 if saved else 0
+        train += ["--max-num-iterations", str(config.max_num_iterations - done), "--steps-per-save", "200"]
         train += ["--vis", "tensorboard", "--viewer.quit-on-train-completion", "True"]
         train += ["--pipeline.model.semantic-start-step", str(config.semantic_start_step)]
         train += ["--pipeline.model.instance-ramp-steps", "100"]
@@ -108,7 +111,7 @@ def run_demo(config: DemoConfig) -> Dict:
         # is tuned for 30k iterations).
         train += ["--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "100"]
         train += ["--pipeline.model.refine-every", "50"]
-        if not config.overwrite and any(checkpoints.glob("step-*.ckpt")):
+        if saved:
             train += ["--load-dir", str(checkpoints)]  # an interrupted run continues from its last checkpoint
         train += ["nerfstudio-data", "--data", str(scene_dir)]
         timings["train_s"] = _run(train, logs / "train.log")

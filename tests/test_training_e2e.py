@@ -61,10 +61,11 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
     assert results["psnr"] > 12.0
     assert "lpips" not in results  # no AlexNet weights offline: switched off, not reported as a number
 
-    # Resume: continues from step 19 to 30 with the saved Gaussians (densification changed their count).
+    # Resume: nerfstudio continues at the saved step + 1 and runs --max-num-iterations more steps (20..29), with
+    # the saved Gaussians (densification changed their count, so loading resizes the parameters).
     state = torch.load(checkpoints[-1], map_location="cpu", weights_only=False)
     num_saved = state["pipeline"]["_model.gauss_params.means"].shape[0]
-    resumed = _train(small_scene, tmp_path / "resumed", 30, "--load-dir", str(run_dir / "nerfstudio_models"))
-    names = [p.name for p in (resumed / "nerfstudio_models").glob("step-*.ckpt")]
-    assert "step-000000029.ckpt" in names and "step-000000009.ckpt" not in names
-    assert num_saved > 0
+    resumed = _train(small_scene, tmp_path / "resumed", 10, "--load-dir", str(run_dir / "nerfstudio_models"))
+    names = sorted(p.name for p in (resumed / "nerfstudio_models").glob("step-*.ckpt"))
+    assert names == ["step-000000029.ckpt"]  # 10 steps ending at 29: it started at 20
+    assert num_saved != 800  # the scene's 800 seed points: densification ran before the save
