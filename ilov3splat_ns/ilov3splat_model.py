@@ -31,6 +31,10 @@ def lpips_weights_available() -> bool:
     return os.path.exists(os.path.join(torch.hub.get_dir(), "checkpoints", _LPIPS_ALEXNET_CHECKPOINT))
 
 
+class SemanticConfigError(ValueError):
+    """The model's semantic settings do not fit the scene's semantic cache."""
+
+
 class _DisabledLPIPS(torch.nn.Module):
     """Stands in for LPIPS when its weights cannot be had; its value is dropped from the metrics."""
 
@@ -101,7 +105,7 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
 
 
 class Ilov3SplatModel(SplatfactoModel):
-    """Ilov3Splat model. RGB path of splatfacto, runnable on CPU and CUDA.
+    """Ilov3Splat model: splatfacto's Gaussians plus language, instance and DINO heads, on gsplat or the reference.
 
     Args:
         config: Ilov3Splat configuration to instantiate the model.
@@ -197,7 +201,14 @@ class Ilov3SplatModel(SplatfactoModel):
 
     def get_training_callbacks(self, training_callback_attributes):
         datamanager = training_callback_attributes.pipeline.datamanager  # type: ignore[union-attr]
-        self.semantic_supervision = getattr(datamanager, "semantic_source", None) is not None
+        source = getattr(datamanager, "semantic_source", None)
+        self.semantic_supervision = source is not None
+        if source is not None and self.semantic_heads is not None:
+            for name, cached in (("clip-dim", source.clip_dim), ("dino-dim", source.dino_dim)):
+                expected = getattr(self.config, name.replace("-", "_"))
+                if cached is not None and cached != expected:
+                    raise SemanticConfigError(f"semantic cache {source.location} has {name.replace('-', '_')} {cached} but "
+                                     f"--pipeline.model.{name} is {expected}; pass --pipeline.model.{name} {cached}")
         if self.config.semantics and not self.semantic_supervision:
             CONSOLE.log("[yellow]No semantic supervision from the data manager: training the RGB model only.")
         return super().get_training_callbacks(training_callback_attributes)

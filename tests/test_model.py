@@ -138,3 +138,13 @@ def test_gsplat_backend_refused_on_cpu(backend: str) -> None:
     model.eval()
     with pytest.raises(ValueError, match="needs a CUDA device"):
         model.get_outputs(camera())
+
+
+def test_cache_width_mismatch_is_one_clear_error() -> None:
+    from types import SimpleNamespace
+
+    model = make_model()  # clip_dim 12, dino_dim 5
+    source = SimpleNamespace(clip_dim=512, dino_dim=5, location="SCENE/ilov3splat_cache")
+    attributes = SimpleNamespace(pipeline=SimpleNamespace(datamanager=SimpleNamespace(semantic_source=source)))
+    with pytest.raises(ValueError, match="clip_dim 512 but --pipeline.model.clip-dim is 12; pass --pipeline"):
+        model.get_training_callbacks(attributes)

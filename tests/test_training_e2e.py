@@ -69,3 +69,17 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
     names = sorted(p.name for p in (resumed / "nerfstudio_models").glob("step-*.ckpt"))
     assert names == ["step-000000029.ckpt"]  # 10 steps ending at 29: it started at 20
     assert num_saved != 800  # the scene's 800 seed points: densification ran before the save
+
+
+def test_missing_cache_is_one_line_error(tmp_path: Path) -> None:
+    from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
+
+    scene = generate_scene(SyntheticSceneConfig(seed=1, num_views=12, width=32, height=24), tmp_path / "scene")
+    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--vis", "tensorboard",
+               "--output-dir", str(tmp_path / "out"), "nerfstudio-data", "--data", str(scene)]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert result.returncode == 1
+    assert "Traceback" not in result.stderr + result.stdout
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and "no semantic cache" in last and "ilov3splat-oracle-cache" in last
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").rglob("*.ckpt"))
