@@ -28,6 +28,8 @@ from ilov3splat_ns.query.relevancy import (
     CANONICAL_NEGATIVES,
     Selection,
     best_scale_relevancy,
+    lerf_relevancy,
+    representative_indices,
     select_instances,
 )
 from ilov3splat_ns.utils.io import atomic_write_bytes
@@ -183,23 +185,30 @@ class TrainedRun:
         texts = [t.strip() for t in texts]
         if not texts or any(not t for t in texts):
             raise QueryError("empty query text: pass one or more non-empty strings, e.g. \"red toy chair\"")
-        labels = torch.from_numpy(self.instances(clustering))
         device = self.model.device
+        labels = torch.from_numpy(self.instances(clustering)).to(device)
         positives = text_encoder.encode_text(texts).to(device)
         canonical = text_encoder.encode_text(list(CANONICAL_NEGATIVES)).to(device)
         prompts = text_encoder.encode_text(list(negatives)).to(device) if negatives else None
         codes = self.language_codes()
         decoder = self.model.semantic_heads.language_decoder
 
-        def embed(scale: float) -> Tensor:
-            return decoder(codes, float(scale)).embedding
-
+        # The sweep scores scales by cluster means, which a few hundred Gaussians per cluster estimate well: the
+        # decoder runs once per scale on those, then once over every Gaussian at each query's chosen scale.
+        reps = representative_indices(labels)
         sweep = best_scale_relevancy(
-            embed, scales, positives, canonical, labels.to(device), negative_prompts=prompts
+            lambda scale: decoder(codes[reps], float(scale)).embedding, scales, positives, canonical, labels[reps]
         )
+        relevancy, negative_relevancy = [], []
+        for q, scale in enumerate(sweep.best_scale.tolist()):
+            embeddings = decoder(codes, float(scale)).embedding
+            relevancy.append(lerf_relevancy(embeddings, positives[q], canonical))
+            if prompts is not None:
+                negative_relevancy.append(lerf_relevancy(embeddings, prompts, canonical))
         selections = select_instances(
-            sweep.relevancy, labels.to(device), threshold=threshold, mode=threshold_mode,
-            negative_relevancy=sweep.negative_relevancy, positions=self.model.means, min_score=min_score,
+            torch.stack(relevancy), labels, threshold=threshold, mode=threshold_mode,
+            negative_relevancy=torch.stack(negative_relevancy) if prompts is not None else None,
+            positions=self.model.means, min_score=min_score,
         )  # fmt: skip
         return [QueryResult(text, float(sweep.best_scale[i]), selections[i]) for i, text in enumerate(texts)]
 
