@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Protocol, Sequence, Tuple, Union, runtime_checkable
@@ -28,7 +26,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Protocol, Seque
 import numpy as np
 import torch
 
-from ilov3splat_ns.utils.io import atomic_write_text
+from ilov3splat_ns.utils.io import atomic_open, atomic_write_text
 
 CACHE_FORMAT = "ilov3splat-cache"
 CACHE_VERSION = 1
@@ -185,19 +183,8 @@ def memmap_npy(path: Path, header: Optional[NpyHeader] = None) -> np.ndarray:
 
 def atomic_save_npy(path: Path, array: np.ndarray) -> None:
     """Write `array` as an uncompressed, pickle-free .npy through a temporary file and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.lib.format.write_array(f, np.ascontiguousarray(array), allow_pickle=False)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_open(path) as f:
+        np.lib.format.write_array(f, np.ascontiguousarray(array), allow_pickle=False)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -12,8 +12,6 @@ x, y, z, nx, ny, nz, f_dc_0..2, f_rest_0..3K-1, opacity, scale_0..2, rot_0..3, w
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 from pathlib import Path
 from typing import Dict, Optional, Union
 
@@ -21,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ilov3splat_ns.utils.io import atomic_write_bytes
+from ilov3splat_ns.utils.io import atomic_open, atomic_write_bytes
 
 ArrayLike = Union[Tensor, np.ndarray]
 PathLike = Union[str, Path]
@@ -127,19 +125,10 @@ def write_gaussians_ply(
     header.append("end_header")
     header_bytes = ("\n".join(header) + "\n").encode("ascii")
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header_bytes)
-            # Streamed, not joined into one bytes object: a 1M-Gaussian SH-3 scene is ~250 MB.
-            f.write(np.ascontiguousarray(columns, dtype="<f4").tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    # Streamed, not joined into one bytes object: a 1M-Gaussian SH-3 scene is ~250 MB.
+    with atomic_open(path) as f:
+        f.write(header_bytes)
+        f.write(np.ascontiguousarray(columns, dtype="<f4").tobytes())
     return n
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 from PIL import Image
+
+from ilov3splat_ns.utils.io import atomic_write_bytes
 
 GROUND_TRUTH_VERSION = 1
 INSTANCES_JSON = "instances.json"
@@ -86,14 +87,6 @@ class GroundTruth:
         return load_depth(self.depth_paths[stem])
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def save_instance_map(path: Path, instance_map: np.ndarray) -> None:
     """Write an instance map [H, W] (ids 0..65535) as a 16-bit grey PNG, atomically."""
     instance_map = np.asarray(instance_map)
@@ -104,7 +97,7 @@ def save_instance_map(path: Path, instance_map: np.ndarray) -> None:
         raise GroundTruthError(f"{path}: instance ids must lie in 0..{MAX_INSTANCE_ID}")
     buffer = io.BytesIO()
     Image.fromarray(instance_map.astype(np.uint16)).save(buffer, format="PNG")
-    _atomic_write_bytes(path, buffer.getvalue())
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def load_instance_map(path: Path) -> np.ndarray:
@@ -167,7 +160,7 @@ def write_instances_json(
             entry.update({k: v for k, v in instance_extra[i].items() if k != "category"})
         instances[str(i)] = entry
     document = {"version": GROUND_TRUTH_VERSION, "categories": list(categories), "instances": instances}
-    _atomic_write_bytes(path, (json.dumps(document, indent=2) + "\n").encode("utf-8"))
+    atomic_write_bytes(path, (json.dumps(document, indent=2) + "\n").encode("utf-8"))
 
 
 def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
@@ -191,7 +184,7 @@ def save_gt_points(path: Path, points: np.ndarray, point_instance: np.ndarray) -
     if points.ndim != 2 or points.shape[1] != 3 or point_instance.shape != (points.shape[0],):
         raise GroundTruthError(f"{path}: need points [N, 3] and instance [N], got {points.shape} and "
                                f"{point_instance.shape}")
-    _atomic_write_bytes(path, npz_bytes({"points": points, "instance": point_instance}))
+    atomic_write_bytes(path, npz_bytes({"points": points, "instance": point_instance}))
 
 
 def _read_instances_json(path: Path) -> tuple:
