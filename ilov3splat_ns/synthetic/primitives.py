@@ -78,6 +78,12 @@ def _allocate(num_points: int, weights: Sequence[float]) -> List[int]:
     return [int(c) for c in counts]
 
 
+def _meridian(points: np.ndarray, base_center) -> np.ndarray:
+    """(radial distance from the z axis through base_center, height above it) [N, 2] of solids of revolution."""
+    p = points - np.asarray(base_center)
+    return np.stack([np.hypot(p[:, 0], p[:, 1]), p[:, 2]], axis=-1)
+
+
 def _disk_samples(num: int, rng: np.random.Generator, radius: float) -> np.ndarray:
     """Uniform points in a disk of the given radius, [num, 2]."""
     rho = radius * np.sqrt(rng.random(num))
@@ -246,14 +252,9 @@ class Cylinder:
                 candidates.append((t_cap, np.tile([0.0, 0.0, normal_z], (n, 1))))
         return _first_valid(candidates, n)
 
-    def _meridian(self, points: np.ndarray) -> np.ndarray:
-        """(radial distance from the axis, height above the base) [N, 2]."""
-        p = points - np.asarray(self.base_center)
-        return np.stack([np.hypot(p[:, 0], p[:, 1]), p[:, 2]], axis=-1)
-
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
         # A solid of revolution: the distance to its surface is the 2D distance to the outline in the meridian plane.
-        m = self._meridian(points)
+        m = _meridian(points, self.base_center)
         r, h = self.radius, self.height
         return np.minimum.reduce(
             [
@@ -264,7 +265,7 @@ class Cylinder:
         )
 
     def contains(self, points: np.ndarray) -> np.ndarray:
-        m = self._meridian(points)
+        m = _meridian(points, self.base_center)
         return (m[:, 0] < self.radius) & (m[:, 1] > 0.0) & (m[:, 1] < self.height)
 
     def _parts(self) -> List[Tuple[str, float]]:
@@ -341,19 +342,15 @@ class Cone:
             candidates.append((t_base, np.tile([0.0, 0.0, -1.0], (n, 1))))
         return _first_valid(candidates, n)
 
-    def _meridian(self, points: np.ndarray) -> np.ndarray:
-        p = points - np.asarray(self.base_center)
-        return np.stack([np.hypot(p[:, 0], p[:, 1]), p[:, 2]], axis=-1)
-
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
-        m = self._meridian(points)
+        m = _meridian(points, self.base_center)
         r, h = self.radius, self.height
         return np.minimum(
             _segment_distance_2d(m, (0.0, 0.0), (r, 0.0)), _segment_distance_2d(m, (r, 0.0), (0.0, h))
         )
 
     def contains(self, points: np.ndarray) -> np.ndarray:
-        m = self._meridian(points)
+        m = _meridian(points, self.base_center)
         return (m[:, 1] > 0.0) & (m[:, 1] < self.height) & (m[:, 0] < self.radius * (1.0 - m[:, 1] / self.height))
 
     def _parts(self) -> List[Tuple[str, float]]:
