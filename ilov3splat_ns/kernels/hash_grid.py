@@ -75,14 +75,14 @@ class HashGridConfig(InstantiateConfig):
     """Growth factor between levels; None derives exp(log(max/base)/(L-1)) like nerfstudio's HashEncoding."""
     interpolation: Literal["Linear"] = "Linear"
     """Interpolation between the 8 vertices of a cell (only tcnn's "Linear" is implemented)."""
-    implementation: Literal["auto", "tcnn", "torch"] = "auto"
-    """auto: tinycudann for CUDA inputs when importable, else torch; tcnn: same, warns on fallback; torch: always."""
+    implementation: Literal["auto", "tcnn", "torch", "reference"] = "auto"
+    """auto: tcnn on CUDA if importable, else torch on CUDA, reference on CPU; torch: all levels batched."""
     tcnn_dtype: Literal["auto", "float16", "float32"] = "auto"
     """Precision tcnn evaluates in; auto is tcnn's preferred one (float16 on most GPUs, see docs/hash_grid.md)."""
     init_scale: float = TCNN_INIT_SCALE
     """Parameters are initialised uniform in [-init_scale, init_scale]."""
     chunk_size: int = 1 << 16
-    """Points per level processed at once by the torch reference (bounds its temporary memory)."""
+    """Points processed at once by the torch paths (bounds their temporary memory: ~L * 8 * 50 bytes a point)."""
 
     def resolved_per_level_scale(self) -> float:
         """The growth factor between levels, as handed to tcnn."""
@@ -117,8 +117,8 @@ class HashGridConfig(InstantiateConfig):
             raise bad("per_level_scale", "must be >= 1 (levels go from coarse to fine)")
         if self.interpolation != "Linear":
             raise bad("interpolation", 'is not implemented; use "Linear"')
-        if self.implementation not in ("auto", "tcnn", "torch"):
-            raise bad("implementation", 'must be "auto", "tcnn" or "torch"')
+        if self.implementation not in ("auto", "tcnn", "torch", "reference"):
+            raise bad("implementation", 'must be "auto", "tcnn", "torch" or "reference"')
         if self.tcnn_dtype not in ("auto", "float16", "float32"):
             raise bad("tcnn_dtype", 'must be "auto", "float16" or "float32"')
         if not self.init_scale >= 0.0:
@@ -313,6 +313,128 @@ def hash_grid_reference(
     return _HashGridFunction.apply(x.float(), params, tuple(levels), features_per_level, chunk_size)
 
 
+# All levels at once: the same arithmetic as the reference with the level loop turned into a tensor dimension,
+# so a chunk costs ~40 kernel launches instead of ~40 per level. On CUDA the per-level loop is launch-bound (a
+# 24-level, 300k-point forward+backward took 0.2 s on an H200), so this path is the default there; on CPU the
+# per-level loop is faster. Tests hold the two equal (tests/test_hash_grid.py).
+
+_CORNER_DX = (0, 1, 0, 1, 0, 1, 0, 1)
+_CORNER_DY = (0, 0, 1, 1, 0, 0, 1, 1)
+_CORNER_DZ = (0, 0, 0, 0, 1, 1, 1, 1)
+
+
+class _LevelTensors:
+    """Per-level constants of :class:`GridLevel` as [L] tensors on one device (built once per device)."""
+
+    def __init__(self, levels: Sequence[GridLevel], device: torch.device) -> None:
+        self.scale64 = torch.tensor([lv.scale for lv in levels], dtype=torch.float64, device=device)
+        self.scale32 = self.scale64.float()
+        self.stride_y = torch.tensor([lv.resolution for lv in levels], dtype=torch.int64, device=device)
+        self.stride_z = self.stride_y * self.stride_y
+        self.table_size = torch.tensor([lv.table_size for lv in levels], dtype=torch.int64, device=device)
+        self.offset = torch.tensor([lv.offset for lv in levels], dtype=torch.int64, device=device)
+        self.dense = torch.tensor([lv.dense for lv in levels], dtype=torch.bool, device=device)
+        self.any_hashed = not all(lv.dense for lv in levels)
+        self.corner_index = [torch.tensor(c, device=device) for c in (_CORNER_DX, _CORNER_DY, _CORNER_DZ)]
+
+
+def _all_level_corners(x: Tensor, lt: _LevelTensors) -> Tuple[Tensor, Tensor, Tensor]:
+    """Rows (into the concatenated tables) and trilinear weights of the 8 corners of each point at every level.
+
+    Args:
+        x: [n, 3] float32 positions.
+        lt: the levels' constants.
+
+    Returns:
+        rows: [n, L, 8] int64 rows of the flat [sum T_l, F] table, corner c = 4 dz + 2 dy + dx.
+        weights: [n, L, 8] float32, ((w_x * w_y) * w_z) as in the reference.
+        axis_weights: [n, L, 3, 2] float32 per-axis (1 - t, t).
+    """
+    pos = (x.double()[:, None, :] * lt.scale64[None, :, None] + 0.5).float()  # [n, L, 3], fmaf as in the reference
+    vertex = torch.floor(pos)
+    frac = pos - vertex
+    lo = vertex.long() & _UINT32
+    corner = torch.stack([lo, (lo + 1) & _UINT32], dim=-1)  # [n, L, 3, 2]
+    cdx, cdy, cdz = lt.corner_index
+    ix, iy, iz = corner[:, :, 0][..., cdx], corner[:, :, 1][..., cdy], corner[:, :, 2][..., cdz]  # [n, L, 8]
+    rows = (ix + iy * lt.stride_y[None, :, None] + iz * lt.stride_z[None, :, None]) & _UINT32
+    if lt.any_hashed:
+        hashed = ix ^ _mul_uint32(iy, COHERENT_PRIMES[1]) ^ _mul_uint32(iz, COHERENT_PRIMES[2])
+        rows = torch.where(lt.dense[None, :, None], rows, hashed)
+    rows = rows % lt.table_size[None, :, None] + lt.offset[None, :, None]
+    axis_weights = torch.stack([1.0 - frac, frac], dim=-1)  # [n, L, 3, 2]
+    weights = (axis_weights[:, :, 0][..., cdx] * axis_weights[:, :, 1][..., cdy]) * axis_weights[:, :, 2][..., cdz]
+    return rows, weights, axis_weights
+
+
+class _FusedHashGridFunction(torch.autograd.Function):
+    """Forward and backward over all levels per chunk; backward recomputes the corners (no saved [n, L, 8])."""
+
+    @staticmethod
+    def forward(ctx, x, params, lt, features_per_level, chunk_size):  # type: ignore[override]
+        ctx.save_for_backward(x, params)
+        ctx.lt, ctx.features_per_level, ctx.chunk_size = lt, features_per_level, chunk_size
+        f, n_levels = features_per_level, lt.scale64.shape[0]
+        table = params.view(-1, f)
+        out = x.new_empty((x.shape[0], n_levels * f), dtype=params.dtype)
+        for start in range(0, x.shape[0], chunk_size):
+            xc = x[start : start + chunk_size]
+            n = xc.shape[0]
+            rows, weights, _ = _all_level_corners(xc, lt)
+            values = table.index_select(0, rows.reshape(-1)).view(n, n_levels, 8, f)
+            out[start : start + n] = (weights[..., None].to(params.dtype) * values).sum(dim=2).reshape(n, -1)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):  # type: ignore[override]
+        x, params = ctx.saved_tensors
+        lt, f, chunk_size = ctx.lt, ctx.features_per_level, ctx.chunk_size
+        n_levels = lt.scale64.shape[0]
+        need_x, need_params = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_x = torch.zeros_like(x) if need_x else None
+        grad_params = torch.zeros_like(params) if need_params else None
+        table = params.view(-1, f)
+        grad_out = grad_out.to(params.dtype)
+        for start in range(0, x.shape[0], chunk_size):
+            xc = x[start : start + chunk_size]
+            n = xc.shape[0]
+            rows, weights, axis_weights = _all_level_corners(xc, lt)
+            g = grad_out[start : start + n].view(n, n_levels, 1, f)
+            if need_params:
+                contrib = weights[..., None].to(params.dtype) * g  # [n, L, 8, F]
+                grad_params.view(-1, f).index_add_(0, rows.reshape(-1), contrib.reshape(-1, f))
+            if need_x:
+                values = table.index_select(0, rows.reshape(-1)).view(n, n_levels, 8, f)
+                dot = (values * g).sum(-1).view(n, n_levels, 2, 2, 2).to(x.dtype)  # [z][y][x]
+                wx, wy, wz = axis_weights[:, :, 0], axis_weights[:, :, 1], axis_weights[:, :, 2]  # [n, L, 2]
+                d_x = ((dot[..., 1] - dot[..., 0]) * wz[..., :, None] * wy[..., None, :]).sum((2, 3))
+                d_y = ((dot[..., 1, :] - dot[..., 0, :]) * wz[..., :, None] * wx[..., None, :]).sum((2, 3))
+                d_z = ((dot[:, :, 1] - dot[:, :, 0]) * wy[..., :, None] * wx[..., None, :]).sum((2, 3))
+                grad = torch.stack([d_x, d_y, d_z], dim=-1) * lt.scale32[None, :, None]  # [n, L, 3]
+                grad_x[start : start + n] += grad.sum(dim=1)
+        return grad_x, grad_params, None, None, None
+
+
+_LEVEL_TENSOR_CACHE: Dict[Tuple[Tuple[GridLevel, ...], str], _LevelTensors] = {}
+
+
+def hash_grid_fused(
+    x: Tensor,
+    params: Tensor,
+    levels: Sequence[GridLevel],
+    features_per_level: int,
+    chunk_size: int = 1 << 16,
+) -> Tensor:
+    """:func:`hash_grid_reference` with all levels evaluated together (same arguments and result, up to float
+    summation order); the default on CUDA. Memory per chunk is O(chunk_size * L * 8 * F)."""
+    key = (tuple(levels), str(x.device))
+    lt = _LEVEL_TENSOR_CACHE.get(key)
+    if lt is None:
+        lt = _LEVEL_TENSOR_CACHE[key] = _LevelTensors(levels, x.device)
+    return _FusedHashGridFunction.apply(x.float(), params, lt, features_per_level, chunk_size)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # tinycudann
 # --------------------------------------------------------------------------------------------------------------
@@ -452,7 +574,11 @@ class HashGridEncoding(nn.Module):
         if self._uses_tcnn(flat):
             out = self._tcnn_forward(flat)
         else:
-            out = hash_grid_reference(flat, self.params, self.levels, self.features_per_level, self.config.chunk_size)
+            # batching the levels pays on CUDA (launch-bound); on CPU the per-level loop is faster (cache-bound)
+            impl = self.config.implementation
+            batched = impl == "torch" or (impl in ("auto", "tcnn") and flat.is_cuda)
+            torch_impl = hash_grid_fused if batched else hash_grid_reference
+            out = torch_impl(flat, self.params, self.levels, self.features_per_level, self.config.chunk_size)
         return out.reshape(*lead, self.out_dim)
 
 
