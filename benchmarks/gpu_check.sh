@@ -4,8 +4,8 @@
 #   ITERS (default 5000): iterations of the splatfacto / ilov3splat RGB comparison
 #   JOINT_ITERS (default 1000): iterations of the joint model on lego with a random cache of realistic size
 #   QUICK=1: garden + the RGB comparison only (no CUDA tests, no joint model)
-#   PART=1: CUDA tests, garden and the RGB comparison; PART=2: joint model, preprocessing, clustering (default both;
-#     two calls keep each under the device tool's 10-minute limit)
+#   PART=1: hash grid, garden and the RGB comparison; PART=2: joint model, clustering, preprocessing, CUDA tests
+#     (default both; two calls keep each under the device tool's 10-minute limit when iterations are high)
 #   JOINT_TIMEOUT (default 420): seconds before the joint run is stopped; its logs and events still come back
 set -uo pipefail
 . .gpu/prelude.sh || exit 1
@@ -17,45 +17,49 @@ OUT=${OUT:-/tmp/gpu_out}; mkdir -p "$OUT"
 ITERS=${ITERS:-5000}; JOINT_ITERS=${JOINT_ITERS:-1000}
 nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"
-
 PART=${PART:-all}
 lego=/tmp/lego-400; rm -rf $lego; cp -r .gpu/data/lego-400 $lego
+# Most decisive measurements first; every step writes its log under $OUT, so a stopped call still reports.
+
 if [ "$PART" != 2 ]; then
-if [ -z "${QUICK:-}" ]; then
-    echo "== tests on CUDA"
-    python -m pytest -q -m gpu tests/ -p no:cacheprovider > "$OUT/pytest_gpu.log" 2>&1; tail -3 "$OUT/pytest_gpu.log"
-fi
+    echo "== hash grid: per-level reference vs all-levels torch path"
+    timeout 90 python benchmarks/hash_grid_speed.py --device cuda --points 100000 300000 1000000 \
+        > "$OUT/hash_grid.log" 2>&1; tail -5 "$OUT/hash_grid.log"
 
-echo "== hash grid: per-level reference vs all-levels torch path"
-python benchmarks/hash_grid_speed.py --device cuda --points 100000 300000 1000000 > "$OUT/hash_grid.log" 2>&1
-tail -5 "$OUT/hash_grid.log"
+    echo "== garden: reference vs gsplat"
+    python benchmarks/reference_vs_gsplat_garden.py --fixture .gpu/data/gsplat_test_garden.npz --out "$OUT/garden.json" \
+        > "$OUT/garden.log" 2>&1; tail -12 "$OUT/garden.log"
 
-echo "== garden: reference vs gsplat"
-python benchmarks/reference_vs_gsplat_garden.py --fixture .gpu/data/gsplat_test_garden.npz --out "$OUT/garden.json" \
-    > "$OUT/garden.log" 2>&1; tail -12 "$OUT/garden.log"
-
-echo "== lego: splatfacto vs ilov3splat (RGB)"
-python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$ITERS" --methods splatfacto ilov3splat \
-    --extra-args ilov3splat="--pipeline.model.semantics False --pipeline.datamanager.require-semantics False" \
-    --out "$OUT/lego_rgb.json" > "$OUT/lego_rgb.log" 2>&1; tail -6 "$OUT/lego_rgb.log"
-
-[ -n "${QUICK:-}" ] && exit 0
+    echo "== lego: splatfacto vs ilov3splat (RGB)"
+    python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$ITERS" --methods splatfacto ilov3splat \
+        --extra-args ilov3splat="--pipeline.model.semantics False --pipeline.datamanager.require-semantics False" \
+        --out "$OUT/lego_rgb.json" > "$OUT/lego_rgb.log" 2>&1; tail -6 "$OUT/lego_rgb.log"
+    [ -n "${QUICK:-}" ] && exit 0
 fi
 [ "$PART" = 1 ] && exit 0
+
 echo "== lego: joint model with a random cache of realistic size"
 python benchmarks/random_cache.py --data $lego > "$OUT/random_cache.log" 2>&1; tail -1 "$OUT/random_cache.log"
-timeout "${JOINT_TIMEOUT:-420}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$JOINT_ITERS" --methods splatfacto ilov3splat \
+timeout "${JOINT_TIMEOUT:-420}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$JOINT_ITERS" \
+    --methods splatfacto ilov3splat \
     --extra-args ilov3splat="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
     --output-dir /tmp/bench_joint --out "$OUT/lego_joint.json" > "$OUT/lego_joint.log" 2>&1; tail -6 "$OUT/lego_joint.log"
 # The event files carry per-step timings and memory even when the run was stopped early.
-for d in /tmp/bench_joint/bench/*/*; do mkdir -p "$OUT/joint_events/$(basename "$d")"; cp "$d"/events.* "$OUT/joint_events/$(basename "$d")/" 2>/dev/null; done
+for d in /tmp/bench_joint/bench/*/*; do
+    mkdir -p "$OUT/joint_events/$(basename "$d")"; cp "$d"/events.* "$OUT/joint_events/$(basename "$d")/" 2>/dev/null
+done
 
-# Preprocessing and clustering need open_clip_torch, segment-anything, hdbscan and plyfile, which the GPU machine
-# lacks: run benchmarks/gpu_wheels.sh here first and carry .whl (and .gpu) with the command.
+echo "== clustering and query time vs number of Gaussians"
+timeout 90 python benchmarks/clustering_speed.py --device cuda > "$OUT/clustering.log" 2>&1; tail -8 "$OUT/clustering.log"
+
+# Preprocessing needs open_clip_torch and segment-anything, which the GPU machine lacks: run
+# benchmarks/gpu_wheels.sh here first and carry .whl (and .gpu) with the command.
 if python -c "import open_clip, segment_anything" 2>/dev/null; then
     echo "== preprocessing stages per 1000x750 image (random weights)"
-    python benchmarks/preprocess_speed.py --device cuda --json "$OUT/preprocess.json" > "$OUT/preprocess.log" 2>&1
-    tail -8 "$OUT/preprocess.log"
+    timeout 120 python benchmarks/preprocess_speed.py --device cuda --json "$OUT/preprocess.json" \
+        > "$OUT/preprocess.log" 2>&1; tail -8 "$OUT/preprocess.log"
 fi
-echo "== clustering and query time vs number of Gaussians"
-python benchmarks/clustering_speed.py --device cuda > "$OUT/clustering.log" 2>&1; tail -8 "$OUT/clustering.log"
+
+echo "== tests on CUDA"
+timeout "${TESTS_TIMEOUT:-150}" python -m pytest -q -m gpu tests/ -p no:cacheprovider > "$OUT/pytest_gpu.log" 2>&1
+tail -3 "$OUT/pytest_gpu.log"
