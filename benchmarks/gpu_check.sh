@@ -50,7 +50,7 @@ for d in /tmp/bench_joint/bench/*/*; do
 done
 
 echo "== clustering and query time vs number of Gaussians"
-timeout 90 python benchmarks/clustering_speed.py --device cuda > "$OUT/clustering.log" 2>&1; tail -8 "$OUT/clustering.log"
+timeout 90 python benchmarks/clustering_speed.py --device cuda --jobs 16 > "$OUT/clustering.log" 2>&1; tail -8 "$OUT/clustering.log"
 
 # Preprocessing needs open_clip_torch and segment-anything, which the GPU machine lacks: run
 # benchmarks/gpu_wheels.sh here first and carry .whl (and .gpu) with the command.
