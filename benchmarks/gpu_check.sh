@@ -50,13 +50,13 @@ for d in /tmp/bench_joint/bench/*/*; do
 done
 
 echo "== clustering and query time vs number of Gaussians"
-timeout 90 python benchmarks/clustering_speed.py --device cuda --jobs 16 > "$OUT/clustering.log" 2>&1; tail -8 "$OUT/clustering.log"
+timeout 60 python benchmarks/clustering_speed.py --device cuda --jobs 16 > "$OUT/clustering.log" 2>&1; tail -8 "$OUT/clustering.log"
 
 # Preprocessing needs open_clip_torch and segment-anything, which the GPU machine lacks: run
 # benchmarks/gpu_wheels.sh here first and carry .whl (and .gpu) with the command.
 if python -c "import open_clip, segment_anything" 2>/dev/null; then
     echo "== preprocessing stages per 1000x750 image (random weights)"
-    timeout 120 python benchmarks/preprocess_speed.py --device cuda --json "$OUT/preprocess.json" \
+    timeout 100 python benchmarks/preprocess_speed.py --device cuda --json "$OUT/preprocess.json" \
         > "$OUT/preprocess.log" 2>&1; tail -8 "$OUT/preprocess.log"
 fi
 
