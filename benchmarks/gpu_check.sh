@@ -23,7 +23,7 @@ lego=/tmp/lego-400; rm -rf $lego; cp -r .gpu/data/lego-400 $lego
 
 if [ "$PART" != 2 ]; then
     echo "== hash grid: per-level reference vs all-levels torch path"
-    timeout 90 python benchmarks/hash_grid_speed.py --device cuda --points 100000 300000 1000000 \
+    timeout 60 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-100000 300000 1000000} \
         > "$OUT/hash_grid.log" 2>&1; tail -5 "$OUT/hash_grid.log"
 
     echo "== garden: reference vs gsplat"
@@ -56,7 +56,7 @@ timeout 60 python benchmarks/clustering_speed.py --device cuda --jobs 16 > "$OUT
 # benchmarks/gpu_wheels.sh here first and carry .whl (and .gpu) with the command.
 if python -c "import open_clip, segment_anything" 2>/dev/null; then
     echo "== preprocessing stages per 1000x750 image (random weights)"
-    timeout 100 python benchmarks/preprocess_speed.py --device cuda --json "$OUT/preprocess.json" \
+    timeout ${PREPROCESS_TIMEOUT:-100} python benchmarks/preprocess_speed.py --device cuda --repeats ${PREPROCESS_REPEATS:-3} --json "$OUT/preprocess.json" \
         > "$OUT/preprocess.log" 2>&1; tail -8 "$OUT/preprocess.log"
 fi
 
