@@ -6,6 +6,8 @@
 #   QUICK=1: garden + the RGB comparison only (no CUDA tests, no joint model)
 #   PART=1: hash grid, garden and the RGB comparison; PART=2: joint model, clustering, preprocessing, CUDA tests
 #     (default both; two calls keep each under the device tool's 10-minute limit when iterations are high)
+#   MINIMAL=1: hash grid, garden, then splatfacto / ilov3splat RGB / ilov3splat joint at ITERS in one lego run
+#     (for a short device budget)
 #   JOINT_TIMEOUT (default 420): seconds before the joint run is stopped; its logs and events still come back
 set -uo pipefail
 . .gpu/prelude.sh || exit 1
@@ -20,6 +22,23 @@ cat "$OUT/gpu.txt"
 PART=${PART:-all}
 lego=/tmp/lego-400; rm -rf $lego; cp -r .gpu/data/lego-400 $lego
 # Most decisive measurements first; every step writes its log under $OUT, so a stopped call still reports.
+
+if [ -n "${MINIMAL:-}" ]; then
+    echo "== hash grid"
+    timeout 40 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-300000} \
+        > "$OUT/hash_grid.log" 2>&1; tail -4 "$OUT/hash_grid.log"
+    echo "== garden: reference vs gsplat"
+    python benchmarks/reference_vs_gsplat_garden.py --fixture .gpu/data/gsplat_test_garden.npz --out "$OUT/garden.json" \
+        > "$OUT/garden.log" 2>&1; tail -12 "$OUT/garden.log"
+    echo "== lego: splatfacto, ilov3splat RGB-only, ilov3splat joint (random cache of realistic size)"
+    python benchmarks/random_cache.py --data $lego > "$OUT/random_cache.log" 2>&1; tail -1 "$OUT/random_cache.log"
+    python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$ITERS" \
+        --methods splatfacto ilov3splat:rgb ilov3splat:joint --output-dir /tmp/bench_min \
+        --extra-args ilov3splat:rgb="--pipeline.model.semantics False --pipeline.datamanager.require-semantics False" \
+        ilov3splat:joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
+        --out "$OUT/lego_min.json" > "$OUT/lego_min.log" 2>&1; tail -7 "$OUT/lego_min.log"
+    exit 0
+fi
 
 if [ "$PART" != 2 ]; then
     echo "== hash grid: per-level reference vs all-levels torch path"

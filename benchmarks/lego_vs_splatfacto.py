@@ -34,20 +34,23 @@ def _scalars(run_dir: Path, tag: str) -> List[float]:
     return values
 
 
-def run_method(method: str, data: Path, iterations: int, output_dir: Path, log_dir: Path, extra: str = "") -> Dict:
+def run_method(spec: str, data: Path, iterations: int, output_dir: Path, log_dir: Path, extra: str = "") -> Dict:
+    """Trains and evaluates one ``METHOD[:LABEL]`` (the label names the run, so one method can run twice)."""
+    method, _, label = spec.partition(":")
+    label = label or method
     env = dict(os.environ, TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD="1", PYTHONUNBUFFERED="1")
     train = [sys.executable, "-m", "nerfstudio.scripts.train", method, "--vis", "tensorboard"]
     train += ["--viewer.quit-on-train-completion", "True", "--max-num-iterations", str(iterations)]
     train += ["--steps-per-save", str(iterations), "--output-dir", str(output_dir), "--experiment-name", "bench"]
-    train += ["--timestamp", method, "--logging.steps-per-log", "100", *shlex.split(extra)]
+    train += ["--timestamp", label, "--logging.steps-per-log", "100", *shlex.split(extra)]
     train += ["blender-data", "--data", str(data)]
     start = time.perf_counter()
-    with open(log_dir / f"train_{method}.log", "w") as log:
+    with open(log_dir / f"train_{label}.log", "w") as log:
         subprocess.run(train, stdout=log, stderr=subprocess.STDOUT, env=env, check=True)
     wall = time.perf_counter() - start
-    run_dir = output_dir / "bench" / method / method
-    eval_json = log_dir / f"eval_{method}.json"
-    with open(log_dir / f"eval_{method}.log", "w") as log:
+    run_dir = output_dir / "bench" / method / label
+    eval_json = log_dir / f"eval_{label}.json"
+    with open(log_dir / f"eval_{label}.log", "w") as log:
         evaluate = [sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(run_dir / "config.yml")]
         subprocess.run(evaluate + ["--output-path", str(eval_json)], stdout=log, stderr=subprocess.STDOUT, env=env,
                        check=True)  # fmt: skip
@@ -58,7 +61,7 @@ def run_method(method: str, data: Path, iterations: int, output_dir: Path, log_d
     steady = iteration_s[len(iteration_s) // 10 :] or iteration_s
     memory_mb = _scalars(run_dir, "GPU Memory (MB)")
     return {
-        "method": method,
+        "method": spec,
         "iterations": iterations,
         "test_psnr": metrics["psnr"],
         "test_ssim": metrics["ssim"],
@@ -72,8 +75,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("../shared/data/lego-400"), help="blender-format scene")
     parser.add_argument("--iterations", type=int, default=7000, help="training iterations per method")
-    parser.add_argument("--methods", nargs="+", default=["splatfacto", "ilov3splat"], help="methods to compare")
-    parser.add_argument("--extra-args", nargs="*", default=[], help="METHOD='ns-train flags' for one method")
+    parser.add_argument("--methods", nargs="+", default=["splatfacto", "ilov3splat"], help="METHOD or METHOD:LABEL")
+    parser.add_argument("--extra-args", nargs="*", default=[], help="METHOD[:LABEL]='ns-train flags'")
     parser.add_argument("--output-dir", type=Path, default=Path("/tmp/bench_outputs"), help="nerfstudio runs")
     parser.add_argument("--out", type=Path, default=Path("lego_vs_splatfacto.json"), help="JSON results")
     args = parser.parse_args()
@@ -81,18 +84,24 @@ def main() -> None:
         raise SystemExit(f"error: {args.data} is not a blender-format scene (no transforms_train.json); pass --data")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     extra = dict(item.split("=", 1) for item in args.extra_args)
-    results = [run_method(m, args.data, args.iterations, args.output_dir, args.out.parent, extra.get(m, ""))
-               for m in args.methods]  # fmt: skip
-    for r in results:
-        r["extra_args"] = extra.get(r["method"], "")
     import torch
 
-    report = {"device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu", "results": results}
-    args.out.write_text(json.dumps(report, indent=2))
+    report = {"device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu", "results": []}
+    for spec in args.methods:
+        try:
+            result = run_method(spec, args.data, args.iterations, args.output_dir, args.out.parent, extra.get(spec, ""))
+        except subprocess.CalledProcessError as error:  # keep the other methods' numbers; the log says why
+            result = {"method": spec, "error": f"{error.cmd[2]} exited {error.returncode}; see its log beside --out"}
+        result["extra_args"] = extra.get(spec, "")
+        report["results"].append(result)
+        args.out.write_text(json.dumps(report, indent=2))  # after each method, so a stopped run keeps the rest
     print(f"device: {report['device']}")
     print("| method | test PSNR | ms/iter | peak GPU MB | train wall s |")
     print("| --- | --- | --- | --- | --- |")
-    for r in results:
+    for r in report["results"]:
+        if "error" in r:
+            print(f"| {r['method']} | failed: {r['error']} | | | |")
+            continue
         print(f"| {r['method']} | {r['test_psnr']:.2f} | {r['ms_per_iteration']:.2f} | {r['peak_gpu_memory_mb']} "
               f"| {r['train_wall_s']:.0f} |")  # fmt: skip
 
