@@ -238,6 +238,24 @@ def _level_tables(params: Tensor, levels: Sequence[GridLevel], features_per_leve
     return [params[lv.offset * f : (lv.offset + lv.table_size) * f].view(lv.table_size, f) for lv in levels]
 
 
+def _trilinear_position_grad(dot: Tensor, axis_weights: Tensor) -> Tensor:
+    """d(sum_c w_c <value_c, g>) / dt for trilinear weights, per axis.
+
+    Args:
+        dot: [..., 2, 2, 2] ``<value_c, g>`` per corner, indexed [z][y][x].
+        axis_weights: [..., 3, 2] per-axis (1 - t, t).
+
+    Returns:
+        [..., 3] derivative along x, y, z in cell units (multiply by the level's scale for d/dx).
+    """
+    # d w_c / d t_d = ±(product of the other two axes' weights)
+    wx, wy, wz = axis_weights[..., 0, :], axis_weights[..., 1, :], axis_weights[..., 2, :]
+    d_x = ((dot[..., 1] - dot[..., 0]) * wz[..., :, None] * wy[..., None, :]).sum((-2, -1))
+    d_y = ((dot[..., 1, :] - dot[..., 0, :]) * wz[..., :, None] * wx[..., None, :]).sum((-2, -1))
+    d_z = ((dot[..., 1, :, :] - dot[..., 0, :, :]) * wy[..., :, None] * wx[..., None, :]).sum((-2, -1))
+    return torch.stack([d_x, d_y, d_z], dim=-1)
+
+
 class _HashGridFunction(torch.autograd.Function):
     """Forward and backward of the reference; backward recomputes the corners (like tcnn) to keep memory low."""
 
@@ -280,14 +298,10 @@ class _HashGridFunction(torch.autograd.Function):
                     contrib = weights.reshape(n, 8, 1).to(params.dtype) * g[:, None, :]
                     grad_table.index_add_(0, rows.reshape(-1), contrib.reshape(-1, f))
                 if need_x:
-                    # dL/dx_d = s * sum_corners (d w_c / d t_d) <value_c, g>; d w_c / d t_d = ±(other two weights)
+                    # dL/dx_d = s * sum_corners (d w_c / d t_d) <value_c, g>
                     corner_values = table.index_select(0, rows.reshape(-1)).view(n, 8, f)
                     dot = (corner_values * g[:, None, :]).sum(-1).view(n, 2, 2, 2).to(x.dtype)  # [z][y][x]
-                    wx, wy, wz = axis_weights[:, 0], axis_weights[:, 1], axis_weights[:, 2]
-                    d_x = ((dot[..., 1] - dot[..., 0]) * wz[:, :, None] * wy[:, None, :]).sum((1, 2))
-                    d_y = ((dot[:, :, 1, :] - dot[:, :, 0, :]) * wz[:, :, None] * wx[:, None, :]).sum((1, 2))
-                    d_z = ((dot[:, 1] - dot[:, 0]) * wy[:, :, None] * wx[:, None, :]).sum((1, 2))
-                    grad_x[start : start + n] += level.scale * torch.stack([d_x, d_y, d_z], dim=-1)
+                    grad_x[start : start + n] += level.scale * _trilinear_position_grad(dot, axis_weights)
         return grad_x, grad_params, None, None, None
 
 
@@ -407,11 +421,7 @@ class _FusedHashGridFunction(torch.autograd.Function):
             if need_x:
                 values = table.index_select(0, rows.reshape(-1)).view(n, n_levels, 8, f)
                 dot = (values * g).sum(-1).view(n, n_levels, 2, 2, 2).to(x.dtype)  # [z][y][x]
-                wx, wy, wz = axis_weights[:, :, 0], axis_weights[:, :, 1], axis_weights[:, :, 2]  # [n, L, 2]
-                d_x = ((dot[..., 1] - dot[..., 0]) * wz[..., :, None] * wy[..., None, :]).sum((2, 3))
-                d_y = ((dot[..., 1, :] - dot[..., 0, :]) * wz[..., :, None] * wx[..., None, :]).sum((2, 3))
-                d_z = ((dot[:, :, 1] - dot[:, :, 0]) * wy[..., :, None] * wx[..., None, :]).sum((2, 3))
-                grad = torch.stack([d_x, d_y, d_z], dim=-1) * lt.scale32[None, :, None]  # [n, L, 3]
+                grad = _trilinear_position_grad(dot, axis_weights) * lt.scale32[None, :, None]  # [n, L, 3]
                 grad_x[start : start + n] += grad.sum(dim=1)
         return grad_x, grad_params, None, None, None
 
