@@ -84,11 +84,13 @@ def _meridian(points: np.ndarray, base_center) -> np.ndarray:
     return np.stack([np.hypot(p[:, 0], p[:, 1]), p[:, 2]], axis=-1)
 
 
-def _disk_samples(num: int, rng: np.random.Generator, radius: float) -> np.ndarray:
-    """Uniform points in a disk of the given radius, [num, 2]."""
+def _disk_cap(num: int, rng: np.random.Generator, radius: float, z: float, up: bool) -> Tuple[np.ndarray, np.ndarray]:
+    """Uniform points [num, 3] on the horizontal disk of the given radius at height z (relative to the solid's
+    base centre), and their normals [num, 3] (+z when ``up``, else -z)."""
     rho = radius * np.sqrt(rng.random(num))
     phi = 2.0 * math.pi * rng.random(num)
-    return np.stack([rho * np.cos(phi), rho * np.sin(phi)], axis=-1)
+    points = np.stack([rho * np.cos(phi), rho * np.sin(phi), np.full(num, z)], axis=-1)
+    return points, np.tile([0.0, 0.0, 1.0 if up else -1.0], (num, 1))
 
 
 @dataclass(frozen=True)
@@ -289,10 +291,8 @@ class Cylinder:
                 nrm = np.stack([np.cos(phi), np.sin(phi), np.zeros(count)], axis=-1)
                 p = np.concatenate([self.radius * nrm[:, :2], z[:, None]], axis=-1)
             else:
-                xy = _disk_samples(count, rng, self.radius)
-                z = self.height if name == "top" else 0.0
-                p = np.concatenate([xy, np.full((count, 1), z)], axis=-1)
-                nrm = np.tile([0.0, 0.0, 1.0 if name == "top" else -1.0], (count, 1))
+                top = name == "top"
+                p, nrm = _disk_cap(count, rng, self.radius, self.height if top else 0.0, up=top)
             points.append(p)
             normals.append(nrm)
         return np.concatenate(points) + np.asarray(self.base_center), np.concatenate(normals)
@@ -377,9 +377,9 @@ class Cone:
                 points.append(p_apex + self._apex())
                 normals.append(self._side_normals(p_apex))
             else:
-                xy = _disk_samples(count, rng, self.radius)
-                points.append(np.concatenate([xy, np.zeros((count, 1))], axis=-1) + np.asarray(self.base_center))
-                normals.append(np.tile([0.0, 0.0, -1.0], (count, 1)))
+                p, nrm = _disk_cap(count, rng, self.radius, 0.0, up=False)
+                points.append(p + np.asarray(self.base_center))
+                normals.append(nrm)
         return np.concatenate(points), np.concatenate(normals)
 
 
