@@ -35,6 +35,16 @@ def _check_valid(valid: Tensor, num_pixels: int) -> None:
         )
 
 
+def _check_pred_target(pred: Tensor, target: Tensor, shape_label: str) -> None:
+    """``pred`` is [P, D] and ``target`` has its shape (``shape_label`` names the shape in the message)."""
+    if pred.ndim != 2:
+        raise LossInputError(f"ilov3splat_ns/losses.py: `pred` must be {shape_label}, got {tuple(pred.shape)}.")
+    if target.shape != pred.shape:
+        raise LossInputError(
+            f"ilov3splat_ns/losses.py: `target` shape {tuple(target.shape)} != `pred` shape {tuple(pred.shape)}."
+        )
+
+
 def _zero_like_graph(tensor: Tensor) -> Tensor:
     """A 0-d zero that is still attached to ``tensor``'s graph, so ``backward()`` works on an empty batch."""
     return tensor.sum() * 0.0
@@ -56,12 +66,7 @@ def language_huber_loss(pred: Tensor, target: Tensor, valid: Tensor, delta: floa
     Returns:
         0-d tensor; zero (still differentiable w.r.t. ``pred``) when no pixel is valid.
     """
-    if pred.ndim != 2:
-        raise LossInputError(f"ilov3splat_ns/losses.py: `pred` must be [P, D], got {tuple(pred.shape)}.")
-    if target.shape != pred.shape:
-        raise LossInputError(
-            f"ilov3splat_ns/losses.py: `target` shape {tuple(target.shape)} != `pred` shape {tuple(pred.shape)}."
-        )
+    _check_pred_target(pred, target, "[P, D]")
     _check_valid(valid, pred.shape[0])
     if delta <= 0:
         raise LossInputError(f"ilov3splat_ns/losses.py: Huber `delta` must be > 0, got {delta}.")
@@ -175,12 +180,7 @@ def dino_loss(pred: Tensor, target: Tensor, valid: Optional[Tensor] = None) -> T
     Returns:
         0-d tensor; zero (still differentiable w.r.t. ``pred``) when no pixel is valid.
     """
-    if pred.ndim != 2:
-        raise LossInputError(f"ilov3splat_ns/losses.py: `pred` must be [P, Dd], got {tuple(pred.shape)}.")
-    if target.shape != pred.shape:
-        raise LossInputError(
-            f"ilov3splat_ns/losses.py: `target` shape {tuple(target.shape)} != `pred` shape {tuple(pred.shape)}."
-        )
+    _check_pred_target(pred, target, "[P, Dd]")
     if valid is not None:
         _check_valid(valid, pred.shape[0])
         pred, target = pred[valid], target[valid]
