@@ -372,13 +372,14 @@ class Ilov3SplatModel(SplatfactoModel):
         low, high = self.config.train_scale_range
         scale = low + (high - low) * torch.rand(count, device=self.device)
         # Normalised pixel centres: the cache is sampled at the render's resolution, whatever the downscale.
-        targets = semantics.sample(pixel_centers_uv(rows, cols, H, W).to(self.device), scale)
+        # targets come back on the device of the pixel coordinates, i.e. the model's
+        targets = semantics.sample(pixel_centers_uv(rows, cols, H, W), scale)
         return self.semantic_heads.losses(
             feature_map[rows, cols],
-            targets.clip_target.to(self.device),
-            targets.clip_valid.to(self.device),
-            targets.mask_ids.to(self.device),
-            None if targets.dino_target is None else targets.dino_target.to(self.device),
+            targets.clip_target,
+            targets.clip_valid,
+            targets.mask_ids,
+            targets.dino_target,
             scale,
             self.loss_weights,
             instance_factor=self.instance_schedule.factor(self.step),

@@ -140,12 +140,11 @@ def instance_contrastive_loss(
         return InstanceLossTerms(total=zero, positive=zero, negative=zero)
 
     # Compact the ids present among these pixels to 0..K-1; absent masks never get a slot.
-    present_ids, compact_ids = torch.unique(mask_ids[in_mask], return_inverse=True)  # [K], [Q]
-    num_masks = present_ids.shape[0]
+    present_ids, compact_ids, counts = torch.unique(mask_ids[in_mask], return_inverse=True, return_counts=True)
+    num_masks = present_ids.shape[0]  # present_ids [K], compact_ids [Q], counts [K]
     feature_dim = features.shape[1]
 
-    counts = torch.zeros(num_masks, dtype=features.dtype, device=features.device)
-    counts.index_add_(0, compact_ids, torch.ones_like(compact_ids, dtype=features.dtype))
+    counts = counts.to(features.dtype)
     sums = torch.zeros(num_masks, feature_dim, dtype=features.dtype, device=features.device)
     sums = sums.index_add(0, compact_ids, features)
     prototypes = sums / counts[:, None]  # [K, Di]

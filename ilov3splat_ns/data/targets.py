@@ -170,10 +170,11 @@ def sample_view_targets(
     # Mask under each pixel: nearest cell, the same rule as resizing the id map to the render's size.
     rows = nearest_indices(uv[:, 1], view.height)
     cols = nearest_indices(uv[:, 0], view.width)
-    mask_ids = torch.from_numpy(np.asarray(view.masks[rows, cols]).astype(np.int64)).to(device)
-    if num_pixels and int(mask_ids.max()) >= view.num_masks:
-        raise CacheError(f"{view.location}: mask id {int(mask_ids.max())} of view '{view.stem}' has no embedding "
+    mask_ids_np = np.asarray(view.masks[rows, cols]).astype(np.int64)
+    if num_pixels and int(mask_ids_np.max()) >= view.num_masks:  # checked before the move: no GPU sync
+        raise CacheError(f"{view.location}: mask id {int(mask_ids_np.max())} of view '{view.stem}' has no embedding "
                          f"({view.num_masks} masks); rebuild with {view.rebuild_command}")
+    mask_ids = torch.from_numpy(mask_ids_np).to(device)
     has_mask = mask_ids >= 0
 
     if mask_embeddings is None:

@@ -661,14 +661,17 @@ def contract_to_unit_cube(positions: Tensor, aabb: Tensor, contract: bool = Fals
     Returns:
         [..., 3] positions in [0, 1].
     """
-    aabb = torch.as_tensor(aabb, dtype=positions.dtype, device=positions.device)
+    # Checked where the box lives (nerfstudio's SceneBox stays on the CPU), then moved: checking after the move
+    # would make every training step wait for the GPU.
+    aabb = torch.as_tensor(aabb, dtype=positions.dtype)
     if aabb.shape != (2, 3):
         raise HashGridConfigError(f"{_THIS_FILE}: aabb must be [2, 3] (min, max), got {tuple(aabb.shape)}.")
-    extent = aabb[1] - aabb[0]
-    if not bool((extent > 0).all()):
+    if not bool((aabb[1] > aabb[0]).all()):
         raise HashGridConfigError(
             f"{_THIS_FILE}: aabb max must exceed min on every axis, got {aabb.tolist()}; check the scene box."
         )
+    aabb = aabb.to(positions.device)
+    extent = aabb[1] - aabb[0]
     if not contract:
         unit = (positions - aabb[0]) / extent
     else:
