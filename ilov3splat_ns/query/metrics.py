@@ -131,7 +131,7 @@ def map_gt_points_to_gaussians(
     Returns:
         [M] int64 Gaussian index, -1 where none within max_distance.
     """
-    from scipy.spatial import cKDTree
+    from ilov3splat_ns.query.clustering import nearest_neighbors
 
     points = _np(gt_points, np.float64)
     means = _np(gaussian_means, np.float64)
@@ -140,11 +140,7 @@ def map_gt_points_to_gaussians(
             f"{_WHERE}: `gt_points` must be [M, 3] and `gaussian_means` [N ≥ 1, 3], "
             f"got {points.shape} and {means.shape}."
         )
-    bound = np.inf if max_distance is None else max_distance * (1.0 + 1e-12)
-    distances, indices = cKDTree(means).query(points, k=1, distance_upper_bound=bound, workers=num_jobs)
-    indices = indices.astype(np.int64)
-    indices[~np.isfinite(distances)] = -1
-    return indices
+    return nearest_neighbors(points, means, max_distance, num_jobs)[0]
 
 
 def labels_at_points(labels: ArrayLike, gaussian_indices: ArrayLike) -> np.ndarray:

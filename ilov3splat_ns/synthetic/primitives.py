@@ -64,7 +64,7 @@ def _segment_distance_2d(p: np.ndarray, a: Tuple[float, float], b: Tuple[float, 
     return np.linalg.norm(ap - s[:, None] * ab, axis=-1)
 
 
-def _allocate(num_points: int, weights: Sequence[float]) -> List[int]:
+def allocate_counts(num_points: int, weights: Sequence[float]) -> List[int]:
     """Split num_points into integer counts proportional to weights that sum exactly to num_points."""
     w = np.asarray(weights, dtype=np.float64)
     if num_points <= 0 or w.sum() <= 0:
@@ -205,7 +205,7 @@ class Box:
 
     def sample_surface(self, num_points: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
         faces = self._faces()
-        counts = _allocate(num_points, [f[2] for f in faces])
+        counts = allocate_counts(num_points, [f[2] for f in faces])
         h = np.asarray(self.half_extents)
         points, normals = [], []
         for (axis, sign, _), count in zip(faces, counts):
@@ -282,7 +282,7 @@ class Cylinder:
 
     def sample_surface(self, num_points: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
         parts = self._parts()
-        counts = _allocate(num_points, [p[1] for p in parts])
+        counts = allocate_counts(num_points, [p[1] for p in parts])
         points, normals = [], []
         for (name, _), count in zip(parts, counts):
             if name == "side":
@@ -364,7 +364,7 @@ class Cone:
 
     def sample_surface(self, num_points: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
         parts = self._parts()
-        counts = _allocate(num_points, [p[1] for p in parts])
+        counts = allocate_counts(num_points, [p[1] for p in parts])
         points, normals = [], []
         for (name, _), count in zip(parts, counts):
             if name == "side":

@@ -44,7 +44,16 @@ from ilov3splat_ns.synthetic.ground_truth import (
     save_instance_map,
     write_instances_json,
 )
-from ilov3splat_ns.synthetic.primitives import Box, Cone, Cylinder, Primitive, Sphere, TableTop, cast_rays
+from ilov3splat_ns.synthetic.primitives import (
+    Box,
+    Cone,
+    Cylinder,
+    Primitive,
+    Sphere,
+    TableTop,
+    allocate_counts,
+    cast_rays,
+)
 
 SCENE_MARKER = "synthetic_scene.json"
 """File that marks a folder as written by this generator (only such folders are replaced by --overwrite)."""
@@ -428,9 +437,7 @@ def sample_scene_points(
     """
     num_table = int(round(num_points * table_fraction))
     object_areas = [o.primitive.area() for o in objects[1:]]
-    exact = (num_points - num_table) * np.asarray(object_areas) / max(sum(object_areas), 1e-300)
-    counts = np.floor(exact).astype(np.int64)
-    counts[np.argsort(-(exact - counts), kind="stable")[: num_points - num_table - int(counts.sum())]] += 1
+    counts = allocate_counts(num_points - num_table, object_areas)
     points, normals, index = [], [], []
     for i, (obj, count) in enumerate(zip(objects[1:], counts), start=1):
         p, nrm = obj.primitive.sample_surface(int(count), rng)
