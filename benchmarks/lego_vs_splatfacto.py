@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Dict, List
 
+from ilov3splat_ns.utils.io import atomic_write_text
+
 
 def _scalars(run_dir: Path, tag: str) -> List[float]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -94,7 +96,7 @@ def main() -> None:
             result = {"method": spec, "error": f"{error.cmd[2]} exited {error.returncode}; see its log beside --out"}
         result["extra_args"] = extra.get(spec, "")
         report["results"].append(result)
-        args.out.write_text(json.dumps(report, indent=2))  # after each method, so a stopped run keeps the rest
+        atomic_write_text(args.out, json.dumps(report, indent=2))  # after each method: a stopped run keeps the rest
     print(f"device: {report['device']}")
     print("| method | test PSNR | ms/iter | peak GPU MB | train wall s |")
     print("| --- | --- | --- | --- | --- |")

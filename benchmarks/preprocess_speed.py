@@ -31,10 +31,12 @@ from typing import Callable, Dict, List
 import numpy as np
 import torch
 
-from ilov3splat_ns.preprocess.clip_embeddings import embed_masks, embed_pyramid, grid_shape, pyramid_scales
+from ilov3splat_ns.data.caches import grid_shape
+from ilov3splat_ns.preprocess.clip_embeddings import embed_masks, embed_pyramid, pyramid_scales
 from ilov3splat_ns.preprocess.dino_features import CovarianceAccumulator, dino_grid
 from ilov3splat_ns.preprocess.models import DINO_PATCH_SIZE, TEST_MODEL, build_clip, build_dino, build_sam
 from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, generate_id_map, make_mask_generator
+from ilov3splat_ns.utils.io import atomic_write_text
 
 
 def synthetic_image(height: int, width: int, seed: int = 0) -> np.ndarray:
@@ -166,8 +168,8 @@ def main(argv=None) -> int:
         peak = "" if row["peak_gib"] is None else f"{row['peak_gib']:.2f}"
         print(f"| {row['stage']} | {row['model']} | {row['seconds']:.3f} | {peak} | {row['notes']} |")
     if args.json is not None:
-        args.json.write_text(json.dumps({"device": name, "width": args.width, "height": args.height,
-                                         "random_weights": True, "rows": rows}, indent=1))
+        atomic_write_text(args.json, json.dumps({"device": name, "width": args.width, "height": args.height,
+                                                 "random_weights": True, "rows": rows}, indent=1))
     return 0
 
 

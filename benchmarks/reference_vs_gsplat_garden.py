@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Dict
@@ -34,6 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from ilov3splat_ns.kernels.reference_rasterizer import reference_rasterization  # noqa: E402
+from ilov3splat_ns.utils.io import atomic_write_text  # noqa: E402
 
 DEFAULT_FIXTURE = REPO / ".." / "shared" / "fixtures" / "gsplat_test_garden.npz"
 OPACITY = 0.8
@@ -88,7 +87,7 @@ def time_renderer(render: Callable, scene: Dict, device: torch.device, repeats: 
             torch.cuda.reset_peak_memory_stats(device)
         _sync(device)
         t2 = time.perf_counter()
-        rgb, alpha, _ = render(params)
+        rgb, alpha, meta = render(params)
         (rgb.square().sum() + alpha.sum()).backward()
         _sync(device)
         t3 = time.perf_counter()
@@ -101,6 +100,7 @@ def time_renderer(render: Callable, scene: Dict, device: torch.device, repeats: 
         "forward_ms": statistics.median(fwd),
         "forward_backward_ms": statistics.median(total),
         "peak_memory_mb": peak_mb,
+        "visible_gaussians": int((meta["radii"] > 0).sum()),
     }, rgb.detach(), alpha.detach(), grads
 
 
@@ -171,9 +171,6 @@ def main() -> None:
             timing, rgb, alpha, grads = time_renderer(render, scene, device, args.repeats)
             entry[name] = timing
             outputs[name] = (rgb, alpha, grads)
-            with torch.no_grad():
-                _, _, meta = render(scene)
-            entry[name]["visible_gaussians"] = int((meta["radii"] > 0).sum())
         entry["mean_alpha"] = float(outputs["reference"][1].mean())
         if "gsplat" in outputs:
             (rgb_g, alpha_g, grads_g), (rgb_r, alpha_r, grads_r) = outputs["gsplat"], outputs["reference"]
@@ -191,10 +188,7 @@ def main() -> None:
 
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, prefix=args.out.name, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(results, f, indent=2)
-        os.replace(tmp, args.out)
+        atomic_write_text(args.out, json.dumps(results, indent=2))
         print(f"wrote {args.out}")
 
 
