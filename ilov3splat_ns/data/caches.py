@@ -289,6 +289,9 @@ class SemanticCache:
         self.pyramid_scales: Optional[Tuple[float, ...]] = (
             tuple(float(s) for s in self.stages["pyramid"]["scales"]) if "pyramid" in self.stages else None
         )
+        # Checked headers by (stage, stem): the data manager validates every view at setup and then opens one
+        # per training step, which should not re-read and re-check its files each time.
+        self._headers: Dict[Tuple[str, str], NpyHeader] = {}
 
     # ---- opening
 
@@ -401,6 +404,8 @@ class SemanticCache:
         return self.views[stem]
 
     def _check_header(self, stage: str, stem: str) -> NpyHeader:
+        if (stage, stem) in self._headers:
+            return self._headers[stage, stem]
         entry = self._entry(stem)
         path = self.stage_path(stage, stem)
         fix = f"rebuild with {self.rebuild_command}"
@@ -414,6 +419,7 @@ class SemanticCache:
         problem = _layout_problem(header, *expected)
         if problem:
             raise CacheError(f"{path}: {stage} of view '{stem}' {problem}; {fix}")
+        self._headers[stage, stem] = header
         return header
 
 

@@ -53,8 +53,10 @@ class LangSplatCache:
         self.level_index = LANGSPLAT_LEVELS.index(level)
         self._stems = sorted(p.name[: -len("_s.npy")] for p in self.root.glob("*_s.npy"))
         self._clip_dim: Optional[int] = None
-        # Level offsets need a pass over the lower levels' maps; computed once per view.
+        # Level offsets need a pass over the lower levels' maps; computed (and the level's ids checked) once per view.
         self._offsets: Dict[str, Tuple[int, int]] = {}
+        # Parsed headers by path: views are validated at setup and opened again every training step.
+        self._headers: Dict[Path, NpyHeader] = {}
 
     @classmethod
     def open(
@@ -115,12 +117,7 @@ class LangSplatCache:
         seg = memmap_npy(self._seg_path(stem), seg_header)
         features = memmap_npy(self._feature_path(stem), feature_header)
         offset, count = self._level_rows(stem, seg, feature_header.shape[0])
-        level_ids = np.asarray(seg[self.level_index])
-        masks = np.where(level_ids >= 0, level_ids - offset, -1).astype(np.int32)
-        if masks.size and (masks.min() < -1 or masks.max() >= count):
-            raise CacheError(f"{self._seg_path(stem)}: level '{self.level}' has ids outside its rows "
-                             f"[{offset}, {offset + count}) of {self._feature_path(stem).name}; regenerate with "
-                             f"{self.rebuild_command}")
+        masks = self._level_masks(seg, offset)
         height, width = masks.shape
         return ViewCache(
             stem=stem,
@@ -143,8 +140,11 @@ class LangSplatCache:
         return self.root / f"{stem}_f.npy"
 
     def _header(self, path: Path, stem: str) -> NpyHeader:
+        if path in self._headers:
+            return self._headers[path]
         try:
-            return read_npy_header(path)
+            self._headers[path] = read_npy_header(path)
+            return self._headers[path]
         except CacheNotFoundError:
             raise CacheNotFoundError(f"{path}: missing LangSplat file of view '{stem}'; build it with "
                                      f"{self.rebuild_command}") from None
@@ -188,5 +188,15 @@ class LangSplatCache:
                 raise CacheError(f"{self._seg_path(stem)}: level '{self.level}' spans rows [{offset}, {end}) but "
                                  f"{self._feature_path(stem).name} has {num_rows}; regenerate with "
                                  f"{self.rebuild_command}")
+            masks = self._level_masks(seg, offset)
+            if masks.size and (masks.min() < -1 or masks.max() >= end - offset):
+                raise CacheError(f"{self._seg_path(stem)}: level '{self.level}' has ids outside its rows "
+                                 f"[{offset}, {end}) of {self._feature_path(stem).name}; regenerate with "
+                                 f"{self.rebuild_command}")
             self._offsets[stem] = (offset, end - offset)
         return self._offsets[stem]
+
+    def _level_masks(self, seg: np.ndarray, offset: int) -> np.ndarray:
+        """[H, W] int32 local mask ids of the chosen level (-1 = no mask)."""
+        level_ids = np.asarray(seg[self.level_index])
+        return np.where(level_ids >= 0, level_ids - offset, -1).astype(np.int32)
