@@ -46,12 +46,11 @@ from ilov3splat_ns.preprocess.dino_features import (
 )
 from ilov3splat_ns.preprocess.models import (
     DINO_PATCH_SIZE,
-    TEST_CLIP_DIM,
-    TEST_MODEL,
     PreprocessError,
     build_clip,
     build_dino,
     build_sam,
+    clip_dim_of,
     clip_weights_name,
     dino_weights_name,
     resolve_clip_weights,
@@ -299,19 +298,6 @@ def load_image(path: Path, max_height: int) -> np.ndarray:
     except (UnidentifiedImageError, OSError, ValueError) as err:
         raise PreprocessError(f"{path}: cannot read image ({type(err).__name__}: {err}); fix or replace the file") \
             from None
-
-
-def clip_dim_of(model: str) -> int:
-    """Embedding dimension of an open_clip model from its config (no weights loaded)."""
-    if model == TEST_MODEL:
-        return TEST_CLIP_DIM
-    import open_clip
-
-    cfg = open_clip.get_model_config(model)
-    if not cfg:
-        raise PreprocessError(f"--clip-model {model!r} is not an open_clip model (e.g. ViT-B-16; see "
-                              f"open_clip.list_models())")
-    return int(cfg["embed_dim"])
 
 
 def stage_configs(config: PreprocessConfig) -> Dict[str, Dict[str, Any]]:

@@ -386,6 +386,19 @@ def _cached_clip_file(cfg: dict, cache_dir: Optional[Path]) -> Optional[Path]:
     return None
 
 
+def clip_dim_of(model: str) -> int:
+    """Embedding dimension of an open_clip model from its config (no weights loaded)."""
+    if model == TEST_MODEL:
+        return TEST_CLIP_DIM
+    import open_clip
+
+    cfg = open_clip.get_model_config(model)
+    if not cfg:
+        raise PreprocessError(f"--clip-model {model!r} is not an open_clip model (e.g. ViT-B-16; see "
+                              f"open_clip.list_models())")
+    return int(cfg["embed_dim"])
+
+
 def build_clip(
     model: str,
     pretrained: str,
@@ -403,9 +416,9 @@ def build_clip(
         if not random_weights:
             raise PreprocessError(f"--clip-model {TEST_MODEL} exists with --random-weights only (tests)")
         clip = tiny_test_clip()
+        embed_dim = TEST_CLIP_DIM
     else:
-        if model not in open_clip.list_models():
-            raise PreprocessError(f"--clip-model {model!r} is not an open_clip model (see open_clip.list_models())")
+        embed_dim = clip_dim_of(model)  # also rejects a name that is no open_clip model
         tag_cfg = open_clip.get_pretrained_cfg(model, pretrained)
         try:
             # A file path hides the tag from open_clip, so pass on what the tag implies (OpenAI weights: QuickGELU).
@@ -414,10 +427,9 @@ def build_clip(
         except Exception as err:
             raise PreprocessError(f"--clip-pretrained: cannot load {weights_path} into {model} "
                                   f"({type(err).__name__}: {_one_line(err, 120)})") from None
-    cfg = {} if random_weights or model == TEST_MODEL else open_clip.get_pretrained_cfg(model, pretrained)
+    cfg = {} if random_weights or model == TEST_MODEL else tag_cfg
     size = clip.visual.image_size
     size = int(size[0] if isinstance(size, (tuple, list)) else size)
-    embed_dim = TEST_CLIP_DIM if model == TEST_MODEL else int(open_clip.get_model_config(model)["embed_dim"])
     return ClipImageEncoder(
         model=clip.eval().to(device), image_size=size,
         mean=tuple(cfg.get("mean", OPENAI_CLIP_MEAN)), std=tuple(cfg.get("std", OPENAI_CLIP_STD)),
