@@ -90,6 +90,8 @@ class TrainedRun:
         self.pipeline = pipeline
         self.model = pipeline.model
         self.checkpoint = checkpoint
+        # Instance labels by cache key: the CLI clusters (or loads) once and then queries with the same labels.
+        self._labels: Dict[str, np.ndarray] = {}
         if getattr(self.model, "semantic_heads", None) is None or "instance_features" not in self.model.gauss_params:
             raise QueryError(
                 f"{config_path}: this run has no instance/language features (trained with --pipeline.model.semantics "
@@ -134,12 +136,15 @@ class TrainedRun:
             json.dumps({"checkpoint": _checkpoint_fingerprint(self.checkpoint), "config": asdict(config),
                         "version": INSTANCES_FORMAT_VERSION}, sort_keys=True, default=str).encode()
         ).hexdigest()  # fmt: skip
+        if key in self._labels and not rebuild:
+            return self._labels[key]
         path = self.instances_path()
         if path.exists() and not rebuild:
             try:
                 with np.load(path, allow_pickle=False) as data:
                     if str(data["key"]) == key and data["labels"].shape[0] == self.model.num_points:
-                        return data["labels"].astype(np.int64)
+                        self._labels[key] = data["labels"].astype(np.int64)
+                        return self._labels[key]
             except (OSError, ValueError, KeyError):
                 pass  # corrupt or foreign file: rebuilt below
         params = self.model.gauss_params
@@ -153,6 +158,7 @@ class TrainedRun:
         buffer = io.BytesIO()
         np.savez(buffer, labels=labels, key=np.array(key))
         atomic_write_bytes(path, buffer.getvalue())
+        self._labels[key] = labels
         return labels
 
     # ---------------------------------------------------------------------------------------------------------
