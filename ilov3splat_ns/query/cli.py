@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple
 
 import numpy as np
+import torch
 import tyro
 
 from ilov3splat_ns.query.clustering import ClusteringConfig
@@ -190,16 +191,20 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     categories = list(gt.categories)
     results = run.query(categories, _encoder(run, config.text), threshold=config.threshold,
                         clustering=config.clustering)  # fmt: skip
+    # Every category's selection in one render per view, and each view's instance map read once.
+    rendered = run.render_selection(torch.stack([result.selection.mask for result in results], dim=-1))
+    instance_maps = {stem: gt.instance_map(stem) for stem in rendered}
+    for stem, masks in rendered.items():
+        if instance_maps[stem].shape != masks.shape[:2]:
+            raise QueryError(f"instances/{stem}.png is {instance_maps[stem].shape} but the render is {masks.shape[:2]}")
     pairs: List[Dict] = []
-    for category, result in zip(categories, results):
+    for q, category in enumerate(categories):
         ids = list(gt.instances_of_category(category))
-        for stem, mask in run.render_selection(result.selection.mask).items():
-            target = np.isin(gt.instance_map(stem), ids)
-            if target.shape != mask.shape:
-                raise QueryError(f"instances/{stem}.png is {target.shape} but the render is {mask.shape}")
+        for stem, masks in rendered.items():
+            target = np.isin(instance_maps[stem], ids)
             if not target.any():
                 continue  # category not visible in this view
-            pairs.append({"view": stem, "category": category, "iou": mask_iou(mask, target)})
+            pairs.append({"view": stem, "category": category, "iou": mask_iou(masks[..., q], target)})
     scores = selection_scores([p["iou"] for p in pairs])
     per_category = {c: float(np.mean([p["iou"] for p in pairs if p["category"] == c] or [0.0])) for c in categories}
     output = {"config": str(config.load_config), "miou": scores.miou, "macc": scores.macc, "pairs": pairs,

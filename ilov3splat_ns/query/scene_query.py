@@ -230,10 +230,15 @@ class TrainedRun:
     @torch.no_grad()
     def render_selection(self, gaussian_mask: Tensor, threshold: float = 0.5) -> Dict[str, np.ndarray]:
         """Per eval view, bool [H, W]: pixels where the selected Gaussians make up at least `threshold` of the
-        accumulated opacity (the rendered silhouette of the selection)."""
-        values = gaussian_mask.to(self.model.device).float()[:, None]
-        return {stem: (self.model.render_channels(camera, values)[0][..., 0] >= threshold).cpu().numpy()
-                for stem, camera in self.eval_views()}  # fmt: skip
+        accumulated opacity (the rendered silhouette of the selection). A [N, Q] mask renders Q selections in
+        one pass per view and gives [H, W, Q]."""
+        values = gaussian_mask.to(self.model.device).float()
+        channels = values if values.ndim == 2 else values[:, None]
+        out = {}
+        for stem, camera in self.eval_views():
+            silhouette = (self.model.render_channels(camera, channels)[0] >= threshold).cpu().numpy()
+            out[stem] = silhouette if values.ndim == 2 else silhouette[..., 0]
+        return out
 
     @torch.no_grad()
     def render_instances(self, labels: np.ndarray) -> Dict[str, np.ndarray]:
