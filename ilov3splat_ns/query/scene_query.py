@@ -205,12 +205,19 @@ class TrainedRun:
         sweep = best_scale_relevancy(
             lambda scale: decoder(codes[reps], float(scale)).embedding, scales, positives, canonical, labels[reps]
         )
-        relevancy, negative_relevancy = [], []
-        for q, scale in enumerate(sweep.best_scale.tolist()):
+        # The full decode is the costly step: once per distinct chosen scale, scoring every query at that scale and
+        # the negative prompts in one relevancy call.
+        best_scales = sweep.best_scale.tolist()
+        relevancy: List[Tensor] = [None] * len(texts)  # type: ignore[list-item]
+        negative_relevancy: List[Tensor] = [None] * len(texts)  # type: ignore[list-item]
+        for scale in sorted(set(best_scales)):
+            at_scale = [q for q, s in enumerate(best_scales) if s == scale]
             embeddings = decoder(codes, float(scale)).embedding
-            relevancy.append(lerf_relevancy(embeddings, positives[q], canonical))
-            if prompts is not None:
-                negative_relevancy.append(lerf_relevancy(embeddings, prompts, canonical))
+            rows = positives[at_scale] if prompts is None else torch.cat([positives[at_scale], prompts])
+            scored = lerf_relevancy(embeddings, rows, canonical)  # [len(at_scale) (+ prompts), N]
+            for i, q in enumerate(at_scale):
+                relevancy[q] = scored[i]
+                negative_relevancy[q] = scored[len(at_scale) :]
         selections = select_instances(
             torch.stack(relevancy), labels, threshold=threshold, mode=threshold_mode,
             negative_relevancy=torch.stack(negative_relevancy) if prompts is not None else None,
