@@ -10,7 +10,6 @@ exits 1. Outputs are written atomically.
 
 from __future__ import annotations
 
-import io
 import re
 import sys
 import time
@@ -136,7 +135,7 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
     from PIL import Image
 
     from ilov3splat_ns.query.metrics import instance_segmentation_scores, labels_at_points, map_gt_points_to_gaussians
-    from ilov3splat_ns.utils.io import atomic_write_bytes
+    from ilov3splat_ns.utils.io import atomic_open
 
     run = TrainedRun.load(config.load_config)
     gt_path = config.gt or run.scene_dir / "gt_points.npz"
@@ -157,9 +156,8 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
     write_json(config.output_path or config.load_config.parent / "eval_instances.json", results)
     if config.write_renders:
         for stem, image in run.render_instances(labels).items():
-            buffer = io.BytesIO()
-            Image.fromarray(image).save(buffer, format="PNG")
-            atomic_write_bytes(config.load_config.parent / "instances" / f"{stem}.png", buffer.getvalue())
+            with atomic_open(config.load_config.parent / "instances" / f"{stem}.png") as f:
+                Image.fromarray(image).save(f, format="PNG")
     print(f"instance segmentation: mIoU {scores.miou:.4f}, mAcc@{config.iou_threshold} {scores.macc:.4f} over "
           f"{len(scores.gt_ids)} GT instances ({int(labels.max() + 1)} predicted)")  # fmt: skip
     return results

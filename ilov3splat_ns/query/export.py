@@ -11,7 +11,6 @@ x, y, z, nx, ny, nz, f_dc_0..2, f_rest_0..3K-1, opacity, scale_0..2, rot_0..3, w
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 from typing import Dict, Optional, Union
 
@@ -19,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ilov3splat_ns.utils.io import atomic_open, atomic_write_bytes
+from ilov3splat_ns.utils.io import atomic_open
 
 ArrayLike = Union[Tensor, np.ndarray]
 PathLike = Union[str, Path]
@@ -215,9 +214,8 @@ def write_mask_png(path: PathLike, mask: ArrayLike) -> None:
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ExportInputError(f"ilov3splat_ns/query/export.py: `mask` must be [H, W], got {mask.shape}.")
-    buffer = io.BytesIO()
-    Image.fromarray((mask.astype(bool).astype(np.uint8) * 255), mode="L").save(buffer, format="PNG")
-    atomic_write_bytes(path, buffer.getvalue())
+    with atomic_open(path) as f:
+        Image.fromarray((mask.astype(bool).astype(np.uint8) * 255), mode="L").save(f, format="PNG")
 
 
 def instance_colors(labels: ArrayLike) -> ArrayLike:

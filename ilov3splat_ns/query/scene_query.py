@@ -32,7 +32,7 @@ from ilov3splat_ns.query.relevancy import (
     representative_indices,
     select_instances,
 )
-from ilov3splat_ns.utils.io import atomic_write_bytes
+from ilov3splat_ns.utils.io import atomic_write_bytes, atomic_write_text
 
 INSTANCES_FORMAT_VERSION = 1
 
@@ -280,5 +280,5 @@ class TrainedRun:
 
 def write_json(path: Path, data: Dict) -> None:
     """Atomic, indented JSON."""
-    atomic_write_bytes(path, (json.dumps(data, indent=2) + "\n").encode("utf8"))
+    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 

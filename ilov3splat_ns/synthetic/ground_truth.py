@@ -23,7 +23,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 from PIL import Image
 
-from ilov3splat_ns.utils.io import atomic_write_bytes
+from ilov3splat_ns.utils.io import atomic_open, atomic_write_bytes, atomic_write_text
 
 GROUND_TRUTH_VERSION = 1
 INSTANCES_JSON = "instances.json"
@@ -95,9 +95,8 @@ def save_instance_map(path: Path, instance_map: np.ndarray) -> None:
                                f"{instance_map.shape}")
     if instance_map.size and (instance_map.min() < 0 or instance_map.max() > MAX_INSTANCE_ID):
         raise GroundTruthError(f"{path}: instance ids must lie in 0..{MAX_INSTANCE_ID}")
-    buffer = io.BytesIO()
-    Image.fromarray(instance_map.astype(np.uint16)).save(buffer, format="PNG")
-    atomic_write_bytes(path, buffer.getvalue())
+    with atomic_open(path) as f:
+        Image.fromarray(instance_map.astype(np.uint16)).save(f, format="PNG")
 
 
 def load_instance_map(path: Path) -> np.ndarray:
@@ -160,7 +159,7 @@ def write_instances_json(
             entry.update({k: v for k, v in instance_extra[i].items() if k != "category"})
         instances[str(i)] = entry
     document = {"version": GROUND_TRUTH_VERSION, "categories": list(categories), "instances": instances}
-    atomic_write_bytes(path, (json.dumps(document, indent=2) + "\n").encode("utf-8"))
+    atomic_write_text(path, json.dumps(document, indent=2) + "\n")
 
 
 def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
