@@ -84,6 +84,15 @@ def _meridian(points: np.ndarray, base_center) -> np.ndarray:
     return np.stack([np.hypot(p[:, 0], p[:, 1]), p[:, 2]], axis=-1)
 
 
+def _disk_hit(o: np.ndarray, d: np.ndarray, z: float, radius: float, normal_z: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Ray parameter [n] (NaN on a miss) and normals [n, 3] (0, 0, normal_z) of rays o + t d [n, 3] against the
+    horizontal disk of the given radius centred on the z axis at height z (callers silence numpy's errors)."""
+    t = (z - o[:, 2]) / d[:, 2]
+    p = o + np.nan_to_num(t, posinf=0.0, neginf=0.0)[:, None] * d
+    t = np.where(p[:, 0] ** 2 + p[:, 1] ** 2 <= radius**2, t, np.nan)
+    return t, np.tile([0.0, 0.0, normal_z], (len(o), 1))
+
+
 def _disk_cap(num: int, rng: np.random.Generator, radius: float, z: float, up: bool) -> Tuple[np.ndarray, np.ndarray]:
     """Uniform points [num, 3] on the horizontal disk of the given radius at height z (relative to the solid's
     base centre), and their normals [num, 3] (+z when ``up``, else -z)."""
@@ -248,10 +257,7 @@ class Cylinder:
                 side_normals = np.stack([p[:, 0], p[:, 1], np.zeros(n)], axis=-1) / self.radius
                 candidates.append((t_side, side_normals))
             for z_cap, normal_z in ((self.height, 1.0), (0.0, -1.0)):
-                t_cap = (z_cap - o[:, 2]) / d[:, 2]
-                p = o + np.nan_to_num(t_cap, posinf=0.0, neginf=0.0)[:, None] * d
-                t_cap = np.where(p[:, 0] ** 2 + p[:, 1] ** 2 <= self.radius**2, t_cap, np.nan)
-                candidates.append((t_cap, np.tile([0.0, 0.0, normal_z], (n, 1))))
+                candidates.append(_disk_hit(o, d, z_cap, self.radius, normal_z))
         return _first_valid(candidates, n)
 
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
@@ -336,10 +342,7 @@ class Cone:
                 t_side = np.where((z >= -self.height) & (z <= 0.0), t_side, np.nan)
                 p = o + np.nan_to_num(t_side)[:, None] * d
                 candidates.append((t_side, self._side_normals(p)))
-            t_base = (-self.height - o[:, 2]) / d[:, 2]
-            p = o + np.nan_to_num(t_base, posinf=0.0, neginf=0.0)[:, None] * d
-            t_base = np.where(p[:, 0] ** 2 + p[:, 1] ** 2 <= self.radius**2, t_base, np.nan)
-            candidates.append((t_base, np.tile([0.0, 0.0, -1.0], (n, 1))))
+            candidates.append(_disk_hit(o, d, -self.height, self.radius, -1.0))
         return _first_valid(candidates, n)
 
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
