@@ -454,6 +454,11 @@ def _layout_problem(header: NpyHeader, shape: Sequence[Optional[int]], dtypes: S
     return ""
 
 
+def _valid_pyramid_scales(scales: Sequence[float]) -> bool:
+    """Pyramid tile scales must be a non-empty, strictly increasing list in (0, 1]."""
+    return bool(scales) and all(0 < s <= 1 for s in scales) and all(b > a for a, b in zip(scales, scales[1:]))
+
+
 def _validate_manifest(manifest: Any, path: Path, scene_dir: Path) -> None:
     def fail(problem: str, producer: Optional[str] = None) -> None:
         raise CacheError(f"{path}: {problem}; rebuild with {build_command(scene_dir, producer)}")
@@ -483,8 +488,8 @@ def _validate_manifest(manifest: Any, path: Path, scene_dir: Path) -> None:
             fail(f"stage '{stage}' needs a 'config' and a 'config_hash'", producer)
     if "pyramid" in stages:
         scales = stages["pyramid"].get("scales")
-        if (not isinstance(scales, list) or not scales or not all(isinstance(s, (int, float)) for s in scales)
-                or any(not 0 < s <= 1 for s in scales) or any(b <= a for a, b in zip(scales, scales[1:]))):
+        if (not isinstance(scales, list) or not all(isinstance(s, (int, float)) for s in scales)
+                or not _valid_pyramid_scales(scales)):
             fail("pyramid 'scales' must be a non-empty increasing list in (0, 1]", producer)
     views = manifest.get("views")
     if not isinstance(views, dict):
@@ -559,7 +564,7 @@ class CacheWriter:
         self.pyramid_scales: Optional[Tuple[float, ...]] = None
         if "pyramid" in self.stage_configs:
             scales = [float(s) for s in self.stage_configs["pyramid"].get("scales", [])]
-            if not scales or any(not 0 < s <= 1 for s in scales) or any(b <= a for a, b in zip(scales, scales[1:])):
+            if not _valid_pyramid_scales(scales):
                 raise CacheError(f"pyramid config needs 'scales': an increasing list in (0, 1], got {scales}")
             self.pyramid_scales = tuple(scales)
 
@@ -692,8 +697,8 @@ class CacheWriter:
 
         views: Dict[str, Dict[str, Any]] = {}
         for stem in stems:
-            masks_header = read_npy_header(self.root / "masks" / f"{stem}.npy")
-            clip_header = read_npy_header(self.root / "clip" / f"{stem}.npy")
+            headers = {stage: read_npy_header(self.root / stage / f"{stem}.npy") for stage in self.stage_configs}
+            masks_header, clip_header = headers["masks"], headers["clip"]
             entry = {"height": masks_header.shape[0], "width": masks_header.shape[1],
                      "num_masks": clip_header.shape[0]}
             # Extras of a view kept from an earlier run (its masks not rewritten now) come from the old manifest.
@@ -703,8 +708,7 @@ class CacheWriter:
                 {k: v for k, v in previous.items() if k not in entry} if isinstance(previous, dict) else {}
             )
             entry.update({k: v for k, v in extras.items() if k not in entry})
-            for stage in self.stage_configs:
-                header = read_npy_header(self.root / stage / f"{stem}.npy")
+            for stage, header in headers.items():
                 shape, dtypes = expected_stage_layout(stage, entry, self.clip_dim, self.dino_dim, self.pyramid_scales)
                 problem = _layout_problem(header, shape, dtypes)
                 if problem:
