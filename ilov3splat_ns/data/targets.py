@@ -75,11 +75,15 @@ def bilinear_gather(features: np.ndarray, uv: np.ndarray, device: Union[torch.de
     Only the rows of the four corners of each pixel are read.
     """
     h, w, channels = features.shape
+    flat = features.reshape(h * w, channels)
+    return _weighted_rows(flat, [(y * w + x, wt) for y, x, wt in _bilinear_terms(uv, h, w)], device)
+
+
+def _bilinear_terms(uv: np.ndarray, h: int, w: int):
+    """The four (row y [P], column x [P], weight [P]) corners of bilinear interpolation on an [h, w] grid."""
     x0, x1, tx = bilinear_corners(uv[:, 0], w)
     y0, y1, ty = bilinear_corners(uv[:, 1], h)
-    flat = features.reshape(h * w, channels)
-    corners = [(y0, x0, (1 - ty) * (1 - tx)), (y0, x1, (1 - ty) * tx), (y1, x0, ty * (1 - tx)), (y1, x1, ty * tx)]
-    return _weighted_rows(flat, [(y * w + x, wt) for y, x, wt in corners], device)
+    return [(y0, x0, (1 - ty) * (1 - tx)), (y0, x1, (1 - ty) * tx), (y1, x0, ty * (1 - tx)), (y1, x1, ty * tx)]
 
 
 def _weighted_rows(flat: np.ndarray, terms, device: Union[torch.device, str]) -> Tensor:
@@ -111,9 +115,7 @@ def pyramid_tile_embedding(
     num_scales, gh, gw, dim = pyramid.shape
     num_pixels = uv.shape[0]
     flat = pyramid.reshape(num_scales * gh * gw, dim)
-    x0, x1, tx = bilinear_corners(uv[:, 0], gw)
-    y0, y1, ty = bilinear_corners(uv[:, 1], gh)
-    spatial = [(y0, x0, (1 - ty) * (1 - tx)), (y0, x1, (1 - ty) * tx), (y1, x0, ty * (1 - tx)), (y1, x1, ty * tx)]
+    spatial = _bilinear_terms(uv, gh, gw)
 
     def at_scale(s_index: np.ndarray, s_weight: np.ndarray):
         return [((s_index * gh + y) * gw + x, s_weight * wt) for y, x, wt in spatial]
