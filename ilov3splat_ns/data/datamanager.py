@@ -31,7 +31,13 @@ from ilov3splat_ns.data.caches import (
     build_command,
 )
 from ilov3splat_ns.data.langsplat import LANGSPLAT_DIR_NAME, LangSplatCache
-from ilov3splat_ns.data.targets import DEFAULT_MASK_WEIGHT, SampledTargets, pixel_centers_uv, sample_view_targets
+from ilov3splat_ns.data.targets import (
+    DEFAULT_MASK_WEIGHT,
+    SampledTargets,
+    nearest_indices,
+    pixel_centers_uv,
+    sample_view_targets,
+)
 
 
 def open_semantic_source(
@@ -86,10 +92,9 @@ class ViewSemantics:
     @cached_property
     def mask_ids(self) -> Tensor:
         """[H, W] int64 local mask id per image pixel, -1 = no mask (nearest cache cell of each pixel centre)."""
-        rows = np.clip(((np.arange(self.image_height) + 0.5) * self.view.height / self.image_height).astype(np.int64),
-                       0, self.view.height - 1)
-        cols = np.clip(((np.arange(self.image_width) + 0.5) * self.view.width / self.image_width).astype(np.int64),
-                       0, self.view.width - 1)
+        # the nearest-cell rule of sample_view_targets, at every pixel centre
+        rows = nearest_indices((np.arange(self.image_height) + 0.5) / self.image_height, self.view.height)
+        cols = nearest_indices((np.arange(self.image_width) + 0.5) / self.image_width, self.view.width)
         ids = np.asarray(self.view.masks[rows][:, cols]).astype(np.int64)
         if ids.size and (ids.max() >= self.num_masks or ids.min() < -1):
             bad = int(ids.max()) if ids.max() >= self.num_masks else int(ids.min())
