@@ -29,6 +29,7 @@ from ilov3splat_ns.data.oracle import (
     category_embedding,
     entrypoint,
     instance_feature,
+    oracle_view_arrays,
 )
 from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
 
@@ -373,6 +374,15 @@ def test_oracle_background_mask(tmp_path):
         np.testing.assert_array_equal(masks == k, instance_map == 0)
         np.testing.assert_allclose(view.clip[k].astype(np.float32), background, atol=1e-3)
         assert float(np.abs(view.clip[:k].astype(np.float32) @ background).max()) < 0.5
+
+
+def test_oracle_view_without_instances_has_no_targets(tmp_path):
+    # A view that sees only background: no masks, and no tile embedding anywhere in the pyramid.
+    config = OracleCacheConfig(data=tmp_path, clip_dim=32, dino_dim=8)
+    out = oracle_view_arrays(np.zeros((24, 32), np.int64), {}, config)
+    assert (out["masks"] == -1).all() and out["clip"].shape == (0, 32) and out["instance_ids"] == []
+    assert out["pyramid"].shape[0] == len(config.pyramid_scales) and not out["pyramid"].any()
+    assert out["dino"].shape[-1] == 8 and np.isfinite(out["dino"]).all()
 
 
 def test_oracle_masks_and_embeddings(oracle_scene):

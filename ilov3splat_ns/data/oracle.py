@@ -165,14 +165,18 @@ class OracleTextEncoder:
 # Per-view arrays
 
 
-def _box_counts(label_map: np.ndarray, labels: Sequence[int], y0, y1, x0, x1) -> np.ndarray:
-    """Pixels of each label inside each box [y0, y1) × [x0, x1): [len(labels), *box shape] float64."""
-    counts = []
+def _box_counts(label_map: np.ndarray, labels: Sequence[int], box_sets: Sequence[Tuple]) -> List[np.ndarray]:
+    """Pixels of each label inside each box [y0, y1) × [x0, x1), for each (y0, y1, x0, x1) box set:
+    [len(labels), *box shape] float64 per set. One integral image per label serves every set (and only one is
+    held at a time)."""
+    counts: List[List[np.ndarray]] = [[] for _ in box_sets]
     for label in labels:
         integral = np.zeros((label_map.shape[0] + 1, label_map.shape[1] + 1), dtype=np.int64)
         integral[1:, 1:] = np.cumsum(np.cumsum(label_map == label, axis=0), axis=1)
-        counts.append(integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0])
-    return np.asarray(counts, dtype=np.float64)
+        for per_set, (y0, y1, x0, x1) in zip(counts, box_sets):
+            per_set.append(integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0])
+    return [np.asarray(per_set, dtype=np.float64).reshape(len(labels), *np.broadcast(y0, x0).shape)
+            for per_set, (y0, _, x0, _) in zip(counts, box_sets)]
 
 
 def _tile_bounds(centres: np.ndarray, side: float, size: int) -> Tuple[np.ndarray, np.ndarray]:
@@ -218,11 +222,13 @@ def oracle_view_arrays(
         cx = (np.arange(gw) + 0.5) * width / gw
         cy = (np.arange(gh) + 0.5) * height / gh
         pyramid = np.zeros((len(config.pyramid_scales), gh, gw, config.clip_dim), dtype=np.float32)
-        for s, scale in enumerate(config.pyramid_scales):
+        box_sets = []
+        for scale in config.pyramid_scales:
             side = scale * height  # LERF: tile side = tile_ratio × image height
             x0, x1 = _tile_bounds(cx, side, width)
             y0, y1 = _tile_bounds(cy, side, height)
-            counts = _box_counts(instance_map, instance_ids, y0[:, None], y1[:, None], x0[None, :], x1[None, :])
+            box_sets.append((y0[:, None], y1[:, None], x0[None, :], x1[None, :]))
+        for s, counts in enumerate(_box_counts(instance_map, instance_ids, box_sets)):
             summed = np.einsum("kij,kd->ijd", counts, clip.astype(np.float64))  # [gh, gw, D]
             norm = np.linalg.norm(summed, axis=-1, keepdims=True)
             pyramid[s] = np.where(norm > 1e-9, summed / np.maximum(norm, 1e-12), 0.0)
@@ -233,8 +239,8 @@ def oracle_view_arrays(
         y_edges = (np.arange(h + 1) * height) // h
         x_edges = (np.arange(w + 1) * width) // w
         all_ids = [0] + instance_ids
-        counts = _box_counts(instance_map, all_ids, y_edges[:-1, None], y_edges[1:, None], x_edges[None, :-1],
-                             x_edges[None, 1:])
+        counts = _box_counts(instance_map, all_ids, [(y_edges[:-1, None], y_edges[1:, None], x_edges[None, :-1],
+                                                      x_edges[None, 1:])])[0]
         fractions = counts / counts.sum(axis=0, keepdims=True)
         vectors = np.stack([instance_feature(i, config.dino_dim, config.seed) for i in all_ids])  # [K+1, Dd]
         features = np.einsum("kij,kd->ijd", fractions, vectors.astype(np.float64))
