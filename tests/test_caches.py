@@ -478,6 +478,18 @@ def test_oracle_requires_ground_truth_for_every_frame(tmp_path):
         build_oracle_cache(OracleCacheConfig(data=tmp_path, clip_dim=8))
 
 
+def test_oracle_rejects_frames_with_the_same_stem(tmp_path):
+    write_ground_truth_scene(tmp_path)
+    transforms = json.loads((tmp_path / "transforms.json").read_text())
+    first = transforms["frames"][0]["file_path"]
+    transforms["frames"][1]["file_path"] = str(Path(first).with_suffix(".jpg"))
+    (tmp_path / "transforms.json").write_text(json.dumps(transforms))
+    stem = Path(first).stem
+    with pytest.raises(CacheError, match=f"transforms.json: frames share the file name \\(stem '{stem}'\\)"):
+        build_oracle_cache(OracleCacheConfig(data=tmp_path, clip_dim=8))
+    assert not (tmp_path / "ilov3splat_cache" / "manifest.json").exists()
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Targets at pixels
 

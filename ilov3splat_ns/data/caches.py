@@ -125,6 +125,20 @@ def check_stem(stem: str) -> str:
     return stem
 
 
+def transforms_frame_paths(scene_dir: Path) -> Optional[List[Path]]:
+    """Image paths of the frames of SCENE/transforms.json in order, as written there (None without the file).
+
+    Raises CacheError naming the file when its frames' ``file_path`` cannot be read."""
+    transforms = Path(scene_dir) / "transforms.json"
+    if not transforms.is_file():
+        return None
+    try:
+        frames = json.loads(transforms.read_text(encoding="utf8"))["frames"]
+        return [Path(scene_dir) / frame["file_path"] for frame in frames]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+        raise CacheError(f"{transforms}: cannot read the frames' file_path ({type(err).__name__}: {err})") from None
+
+
 # --------------------------------------------------------------------------------------------------------------
 # .npy helpers
 

@@ -14,7 +14,6 @@ embedding, so text queries can be answered exactly; the cache is marked `"produc
 from __future__ import annotations
 
 import hashlib
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from ilov3splat_ns.data.caches import (
     CacheWriter,
     SemanticCache,
     TextEncoder,
+    transforms_frame_paths,
 )
 
 __all__ = [
@@ -259,14 +259,14 @@ def oracle_view_arrays(
 
 def _scene_stems(scene_dir: Path, instance_map_paths: Mapping[str, Path]) -> List[str]:
     """The views of the scene: transforms.json's frames if present, else every instance map."""
-    transforms = scene_dir / "transforms.json"
-    if not transforms.is_file():
+    frame_paths = transforms_frame_paths(scene_dir)
+    if frame_paths is None:
         return sorted(instance_map_paths)
-    try:
-        frames = json.loads(transforms.read_text(encoding="utf8"))["frames"]
-        stems = [Path(frame["file_path"]).stem for frame in frames]
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise CacheError(f"{transforms}: cannot read the frames' file_path ({err!r})") from None
+    stems = [path.stem for path in frame_paths]
+    duplicated = sorted({stem for stem in stems if stems.count(stem) > 1})
+    if duplicated:
+        raise CacheError(f"{scene_dir / 'transforms.json'}: frames share the file name (stem '{duplicated[0]}'); "
+                         f"views are keyed by file name without extension, rename one")
     missing = [s for s in stems if s not in instance_map_paths]
     if missing:
         raise CacheError(f"{scene_dir / 'instances' / (missing[0] + '.png')}: no instance map for view "

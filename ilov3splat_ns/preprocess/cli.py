@@ -12,7 +12,6 @@ images / masks / features are in memory (the scene PCA holds a C×C covariance).
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 import warnings
@@ -30,6 +29,7 @@ from ilov3splat_ns.data.caches import (
     SemanticCache,
     check_stem,
     grid_shape,
+    transforms_frame_paths,
 )
 from ilov3splat_ns.preprocess.clip_embeddings import (
     BACKGROUNDS,
@@ -233,16 +233,13 @@ def scene_views(scene_dir: Path) -> List[Tuple[str, Path]]:
     if not scene_dir.is_dir():
         raise PreprocessError(f"--data {scene_dir}: no such folder; pass a scene folder with transforms.json or "
                               f"images/")
-    transforms = scene_dir / "transforms.json"
-    if transforms.is_file():
-        try:
-            frames = json.loads(transforms.read_text(encoding="utf8"))["frames"]
-            paths = [scene_dir / frame["file_path"] for frame in frames]
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
-            raise PreprocessError(f"{transforms}: cannot read the frames' file_path ({type(err).__name__}: {err})") \
-                from None
-        paths = [_with_extension(p) for p in paths]
-        where = str(transforms)
+    try:
+        frame_paths = transforms_frame_paths(scene_dir)
+    except CacheError as err:
+        raise PreprocessError(str(err)) from None
+    if frame_paths is not None:
+        paths = [_with_extension(p) for p in frame_paths]
+        where = str(scene_dir / "transforms.json")
     elif (scene_dir / "images").is_dir():
         paths = sorted(p for p in (scene_dir / "images").iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
         where = str(scene_dir / "images")
