@@ -494,9 +494,8 @@ class HashGridEncoding(nn.Module):
 
     def __init__(self, config: HashGridConfig) -> None:
         super().__init__()
-        config.validate()
         self.config = config
-        self.levels = grid_levels(config)
+        self.levels = grid_levels(config)  # validates the config
         self.features_per_level = config.features_per_level
         self.n_params = tcnn_n_params(config)
         self.params = nn.Parameter(torch.empty(self.n_params, dtype=torch.float32))

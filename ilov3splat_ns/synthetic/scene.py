@@ -491,8 +491,8 @@ def _primitive_record(prim: Primitive) -> Dict[str, object]:
     return {"type": type(prim).__name__, **asdict(prim)}
 
 
-def _write_scene(config: SyntheticSceneConfig, folder: Path) -> Dict[str, object]:
-    """Write every file of the scene into an existing empty folder; returns a summary."""
+def _write_scene(config: SyntheticSceneConfig, folder: Path) -> None:
+    """Write every file of the scene into an existing empty folder (summarize_scene reads it back)."""
     objects = build_layout(config)
     cameras = make_cameras(config)
     (folder / IMAGE_DIR).mkdir()
@@ -557,7 +557,6 @@ def _write_scene(config: SyntheticSceneConfig, folder: Path) -> Dict[str, object
         ],
     }
     (folder / SCENE_MARKER).write_text(json.dumps(marker, indent=2) + "\n", encoding="utf-8")
-    return {"views": len(cameras), "instances": len(instance_objects), "categories": categories}
 
 
 def generate_scene(config: SyntheticSceneConfig, output_dir: Path, overwrite: bool = False) -> Path:
