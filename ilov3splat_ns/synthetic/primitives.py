@@ -228,8 +228,29 @@ class Box:
         return np.concatenate(points) @ rot.T + np.asarray(self.center), np.concatenate(normals) @ rot.T
 
 
+class _SurfaceOfParts:
+    """Area and surface sampling of a solid made of named parts (side, caps): subclasses give ``_parts()``, the
+    (name, area) of each, and ``_sample_part(name, count, rng)``, world points [count, 3] and normals on one."""
+
+    def _parts(self) -> List[Tuple[str, float]]:
+        raise NotImplementedError
+
+    def _sample_part(self, name: str, count: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def area(self) -> float:
+        return float(sum(part_area for _, part_area in self._parts()))
+
+    def sample_surface(self, num_points: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+        """Points spread over the parts in proportion to their areas, uniform on each."""
+        parts = self._parts()
+        counts = allocate_counts(num_points, [part_area for _, part_area in parts])
+        samples = [self._sample_part(name, count, rng) for (name, _), count in zip(parts, counts)]
+        return np.concatenate([p for p, _ in samples]), np.concatenate([n for _, n in samples])
+
+
 @dataclass(frozen=True)
-class Cylinder:
+class Cylinder(_SurfaceOfParts):
     """Capped cylinder with a vertical axis: base centre (x, y, z_bottom), radius and height."""
 
     base_center: Tuple[float, float, float]
@@ -283,29 +304,20 @@ class Cylinder:
             parts.append(("bottom", cap))
         return parts
 
-    def area(self) -> float:
-        return float(sum(p[1] for p in self._parts()))
-
-    def sample_surface(self, num_points: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
-        parts = self._parts()
-        counts = allocate_counts(num_points, [p[1] for p in parts])
-        points, normals = [], []
-        for (name, _), count in zip(parts, counts):
-            if name == "side":
-                phi = 2.0 * math.pi * rng.random(count)
-                z = self.height * rng.random(count)
-                nrm = np.stack([np.cos(phi), np.sin(phi), np.zeros(count)], axis=-1)
-                p = np.concatenate([self.radius * nrm[:, :2], z[:, None]], axis=-1)
-            else:
-                top = name == "top"
-                p, nrm = _disk_cap(count, rng, self.radius, self.height if top else 0.0, up=top)
-            points.append(p)
-            normals.append(nrm)
-        return np.concatenate(points) + np.asarray(self.base_center), np.concatenate(normals)
+    def _sample_part(self, name: str, count: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+        if name == "side":
+            phi = 2.0 * math.pi * rng.random(count)
+            z = self.height * rng.random(count)
+            nrm = np.stack([np.cos(phi), np.sin(phi), np.zeros(count)], axis=-1)
+            p = np.concatenate([self.radius * nrm[:, :2], z[:, None]], axis=-1)
+        else:
+            top = name == "top"
+            p, nrm = _disk_cap(count, rng, self.radius, self.height if top else 0.0, up=top)
+        return p + np.asarray(self.base_center), nrm
 
 
 @dataclass(frozen=True)
-class Cone:
+class Cone(_SurfaceOfParts):
     """Upright capped cone: base centre (x, y, z_bottom), base radius and height (apex above the base centre)."""
 
     base_center: Tuple[float, float, float]
@@ -362,28 +374,15 @@ class Cone:
             parts.append(("bottom", math.pi * self.radius**2))
         return parts
 
-    def area(self) -> float:
-        return float(sum(p[1] for p in self._parts()))
-
-    def sample_surface(self, num_points: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
-        parts = self._parts()
-        counts = allocate_counts(num_points, [p[1] for p in parts])
-        points, normals = [], []
-        for (name, _), count in zip(parts, counts):
-            if name == "side":
-                # Area element grows linearly with the distance from the apex: s = sqrt(u) is uniform by area.
-                s = np.sqrt(rng.random(count))
-                phi = 2.0 * math.pi * rng.random(count)
-                p_apex = np.stack(
-                    [s * self.radius * np.cos(phi), s * self.radius * np.sin(phi), -s * self.height], axis=-1
-                )
-                points.append(p_apex + self._apex())
-                normals.append(self._side_normals(p_apex))
-            else:
-                p, nrm = _disk_cap(count, rng, self.radius, 0.0, up=False)
-                points.append(p + np.asarray(self.base_center))
-                normals.append(nrm)
-        return np.concatenate(points), np.concatenate(normals)
+    def _sample_part(self, name: str, count: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+        if name == "side":
+            # Area element grows linearly with the distance from the apex: s = sqrt(u) is uniform by area.
+            s = np.sqrt(rng.random(count))
+            phi = 2.0 * math.pi * rng.random(count)
+            p_apex = np.stack([s * self.radius * np.cos(phi), s * self.radius * np.sin(phi), -s * self.height], axis=-1)
+            return p_apex + self._apex(), self._side_normals(p_apex)
+        p, nrm = _disk_cap(count, rng, self.radius, 0.0, up=False)
+        return p + np.asarray(self.base_center), nrm
 
 
 @dataclass(frozen=True)
