@@ -13,7 +13,8 @@ import time
 
 import torch
 
-from ilov3splat_ns.kernels.hash_grid import MultiGridConfig, MultiGridEncoding, tcnn_available
+from ilov3splat_ns.fields.encoding import MultiGridConfig, MultiGridEncoding
+from ilov3splat_ns.kernels.hash_grid import tcnn_available
 
 
 def time_fwd_bwd(encoding: MultiGridEncoding, x: torch.Tensor, repeats: int) -> float:

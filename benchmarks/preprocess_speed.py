@@ -31,10 +31,11 @@ from typing import Callable, Dict, List
 import numpy as np
 import torch
 
-from ilov3splat_ns.data.caches import grid_shape
+from ilov3splat_ns.formats.cache import grid_shape
 from ilov3splat_ns.preprocess.clip_embeddings import embed_masks, embed_pyramid, pyramid_scales
 from ilov3splat_ns.preprocess.dino_features import CovarianceAccumulator, dino_grid
-from ilov3splat_ns.preprocess.models import DINO_PATCH_SIZE, TEST_MODEL, build_clip, build_dino, build_sam
+from ilov3splat_ns.encoders.clip import build_clip
+from ilov3splat_ns.preprocess.models import DINO_PATCH_SIZE, build_dino, build_sam
 from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, generate_id_map, make_mask_generator
 from ilov3splat_ns.utils.io import atomic_write_text
 
@@ -104,7 +105,12 @@ def main(argv=None) -> int:
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.tiny:
-        args.sam_models, args.clip_model, args.dino_model = [TEST_MODEL], TEST_MODEL, TEST_MODEL
+        # the tests' few-layer models (tests/tiny_models.py), registered under "tiny-test"
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+        from tiny_models import TINY, register
+
+        register()
+        args.sam_models, args.clip_model, args.dino_model = [TINY], TINY, TINY
         args.width, args.height, args.points_per_side, args.crop_n_layers = 128, 96, 8, 0
         args.num_masks, args.num_scales, args.grid_long_side, args.dino_short_side = 10, 3, 8, 112
         args.repeats = min(args.repeats, 2)

@@ -19,7 +19,8 @@ from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ilov3splat_ns.data.caches import CacheWriter  # noqa: E402
+from ilov3splat_ns.encoders.base import TextEncoderSpec  # noqa: E402
+from ilov3splat_ns.formats.cache import CacheWriter  # noqa: E402
 
 
 def image_paths(scene: Path) -> list:
@@ -44,8 +45,9 @@ def main() -> None:
     scales = np.linspace(0.05, 0.5, args.scales).tolist()
     stages = {"masks": {"random": args.masks}, "clip": {}, "pyramid": {"scales": scales, "grid": [24, 24]},
               "dino": {"stride": 8}}  # fmt: skip
-    writer = CacheWriter(args.data, "random-benchmark", stages, synthetic=True, clip_dim=args.clip_dim,
-                         dino_dim=args.dino_dim)  # fmt: skip
+    # Random embeddings match no text encoder; a random-weights CLIP spec keeps the manifest well-formed.
+    text_encoder = TextEncoderSpec("clip", args.clip_dim, "random-benchmark", random_weights_seed=0)
+    writer = CacheWriter(args.data, "random-benchmark", stages, text_encoder, synthetic=True, dino_dim=args.dino_dim)
     paths = image_paths(args.data)
     for path in paths:
         width, height = Image.open(path).size

@@ -30,9 +30,10 @@ from typing import Dict, List
 
 import tyro
 
-from ilov3splat_ns.data.caches import CacheError, SemanticCache
-from ilov3splat_ns.data.oracle import OracleCacheConfig, build_oracle_cache
+from ilov3splat_ns.formats.cache import CacheError, SemanticCache
+from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
+from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import atomic_write_text
 
 
@@ -180,7 +181,7 @@ def run_demo(config: DemoConfig) -> Dict:
 
 
 def entrypoint() -> None:
-    run_demo(tyro.cli(DemoConfig))
+    run_cli(run_demo, DemoConfig)
 
 
 if __name__ == "__main__":

@@ -6,9 +6,6 @@ method discovery is circular).
 
 from __future__ import annotations
 
-import os
-import sys
-
 import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -79,25 +76,6 @@ def ilov3splat_trainer_config() -> TrainerConfig:
         vis="viewer",
     )
 
-
-def _one_line_errors(exc_type, exc, tb) -> None:
-    """Our own input errors (bad cache, wrong flag) end `ns-train`/`ns-eval` with one line, not a traceback.
-
-    Installed when nerfstudio discovers this method, so it is active in nerfstudio's CLIs; other exceptions, and
-    ours with ILOV3SPLAT_TRACEBACK=1, keep the usual traceback.
-    """
-    if (
-        isinstance(exc, ValueError)
-        and type(exc).__module__.startswith("ilov3splat_ns")
-        and not os.environ.get("ILOV3SPLAT_TRACEBACK")
-    ):
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(1)
-    _previous_excepthook(exc_type, exc, tb)
-
-
-_previous_excepthook = sys.excepthook
-sys.excepthook = _one_line_errors
 
 ilov3splat_method = MethodSpecification(
     config=ilov3splat_trainer_config(),

@@ -17,10 +17,13 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from ilov3splat_ns.data.targets import pixel_centers_uv
+from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
 from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics
 from ilov3splat_ns.losses import SemanticLossSchedule
+from ilov3splat_ns.utils.cli import nerfstudio_boundary
+from ilov3splat_ns.errors import Ilov3SplatError
 
 # torchvision's AlexNet checkpoint that torchmetrics' LPIPS downloads when it is constructed.
 _LPIPS_ALEXNET_CHECKPOINT = "alexnet-owt-7be5be79.pth"
@@ -31,7 +34,7 @@ def lpips_weights_available() -> bool:
     return os.path.exists(os.path.join(torch.hub.get_dir(), "checkpoints", _LPIPS_ALEXNET_CHECKPOINT))
 
 
-class SemanticConfigError(ValueError):
+class SemanticConfigError(Ilov3SplatError):
     """The model's semantic settings do not fit the scene's semantic cache."""
 
 
@@ -68,14 +71,14 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     """Train the language, instance and DINO heads where the data manager supplies semantics (off: RGB only)."""
     language_field: LanguageFieldConfig = field(default_factory=LanguageFieldConfig)
     """Hash grid at the Gaussian means and its compact, rasterised code."""
-    clip_dim: int = 512
-    """D_CLIP of the cached embeddings (and of the text encoder used at query time)."""
+    clip_dim: Optional[int] = None
+    """D_CLIP of the language head; default: the semantic cache's (set it only to insist on a width)."""
     instance_dim: int = 8
     """Width of the per-Gaussian instance feature (METHOD.md: 8)."""
     dino_code_dim: int = 8
     """Width of the per-Gaussian feature decoded to the DINO map."""
-    dino_dim: int = 16
-    """Width of the cached DINO features (authors' settings: PCA to 16)."""
+    dino_dim: Optional[int] = None
+    """Width of the DINO head; default: the semantic cache's (authors' settings: PCA to 16)."""
     decoder_hidden_dim: int = 256
     """Hidden width of the per-pixel language decoder (authors' settings: 256)."""
     decoder_hidden_layers: int = 3
@@ -127,13 +130,35 @@ class Ilov3SplatModel(SplatfactoModel):
             self.seed_points = (self.seed_points[0], seed_colors)
             self._init_colors_from_seed(seed_colors)
         self.info: Dict = {}
-        # Set by the data manager callback: whether any view has semantic supervision.
-        self.semantic_supervision = False
+        # What the data manager's semantic cache recorded (nerfstudio hands the dataset metadata to the model);
+        # None without a cache. A loaded checkpoint replaces it with the record the run was trained on.
+        self.semantics_record: Optional[SemanticsRecord] = self.kwargs.get("metadata", {}).get(SEMANTICS_METADATA_KEY)
+        self.semantic_supervision = self.semantics_record is not None
         self.semantic_heads: Optional[SemanticHeads] = None
         if self.config.semantics:
-            self._populate_semantic_modules()
+            with nerfstudio_boundary():
+                widths = self._semantic_widths()
+            if widths is not None:
+                self._populate_semantic_modules(*widths)
 
-    def _populate_semantic_modules(self) -> None:
+    def _semantic_widths(self) -> Optional[Tuple[int, int]]:
+        """(clip_dim, dino_dim) of the heads: the cache's, checked against explicit flags; None = no heads."""
+        cfg, record = self.config, self.semantics_record
+        if record is None:
+            if cfg.clip_dim is None:
+                return None  # no cache and no width asked for: an RGB-only model
+            return cfg.clip_dim, cfg.dino_dim or 16
+        for flag, asked, cached in (("clip-dim", cfg.clip_dim, record.clip_dim), ("dino-dim", cfg.dino_dim,
+                                                                               record.dino_dim)):  # fmt: skip
+            if asked is not None and cached is not None and asked != cached:
+                raise SemanticConfigError(
+                    f"--pipeline.model.{flag} {asked} contradicts the semantic cache {record.cache_dir_name} "
+                    f"({record.producer}, {flag.replace('-', '_')} {cached}); drop the flag (the cache's width is the "
+                    f"default) or rebuild the cache"
+                )
+        return record.clip_dim, record.dino_dim or cfg.dino_dim or 16
+
+    def _populate_semantic_modules(self, clip_dim: int, dino_dim: int) -> None:
         cfg = self.config
         num_points = self.gauss_params["means"].shape[0]
         # Near zero: a pixel's feature is a blend of many Gaussians, so per-Gaussian noise is never corrected and
@@ -142,10 +167,10 @@ class Ilov3SplatModel(SplatfactoModel):
         self.gauss_params["dino_features"] = torch.nn.Parameter(torch.zeros(num_points, cfg.dino_code_dim))
         self.semantic_heads = SemanticHeads(
             language_field=cfg.language_field,
-            clip_dim=cfg.clip_dim,
+            clip_dim=clip_dim,
             instance_dim=cfg.instance_dim,
             dino_code_dim=cfg.dino_code_dim,
-            dino_dim=cfg.dino_dim,
+            dino_dim=dino_dim,
             decoder_hidden_dim=cfg.decoder_hidden_dim,
             decoder_hidden_layers=cfg.decoder_hidden_layers,
         )
@@ -200,18 +225,37 @@ class Ilov3SplatModel(SplatfactoModel):
         return groups
 
     def get_training_callbacks(self, training_callback_attributes):
-        datamanager = training_callback_attributes.pipeline.datamanager  # type: ignore[union-attr]
-        source = getattr(datamanager, "semantic_source", None)
-        self.semantic_supervision = source is not None
-        if source is not None and self.semantic_heads is not None:
-            for name, cached in (("clip-dim", source.clip_dim), ("dino-dim", source.dino_dim)):
-                expected = getattr(self.config, name.replace("-", "_"))
-                if cached is not None and cached != expected:
-                    raise SemanticConfigError(f"semantic cache {source.location} has {name.replace('-', '_')} {cached} but "
-                                     f"--pipeline.model.{name} is {expected}; pass --pipeline.model.{name} {cached}")
         if self.config.semantics and not self.semantic_supervision:
             CONSOLE.log("[yellow]No semantic supervision from the data manager: training the RGB model only.")
+        elif self.semantics_record is not None:
+            CONSOLE.log(f"Semantic heads sized from {self.semantics_record.cache_dir_name}: clip_dim "
+                        f"{self.semantics_record.clip_dim}, text encoder {self.semantics_record.text_encoder.describe()}")
         return super().get_training_callbacks(training_callback_attributes)
+
+    # ---------------------------------------------------------------------------------------------------------
+    # The semantics record in every checkpoint
+
+    def get_extra_state(self) -> Dict:
+        """Saved in the checkpoint: the cache and text encoder this model was trained with (plain JSON types, so
+        the weights-only loader reads it)."""
+        return {"semantics": self.semantics_record.to_json() if self.semantics_record is not None else None}
+
+    def set_extra_state(self, state) -> None:
+        recorded = state.get("semantics") if isinstance(state, dict) else None
+        if recorded is None:
+            return
+        with nerfstudio_boundary():
+            self._restore_semantics_record(SemanticsRecord.from_json(recorded, "checkpoint"))
+
+    def _restore_semantics_record(self, trained: SemanticsRecord) -> None:
+        live = self.semantics_record
+        if live is not None and (live.clip_dim, live.dino_dim) != (trained.clip_dim, trained.dino_dim):
+            raise SemanticConfigError(
+                f"the checkpoint was trained on cache {trained.cache_dir_name} (clip_dim {trained.clip_dim}, "
+                f"dino_dim {trained.dino_dim}) but the scene's cache now has clip_dim {live.clip_dim}, dino_dim "
+                f"{live.dino_dim}; restore that cache or retrain"
+            )
+        self.semantics_record = trained
 
     def semantics_active(self) -> bool:
         """Whether this training step renders and supervises the semantic features."""
@@ -259,6 +303,32 @@ class Ilov3SplatModel(SplatfactoModel):
             backend=resolve_backend(self.config.rasterizer_backend, self.device),
         )  # fmt: skip
         return render[0], alpha[0]
+
+    # ---------------------------------------------------------------------------------------------------------
+    # What trained-run consumers (queries, evaluation, export, viewer) read; nothing else of the model is theirs.
+
+    @property
+    def has_semantics(self) -> bool:
+        """Whether the model carries the language, instance and DINO heads."""
+        return self.semantic_heads is not None and "instance_features" in self.gauss_params
+
+    @property
+    def instance_features(self) -> torch.Tensor:
+        """[N, instance_dim] per-Gaussian instance features."""
+        return self.gauss_params["instance_features"]
+
+    @torch.no_grad()
+    def language_codes(self, indices: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """[N, code_dim] per-Gaussian language codes (of the Gaussians `indices` [M] when given)."""
+        assert self.semantic_heads is not None
+        means = self.means if indices is None else self.means[indices]
+        return self.semantic_heads.language_field(means, self.scene_box.aabb)
+
+    @torch.no_grad()
+    def decode_language(self, codes: torch.Tensor, scale: float) -> torch.Tensor:
+        """[M, clip_dim] unit CLIP-space embeddings of language codes [M, code_dim] at a tile scale."""
+        assert self.semantic_heads is not None
+        return self.semantic_heads.language_decoder(codes, float(scale)).embedding
 
     def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, list]]:
         """Render one camera: RGB, accumulation and (at eval, or when asked) expected depth.

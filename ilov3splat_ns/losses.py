@@ -12,9 +12,10 @@ from typing import Literal, NamedTuple, Optional
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from ilov3splat_ns.errors import Ilov3SplatError
 
 
-class LossInputError(ValueError):
+class LossInputError(Ilov3SplatError):
     """A semantic loss received tensors of the wrong shape or dtype."""
 
 
@@ -22,7 +23,7 @@ def _check_pixels(name: str, tensor: Tensor, num_pixels: int, ndim: int) -> None
     if tensor.ndim != ndim or tensor.shape[0] != num_pixels:
         expected = "[P]" if ndim == 1 else "[P, D]"
         raise LossInputError(
-            f"ilov3splat_ns/losses.py: `{name}` must have shape {expected} with P={num_pixels}, "
+            f"`{name}` must have shape {expected} with P={num_pixels}, "
             f"got {tuple(tensor.shape)}; flatten the image to pixels first."
         )
 
@@ -31,17 +32,17 @@ def _check_valid(valid: Tensor, num_pixels: int) -> None:
     _check_pixels("valid", valid, num_pixels, ndim=1)
     if valid.dtype != torch.bool:
         raise LossInputError(
-            f"ilov3splat_ns/losses.py: `valid` must be a bool mask, got {valid.dtype}; pass e.g. `ids >= 0`."
+            f"`valid` must be a bool mask, got {valid.dtype}; pass e.g. `ids >= 0`."
         )
 
 
 def _check_pred_target(pred: Tensor, target: Tensor, shape_label: str) -> None:
     """``pred`` is [P, D] and ``target`` has its shape (``shape_label`` names the shape in the message)."""
     if pred.ndim != 2:
-        raise LossInputError(f"ilov3splat_ns/losses.py: `pred` must be {shape_label}, got {tuple(pred.shape)}.")
+        raise LossInputError(f"`pred` must be {shape_label}, got {tuple(pred.shape)}.")
     if target.shape != pred.shape:
         raise LossInputError(
-            f"ilov3splat_ns/losses.py: `target` shape {tuple(target.shape)} != `pred` shape {tuple(pred.shape)}."
+            f"`target` shape {tuple(target.shape)} != `pred` shape {tuple(pred.shape)}."
         )
 
 
@@ -69,7 +70,7 @@ def language_huber_loss(pred: Tensor, target: Tensor, valid: Tensor, delta: floa
     _check_pred_target(pred, target, "[P, D]")
     _check_valid(valid, pred.shape[0])
     if delta <= 0:
-        raise LossInputError(f"ilov3splat_ns/losses.py: Huber `delta` must be > 0, got {delta}.")
+        raise LossInputError(f"Huber `delta` must be > 0, got {delta}.")
     # Index rather than mask-multiply so that NaN/inf targets on invalid pixels cannot leak into the loss.
     pred_valid = pred[valid]
     if pred_valid.shape[0] == 0:
@@ -123,15 +124,15 @@ def instance_contrastive_loss(
     """
     if instance_features.ndim != 2:
         raise LossInputError(
-            f"ilov3splat_ns/losses.py: `instance_features` must be [P, Di], got {tuple(instance_features.shape)}."
+            f"`instance_features` must be [P, Di], got {tuple(instance_features.shape)}."
         )
     _check_pixels("mask_ids", mask_ids, instance_features.shape[0], ndim=1)
     if mask_ids.dtype not in (torch.int64, torch.int32, torch.int16, torch.uint8):
         raise LossInputError(
-            f"ilov3splat_ns/losses.py: `mask_ids` must be an integer tensor (−1 = no mask), got {mask_ids.dtype}."
+            f"`mask_ids` must be an integer tensor (−1 = no mask), got {mask_ids.dtype}."
         )
     if reduction not in ("paper", "mean"):
-        raise LossInputError(f"ilov3splat_ns/losses.py: `reduction` must be 'paper' or 'mean', got {reduction!r}.")
+        raise LossInputError(f"`reduction` must be 'paper' or 'mean', got {reduction!r}.")
 
     in_mask = mask_ids >= 0
     features = instance_features[in_mask]  # [Q, Di]
@@ -205,7 +206,7 @@ class SemanticLossSchedule:
     def __post_init__(self) -> None:
         if self.start_step < 0 or self.ramp_steps < 0:
             raise LossInputError(
-                f"ilov3splat_ns/losses.py: SemanticLossSchedule needs start_step >= 0 and ramp_steps >= 0, "
+                f"SemanticLossSchedule needs start_step >= 0 and ramp_steps >= 0, "
                 f"got start_step={self.start_step}, ramp_steps={self.ramp_steps}."
             )
 

@@ -13,20 +13,19 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from ilov3splat_ns.data.caches import (
+from ilov3splat_ns.encoders.base import TextEncoder, TextEncoderSpec, build_text_encoder
+from ilov3splat_ns.encoders.oracle import OracleTextEncoder, category_embedding
+from ilov3splat_ns.formats.cache import (
     CacheError,
     CacheNotFoundError,
     CacheWriter,
     SemanticCache,
-    TextEncoder,
     ViewCache,
 )
-from ilov3splat_ns.data.langsplat import LangSplatCache
-from ilov3splat_ns.data.oracle import (
+from ilov3splat_ns.formats.langsplat import LangSplatCache
+from ilov3splat_ns.preprocess.oracle import (
     OracleCacheConfig,
-    OracleTextEncoder,
     build_oracle_cache,
-    category_embedding,
     entrypoint,
     instance_feature,
     oracle_view_arrays,
@@ -54,7 +53,7 @@ STAGE_CONFIGS = {"masks": {"model": "sam-test"}, "clip": {"model": "clip-test"},
 
 
 def write_cache(scene: Path, views: dict, stage_configs=STAGE_CONFIGS, producer="preprocess") -> SemanticCache:
-    writer = CacheWriter(scene, producer, stage_configs, clip_dim=8, dino_dim=4)
+    writer = CacheWriter(scene, producer, stage_configs, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
     for stem, arrays in views.items():
         for stage in stage_configs:
             writer.write_view(stage, stem, arrays[stage])
@@ -77,7 +76,8 @@ def test_round_trip_and_manifest(cache_scene):
     scene, views = cache_scene
     cache = SemanticCache.open(scene)
     manifest = json.loads((scene / "ilov3splat_cache" / "manifest.json").read_text())
-    assert manifest["format"] == "ilov3splat-cache" and manifest["version"] == 1
+    assert manifest["format"] == "ilov3splat-cache" and manifest["version"] == 2
+    assert manifest["text_encoder"] == {"kind": "clip", "dim": 8, "model": "test", "pretrained": "", "random_weights_seed": None}
     assert manifest["producer"] == "preprocess" and manifest["synthetic"] is False
     assert (manifest["clip_dim"], manifest["dino_dim"]) == (8, 4)
     assert manifest["stages"]["pyramid"]["scales"] == [0.1, 0.3]
@@ -119,7 +119,7 @@ def test_optional_stages_and_large_mask_ids(tmp_path):
 def test_resume_keeps_finished_views_and_invalidates_changed_stages(cache_scene):
     scene, views = cache_scene
     root = scene / "ilov3splat_cache"
-    writer = CacheWriter(scene, "preprocess", STAGE_CONFIGS, clip_dim=8, dino_dim=4)
+    writer = CacheWriter(scene, "preprocess", STAGE_CONFIGS, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
     # The old manifest is gone while a build runs: readers never see half old, half new files.
     with pytest.raises(CacheNotFoundError, match="unfinished build"):
         SemanticCache.open(scene)
@@ -128,7 +128,7 @@ def test_resume_keeps_finished_views_and_invalidates_changed_stages(cache_scene)
     writer.finalize()
     # Changing the masks config makes masks and clip (indexed by mask id) stale; pyramid and dino stay.
     changed = dict(STAGE_CONFIGS, masks={"model": "sam-other"})
-    writer = CacheWriter(scene, "preprocess", changed, clip_dim=8, dino_dim=4)
+    writer = CacheWriter(scene, "preprocess", changed, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
     assert not writer.has_view("masks", "frame_00000") and not writer.has_view("clip", "frame_00000")
     assert writer.has_view("pyramid", "frame_00000") and writer.has_view("dino", "frame_00000")
     assert not list((root / "clip").glob("*.npy"))
@@ -137,7 +137,7 @@ def test_resume_keeps_finished_views_and_invalidates_changed_stages(cache_scene)
 
 
 def test_writer_rejects_bad_arrays(tmp_path):
-    writer = CacheWriter(tmp_path, "preprocess", STAGE_CONFIGS, clip_dim=8, dino_dim=4)
+    writer = CacheWriter(tmp_path, "preprocess", STAGE_CONFIGS, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
     rng = np.random.default_rng(2)
     with pytest.raises(CacheError, match="unit-normalised"):
         writer.write_view("clip", "a", rng.normal(size=(3, 8)) * 3)
@@ -219,7 +219,7 @@ def test_bad_view_files_rejected(cache_scene, damage, expected):
 @pytest.mark.parametrize(
     "edit, expected",
     [
-        (lambda m: m.update(version=2), "cache version 2, this code reads version 1"),
+        (lambda m: m.update(version=1), "cache version 1, this code reads version 2"),
         (lambda m: m.update(format="other"), "not an ilov3splat-cache manifest"),
         (lambda m: m["stages"].pop("clip"), "required stage 'clip' is missing"),
         (lambda m: m["views"]["frame_00000"].pop("num_masks"), "view 'frame_00000' needs integer"),
@@ -363,7 +363,7 @@ def oracle_scene(tmp_path):
 def test_oracle_background_mask(tmp_path):
     gt = write_ground_truth_scene(tmp_path)
     cache = build_oracle_cache(OracleCacheConfig(data=tmp_path, clip_dim=32, pyramid=False, dino=False))
-    encoder = OracleTextEncoder.from_cache(tmp_path)
+    encoder = build_text_encoder(SemanticCache.open(tmp_path).text_encoder)
     background = encoder.encode_text(["background"])[0].numpy()
     for stem, instance_map in gt["maps"].items():
         view = cache.view(stem)
@@ -389,7 +389,7 @@ def test_oracle_masks_and_embeddings(oracle_scene):
     scene, gt, config, cache = oracle_scene
     assert cache.producer == "oracle" and cache.synthetic is True
     assert "SYNTHETIC" in cache.manifest["producer_info"]["note"]
-    encoder = OracleTextEncoder.from_cache(scene)
+    encoder = build_text_encoder(SemanticCache.open(scene).text_encoder)
     assert isinstance(encoder, TextEncoder) and encoder.embedding_dim == 32
     for stem, instance_map in gt["maps"].items():
         view = cache.view(stem)
@@ -466,9 +466,9 @@ def test_oracle_cli(oracle_scene, tmp_path_factory, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["ilov3splat-oracle-cache", "--data", str(empty)])
     with pytest.raises(SystemExit) as exit_info:
         entrypoint()
-    assert exit_info.value.code == 1
+    assert exit_info.value.code == 2
     error = capsys.readouterr().err.strip()
-    assert "instances.json" in error and "\n" not in error
+    assert error.startswith("error: ") and "instances.json" in error and "\n" not in error
 
 
 def test_oracle_requires_ground_truth_for_every_frame(tmp_path):

@@ -13,9 +13,12 @@ import torch
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 from PIL import Image
 
-from ilov3splat_ns.data.caches import CacheError, CacheNotFoundError, CacheWriter
+from ilov3splat_ns.encoders.base import TextEncoderSpec
+from ilov3splat_ns.formats.cache import SemanticCache
+from ilov3splat_ns.encoders.base import build_text_encoder
+from ilov3splat_ns.formats.cache import CacheError, CacheNotFoundError, CacheWriter
 from ilov3splat_ns.data.datamanager import Ilov3SplatDataManager, Ilov3SplatDataManagerConfig, sizes_compatible
-from ilov3splat_ns.data.oracle import OracleCacheConfig, OracleTextEncoder, build_oracle_cache
+from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 
 H, W, NUM_VIEWS = 24, 32, 12
 RED_PER_INSTANCE = 40
@@ -109,7 +112,7 @@ def test_every_batch_carries_its_own_views_semantics(scene):
         assert semantics.stem == f"frame_{view_index:05d}"
         seen.add(semantics.stem)
         # Mask embeddings are the category embeddings.
-        encoder = OracleTextEncoder.from_cache(root)
+        encoder = build_text_encoder(SemanticCache.open(root).text_encoder)
         categories = [CATEGORIES[i] for i in semantics.view.metadata["instance_ids"]]
         torch.testing.assert_close(semantics.mask_embeddings, encoder.encode_text(categories), atol=1e-3, rtol=0)
     assert len(seen) == num_train
@@ -178,7 +181,7 @@ def test_no_cache(tmp_path):
 
 def test_size_mismatch(tmp_path):
     make_scene(tmp_path)
-    writer = CacheWriter(tmp_path, "preprocess", {"masks": {}, "clip": {}}, clip_dim=4)
+    writer = CacheWriter(tmp_path, "preprocess", {"masks": {}, "clip": {}}, TextEncoderSpec("clip", 4, "test"))
     for i in range(NUM_VIEWS):
         writer.write_view("masks", f"frame_{i:05d}", np.zeros((24, 24), np.int16))  # square: wrong aspect
         writer.write_view("clip", f"frame_{i:05d}", np.eye(4)[:1])
@@ -198,14 +201,14 @@ def test_sizes_compatible():
 
 def test_synthetic_scene_end_to_end(small_scene):
     """The synthetic generator's scene -> oracle cache -> data manager: masks match the ground-truth instances."""
-    from ilov3splat_ns.synthetic.ground_truth import load_ground_truth
+    from ilov3splat_ns.formats.ground_truth import load_ground_truth
 
     cache_dir_name = "test_datamanager_oracle_cache"  # the session scene is shared: keep out of the default name
     build_oracle_cache(OracleCacheConfig(data=small_scene, clip_dim=16, dino_dim=4, pyramid_grid_long_side=8,
                                          dino_long_side=8, cache_dir_name=cache_dir_name, background_mask=False))
     gt = load_ground_truth(small_scene, require_points=False)
     datamanager = make_datamanager(small_scene, cache_dir_name=cache_dir_name)
-    encoder = OracleTextEncoder.from_cache(small_scene, cache_dir_name)
+    encoder = build_text_encoder(SemanticCache.open(small_scene, cache_dir_name).text_encoder)
     for step in range(3):
         _, batch = datamanager.next_train(step)
         semantics = batch["semantics"]

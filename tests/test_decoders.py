@@ -75,7 +75,7 @@ def test_language_decoder_bad_input():
     conditioned = LanguageDecoder(code_dim=8, clip_dim=16, hidden_dim=32)
     with pytest.raises(DecoderInputError, match="scale-conditioned"):
         conditioned(torch.randn(3, 8))
-    with pytest.raises(DecoderInputError, match="decoders.py"):
+    with pytest.raises(DecoderInputError, match=r"LanguageDecoder input must be \[\.\.\., 8\], got \(3, 7\)"):
         conditioned(torch.randn(3, 7), 0.1)
     with pytest.raises(DecoderInputError, match="scale"):
         conditioned(torch.randn(3, 8), torch.rand(2, 1))

@@ -16,17 +16,19 @@ import numpy as np
 import pytest
 import torch
 
+from ilov3splat_ns.fields.encoding import (
+    MultiGridConfig,
+    MultiGridEncoding,
+    contract_to_unit_cube,
+    ilov3splat_language_grids,
+)
+from ilov3splat_ns.fields.mlp import make_mlp
 from ilov3splat_ns.kernels.hash_grid import (
     HashGridConfig,
     HashGridConfigError,
     HashGridEncoding,
-    MultiGridConfig,
-    MultiGridEncoding,
-    contract_to_unit_cube,
     grid_levels,
     hash_grid_reference,
-    ilov3splat_language_grids,
-    make_mlp,
     tcnn_available,
     tcnn_n_params,
 )

@@ -73,7 +73,7 @@ def test_huber_no_valid_pixel_is_zero_with_graph():
 
 
 def test_huber_rejects_bad_shapes():
-    with pytest.raises(LossInputError, match="losses.py"):
+    with pytest.raises(LossInputError, match=r"`target` shape \(3, 4\) != `pred` shape \(3, 2\)"):
         language_huber_loss(torch.zeros(3, 2), torch.zeros(3, 4), torch.ones(3, dtype=torch.bool))
     with pytest.raises(LossInputError, match="bool"):
         language_huber_loss(torch.zeros(3, 2), torch.zeros(3, 2), torch.ones(3))

@@ -9,9 +9,12 @@ import torch
 from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.scene_box import SceneBox
 
+from ilov3splat_ns.encoders.base import TextEncoderSpec
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
-from ilov3splat_ns.ilov3splat_model import Ilov3SplatModel, Ilov3SplatModelConfig
-from ilov3splat_ns.kernels.hash_grid import HashGridConfig, MultiGridConfig
+from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
+from ilov3splat_ns.ilov3splat_model import Ilov3SplatModel, Ilov3SplatModelConfig, SemanticConfigError
+from ilov3splat_ns.fields.encoding import MultiGridConfig
+from ilov3splat_ns.kernels.hash_grid import HashGridConfig
 
 
 def small_language_field() -> LanguageFieldConfig:
@@ -140,11 +143,49 @@ def test_gsplat_backend_refused_on_cpu(backend: str) -> None:
         model.get_outputs(camera())
 
 
-def test_cache_width_mismatch_is_one_clear_error() -> None:
-    from types import SimpleNamespace
+def _record(clip_dim: int = 24, dino_dim=7) -> SemanticsRecord:
+    spec = TextEncoderSpec("oracle", clip_dim, "oracle-category-hash-v1", seed=0, categories=("mug",))
+    return SemanticsRecord("oracle", "alt_cache", clip_dim, dino_dim, True, spec)
 
-    model = make_model()  # clip_dim 12, dino_dim 5
-    source = SimpleNamespace(clip_dim=512, dino_dim=5, location="SCENE/ilov3splat_cache")
-    attributes = SimpleNamespace(pipeline=SimpleNamespace(datamanager=SimpleNamespace(semantic_source=source)))
-    with pytest.raises(ValueError, match="clip_dim 512 but --pipeline.model.clip-dim is 12; pass --pipeline"):
-        model.get_training_callbacks(attributes)
+
+def make_model_with_record(record: SemanticsRecord, **overrides) -> Ilov3SplatModel:
+    config = Ilov3SplatModelConfig(language_field=small_language_field(), dino_code_dim=3, decoder_hidden_dim=16,
+                                   decoder_hidden_layers=1, **overrides)  # fmt: skip
+    points = torch.rand(50, 3) - 0.5
+    return config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4,
+                        seed_points=(points, torch.zeros(50, 3)), metadata={SEMANTICS_METADATA_KEY: record})
+
+
+def test_heads_are_sized_from_the_cache_record() -> None:
+    model = make_model_with_record(_record(24, 7))
+    assert model.semantics_record.cache_dir_name == "alt_cache"
+    assert model.decode_language(torch.zeros(3, 6), 0.1).shape == (3, 24)
+    assert model.semantic_heads.dino_decoder(torch.zeros(2, 3)).shape == (2, 7)
+    # the same width passed explicitly is fine; another one is one clear error at setup, before any step
+    assert make_model_with_record(_record(24, 7), clip_dim=24).semantic_heads is not None
+    with pytest.raises(SemanticConfigError, match=r"--pipeline.model.clip-dim 512 contradicts the semantic cache "
+                                                  r"alt_cache \(oracle, clip_dim 24\); drop the flag"):
+        make_model_with_record(_record(24, 7), clip_dim=512)
+
+
+def test_no_cache_and_no_width_is_an_rgb_model() -> None:
+    config = Ilov3SplatModelConfig(language_field=small_language_field())
+    model = config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4,
+                         seed_points=(torch.rand(20, 3), torch.zeros(20, 3)))  # fmt: skip
+    assert model.semantic_heads is None and not model.has_semantics and "instance_features" not in model.gauss_params
+
+
+def test_checkpoint_keeps_the_semantics_record() -> None:
+    model = make_model_with_record(_record(24, 7))
+    state = model.state_dict()
+    assert state["_extra_state"]["semantics"]["text_encoder"]["dim"] == 24
+    # a model built without metadata (e.g. the cache moved) takes the trained record from the checkpoint
+    fresh = make_model_with_record(_record(24, 7))
+    fresh.semantics_record = None
+    fresh.load_state_dict(state, strict=False)
+    assert fresh.semantics_record == _record(24, 7)
+    # a scene cache rebuilt with another width refuses the checkpoint in one line
+    other = make_model_with_record(_record(32, 7))
+    with pytest.raises(SemanticConfigError, match="trained on cache alt_cache \\(clip_dim 24, dino_dim 7\\) but the "
+                                                  "scene's cache now has clip_dim 32"):
+        other.set_extra_state(state["_extra_state"])

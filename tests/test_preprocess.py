@@ -18,9 +18,11 @@ import pytest
 import torch
 from PIL import Image
 
-from ilov3splat_ns.data.caches import CacheNotFoundError, SemanticCache, grid_shape
-from ilov3splat_ns.preprocess import MissingWeightsError, PreprocessConfig, PreprocessError, preprocess_scene
-from ilov3splat_ns.preprocess.cli import PreprocessWarning, entrypoint, scene_views
+from ilov3splat_ns.formats.cache import CacheNotFoundError, SemanticCache, grid_shape
+from ilov3splat_ns.encoders.clip import ClipError, build_clip, resolve_clip_weights
+from ilov3splat_ns.encoders.weights import MissingWeightsError, WeightsError
+from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.preprocess.cli import PreprocessConfig, PreprocessWarning, entrypoint, preprocess_scene, scene_views
 from ilov3splat_ns.preprocess.clip_embeddings import (
     iter_tile_crops,
     mask_boxes,
@@ -30,14 +32,13 @@ from ilov3splat_ns.preprocess.clip_embeddings import (
 )
 from ilov3splat_ns.preprocess.dino_features import CovarianceAccumulator, DinoPca, dino_grid, pca_fit_indices
 from ilov3splat_ns.preprocess.models import (
+    PreprocessError,
     _timm_patch_tokens,
-    build_clip,
     build_dino,
     build_sam,
-    resolve_clip_weights,
     resolve_sam_checkpoint,
-    tiny_test_dino,
 )
+from tiny_models import tiny_test_dino
 from ilov3splat_ns.preprocess.sam_masks import _whole_level_predictor_class, mask_nms, paint_masks
 
 STAGES = ("masks", "clip", "pyramid", "dino")
@@ -327,21 +328,21 @@ def test_missing_weights_are_one_line_errors(tmp_path, scene, monkeypatch, capsy
     url = "https://example.invalid/weights/my_sam.pth"
     with pytest.raises(MissingWeightsError, match=r"checkpoints/my_sam\.pth \(--no-download\): download https://ex"):
         resolve_sam_checkpoint("vit_b", url, False)  # a URL is cached under its file name
-    with pytest.raises(PreprocessError, match="cannot read the SAM vit_b checkpoint"):
+    with pytest.raises(WeightsError, match="cannot read the SAM vit_b checkpoint"):
         build_sam("vit_b", fake, False, 0, torch.device("cpu"))
-    with pytest.raises(PreprocessError, match="test-only architecture without weights"):
+    with pytest.raises(PreprocessError, match="registered without weights"):
         resolve_sam_checkpoint("tiny-test", None, False)
     with pytest.raises(PreprocessError, match="needs the mobile_sam package"):
         resolve_sam_checkpoint("mobile_sam", None, False)
-    with pytest.raises(PreprocessError, match="neither a file nor a tag"):
+    with pytest.raises(ClipError, match="neither a file nor a tag"):
         resolve_clip_weights("ViT-B-16", "no_such_tag", None, False)
-    # the CLI: one line on stderr, exit code 1, no traceback
+    # the CLI: one line on stderr, exit code 2, no traceback
     with pytest.raises(SystemExit) as exit_info:
         entrypoint(["--data", str(scene), "--sam-model-type", "vit_b", "--no-download", "--device", "cpu",
                     "--no-progress"])
-    assert exit_info.value.code == 1
+    assert exit_info.value.code == 2
     stderr = capsys.readouterr().err.strip()
-    assert stderr.count("\n") == 0 and stderr.startswith("ilov3splat-preprocess: SAM vit_b checkpoint not found")
+    assert stderr.count("\n") == 0 and stderr.startswith("error: SAM vit_b checkpoint not found")
     assert "Traceback" not in stderr
 
 
@@ -361,7 +362,7 @@ def test_bad_settings(scene):
         preprocess_scene(tiny_config(scene, pyramid_min_scale=0.5, pyramid_max_scale=0.1))
     with pytest.raises(PreprocessError, match="--dino-dim 40: tiny-test features have only 32"):
         preprocess_scene(tiny_config(scene, dino_dim=40))
-    with pytest.raises(PreprocessError, match="exists with --random-weights only|without weights"):
+    with pytest.raises(Ilov3SplatError, match="exists with --random-weights only|without weights"):
         preprocess_scene(tiny_config(scene, random_weights=False))
 
 

@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from ilov3splat_ns.data.oracle import OracleCacheConfig, OracleTextEncoder, build_oracle_cache
+from ilov3splat_ns.formats.ground_truth import load_ground_truth
+from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 from ilov3splat_ns.query.cli import EvalInstancesConfig, EvalSelectionConfig, eval_instances, eval_selection
-from ilov3splat_ns.query.scene_query import QueryError, TrainedRun
-from ilov3splat_ns.synthetic.ground_truth import load_ground_truth
+from ilov3splat_ns.query.scene_query import QueryError, answer_queries
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
+from ilov3splat_ns.trained_run import RunError, TrainedRun
 
 pytestmark = pytest.mark.slow
 
@@ -55,10 +56,10 @@ def _gt_views(run: TrainedRun):
 
 def test_rendered_instance_features_separate_instances(trained: TrainedRun) -> None:
     gt, views = _gt_views(trained)
-    features = trained.model.gauss_params["instance_features"].detach()
+    features = trained.instance_features
     intra, prototypes = [], {}
     for _, camera, instance_map in views:
-        rendered, _ = trained.model.render_channels(camera, features)
+        rendered, _ = trained.render(camera, features)
         instance_map = torch.from_numpy(instance_map.astype(np.int64))
         for instance_id in gt.instance_ids:
             pixels = rendered[instance_map == instance_id]
@@ -77,19 +78,16 @@ def test_rendered_instance_features_separate_instances(trained: TrainedRun) -> N
 
 def test_decoded_language_matches_category_embedding(trained: TrainedRun) -> None:
     gt, views = _gt_views(trained)
-    encoder = OracleTextEncoder.from_cache(trained.scene_dir)
-    heads = trained.model.semantic_heads
-    with torch.no_grad():
-        codes = trained.language_codes()
+    encoder = trained.text_encoder()
+    codes = trained.language_codes()
     cosines = []
     for _, camera, instance_map in views:
-        rendered, alpha = trained.model.render_channels(camera, codes)
+        rendered, alpha = trained.render(camera, codes)
         for instance_id in gt.instance_ids:
             mask = torch.from_numpy(instance_map == instance_id) & (alpha[..., 0] > 0.5)
             if mask.sum() == 0:
                 continue
-            with torch.no_grad():
-                decoded = heads.language_decoder(rendered[mask], 0.05).embedding
+            decoded = trained.decode_language(rendered[mask], 0.05)
             target = encoder.encode_text([gt.instance_categories[instance_id]])[0]
             cosines.append(decoded @ target)
     mean_cosine = float(torch.cat(cosines).mean())
@@ -99,8 +97,7 @@ def test_decoded_language_matches_category_embedding(trained: TrainedRun) -> Non
 
 def test_same_category_instances_stay_apart_and_selection_is_accurate(trained: TrainedRun, tmp_path: Path) -> None:
     gt = load_ground_truth(trained.scene_dir, require_points=False)
-    encoder = OracleTextEncoder.from_cache(trained.scene_dir)
-    results = trained.query(list(gt.categories), encoder)
+    results = answer_queries(trained, list(gt.categories))
     for category, result in zip(gt.categories, results):
         assert not result.selection.is_empty, category
     red = results[list(gt.categories).index("red ball")]
@@ -120,22 +117,22 @@ def test_instance_segmentation_against_gt_points(trained: TrainedRun, tmp_path: 
 
 
 def test_query_bad_inputs(trained: TrainedRun, tmp_path: Path) -> None:
-    encoder = OracleTextEncoder.from_cache(trained.scene_dir)
     with pytest.raises(QueryError, match="empty query"):
-        trained.query(["  "], encoder)
-    assert trained.query(["purple elephant"], encoder)[0].selection.is_empty  # no match: empty, not an error
-    with pytest.raises(QueryError, match="no such file"):
+        answer_queries(trained, ["  "])
+    assert answer_queries(trained, ["purple elephant"])[0].selection.is_empty  # no match: empty, not an error
+    with pytest.raises(RunError, match="no such file"):
         TrainedRun.load(tmp_path / "missing" / "config.yml")
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.yml").write_text("")
-    with pytest.raises(QueryError, match="no checkpoint"):
+    with pytest.raises(RunError, match="no checkpoint"):
         TrainedRun.load(tmp_path / "run" / "config.yml")
-    trained.model.semantic_heads, heads = None, trained.model.semantic_heads
+    model = trained.pipeline.model
+    model.semantic_heads, heads = None, model.semantic_heads
     try:
-        with pytest.raises(QueryError, match="no instance/language features"):
-            TrainedRun(trained.config_path, trained.pipeline, trained.checkpoint)
+        with pytest.raises(RunError, match="no semantic heads"):
+            TrainedRun(trained.pipeline, trained.checkpoint, trained.config_path)
     finally:
-        trained.model.semantic_heads = heads
+        model.semantic_heads = heads
 
 
 def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: Path) -> None:
@@ -157,4 +154,4 @@ def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: P
     masks = sorted((out / "blue_box").glob("*.png"))
     assert len(masks) == len(trained.eval_views())
     empty = subprocess.run(command[:-2] + [""], capture_output=True, text=True, check=False)
-    assert empty.returncode == 1 and "empty query" in empty.stderr and "Traceback" not in empty.stderr
+    assert empty.returncode == 2 and "empty query" in empty.stderr and "Traceback" not in empty.stderr

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from ilov3splat_ns.synthetic.ground_truth import (
+from ilov3splat_ns.formats.ground_truth import (
     GroundTruthError,
     GroundTruthFileNotFoundError,
     load_ground_truth,

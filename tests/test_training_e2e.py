@@ -78,8 +78,49 @@ def test_missing_cache_is_one_line_error(tmp_path: Path) -> None:
     command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--vis", "tensorboard",
                "--output-dir", str(tmp_path / "out"), "nerfstudio-data", "--data", str(scene)]  # fmt: skip
     result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert result.returncode == 1
+    assert result.returncode == 2
     assert "Traceback" not in result.stderr + result.stdout
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith("error: ") and "no semantic cache" in last and "ilov3splat-oracle-cache" in last
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").rglob("*.ckpt"))
+
+
+def test_non_default_cache_flows_from_training_to_query(small_scene: Path, tmp_path: Path) -> None:
+    """A cache in another folder with another CLIP width: the model sizes its heads from it, and the query and the
+    evaluation find its text encoder from the run alone (no flags), although the scene's default folder holds a
+    512-d cache of another seed that would give wrong answers."""
+    import shutil
+
+    from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+    from ilov3splat_ns.trained_run import TrainedRun
+
+    scene = tmp_path / "scene"
+    shutil.copytree(small_scene, scene)
+    build_oracle_cache(OracleCacheConfig(data=scene, cache_dir_name="alt_cache", clip_dim=48, dino_dim=6, seed=7))
+    # An explicit width that contradicts the cache stops ns-train at setup with one line, before any step.
+    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--vis", "tensorboard",
+               "--output-dir", str(tmp_path / "bad"), "--pipeline.datamanager.cache-dir-name", "alt_cache",
+               "--pipeline.model.clip-dim", "512", "nerfstudio-data", "--data", str(scene)]  # fmt: skip
+    bad = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr + bad.stdout
+    last = bad.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: --pipeline.model.clip-dim 512 contradicts the semantic cache alt_cache"), last
+    assert not list((tmp_path / "bad").rglob("*.ckpt"))
+
+    run_dir = _train(scene, tmp_path / "out", 20, "--pipeline.datamanager.cache-dir-name", "alt_cache")
+    run = TrainedRun.load(run_dir / "config.yml")
+    assert run.semantics.cache_dir_name == "alt_cache" and run.semantics.clip_dim == 48
+    assert run.semantics.text_encoder.seed == 7 and run.text_encoder().embedding_dim == 48
+    assert run.decode_language(run.language_codes()[:3], 0.1).shape == (3, 48)
+
+    query = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--load-config", str(run_dir / "config.yml"),
+             "--masks", "none", "red ball"]  # fmt: skip
+    result = subprocess.run(query, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads((run_dir / "queries" / "summary.json").read_text())
+    assert summary["text_encoder"].startswith("SYNTHETIC oracle encoder") and "48-d" in summary["text_encoder"]
+    evaluation = [sys.executable, "-m", "ilov3splat_ns.query.cli", "eval-selection", "--load-config",
+                  str(run_dir / "config.yml")]  # fmt: skip
+    result = subprocess.run(evaluation, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "text selection: mIoU" in result.stdout

@@ -21,16 +21,19 @@ from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatama
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
-from ilov3splat_ns.data.caches import (
+from ilov3splat_ns.formats.cache import (
     DEFAULT_CACHE_DIR_NAME,
+    SEMANTICS_METADATA_KEY,
     CacheError,
     CacheNotFoundError,
     SemanticCache,
     SemanticSource,
+    SemanticsRecord,
     ViewCache,
     build_command,
 )
-from ilov3splat_ns.data.langsplat import LANGSPLAT_DIR_NAME, LangSplatCache
+from ilov3splat_ns.formats.langsplat import LANGSPLAT_DIR_NAME, LangSplatCache
+from ilov3splat_ns.utils.cli import nerfstudio_boundary
 from ilov3splat_ns.data.targets import (
     DEFAULT_MASK_WEIGHT,
     SampledTargets,
@@ -151,6 +154,11 @@ class Ilov3SplatDataManager(FullImageDatamanager):
     ):
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
+        with nerfstudio_boundary():
+            self._setup_semantics()
+
+    def _setup_semantics(self) -> None:
+        config = self.config
         data = Path(self.dataparser.config.data)
         self.scene_dir = data if data.is_dir() else data.parent
         self.semantic_source: Optional[SemanticSource] = None
@@ -171,6 +179,13 @@ class Ilov3SplatDataManager(FullImageDatamanager):
             "train": self._match_views(self.train_dataset, "train"),
             "eval": self._match_views(self.eval_dataset, "eval"),
         }
+        # What the producer recorded (widths, text encoder) flows to the model through the dataset metadata, which
+        # nerfstudio's pipeline hands to `Model(metadata=...)`.
+        self.semantics_record: Optional[SemanticsRecord] = (
+            SemanticsRecord.of(self.semantic_source) if self.semantic_source is not None else None
+        )
+        for dataset in (self.train_dataset, self.eval_dataset):
+            dataset.metadata[SEMANTICS_METADATA_KEY] = self.semantics_record
 
     def _match_views(self, dataset, split: str) -> List[Optional[str]]:
         """Key each image of a split to its cache view, checking presence, size and headers up front."""

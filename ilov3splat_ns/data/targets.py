@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ilov3splat_ns.data.caches import CacheError, ViewCache
+from ilov3splat_ns.formats.cache import CacheError, ViewCache
 
 DEFAULT_MASK_WEIGHT = 0.5
 _EPS = 1e-6

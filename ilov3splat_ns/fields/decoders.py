@@ -12,17 +12,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ilov3splat_ns.kernels.hash_grid import make_mlp
+from ilov3splat_ns.fields.mlp import make_mlp
+from ilov3splat_ns.errors import Ilov3SplatError
 
 
-class DecoderInputError(ValueError):
+class DecoderInputError(Ilov3SplatError):
     """A decoder received an input of the wrong shape."""
 
 
 def _check_last_dim(name: str, tensor: Tensor, expected: int) -> None:
     if tensor.ndim < 1 or tensor.shape[-1] != expected:
         raise DecoderInputError(
-            f"ilov3splat_ns/fields/decoders.py: {name} input must be [..., {expected}], got {tuple(tensor.shape)}; "
+            f"{name} input must be [..., {expected}], got {tuple(tensor.shape)}; "
             f"check the rendered feature channels against the decoder's in_dim."
         )
 
@@ -84,7 +85,7 @@ class LanguageDecoder(nn.Module):
         if self.scale_conditioned:
             if scale is None:
                 raise DecoderInputError(
-                    "ilov3splat_ns/fields/decoders.py: this LanguageDecoder is scale-conditioned; pass `scale` "
+                    "this LanguageDecoder is scale-conditioned; pass `scale` "
                     "([..., 1] or a float), or build it with scale_conditioned=False."
                 )
             scale = torch.as_tensor(scale, dtype=code.dtype, device=code.device)
@@ -92,14 +93,14 @@ class LanguageDecoder(nn.Module):
                 scale = scale.reshape(1).expand(*code.shape[:-1], 1)
             elif scale.shape != (*code.shape[:-1], 1):
                 raise DecoderInputError(
-                    f"ilov3splat_ns/fields/decoders.py: `scale` must be [..., 1] matching code "
+                    f"`scale` must be [..., 1] matching code "
                     f"{tuple(code.shape)}, or a single value; got {tuple(scale.shape)}."
                 )
             raw = self.mlp(torch.cat([code, scale], dim=-1))
             return LanguageOutput(embedding=F.normalize(raw, dim=-1), scale=None)
         if scale is not None:
             raise DecoderInputError(
-                "ilov3splat_ns/fields/decoders.py: this LanguageDecoder predicts the scale itself "
+                "this LanguageDecoder predicts the scale itself "
                 "(scale_conditioned=False); do not pass `scale`."
             )
         raw = self.mlp(code)

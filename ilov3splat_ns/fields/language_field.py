@@ -12,7 +12,8 @@ from typing import Type
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
-from ilov3splat_ns.kernels.hash_grid import MultiGridConfig, MultiGridEncoding, contract_to_unit_cube, make_mlp
+from ilov3splat_ns.fields.encoding import MultiGridConfig, MultiGridEncoding, contract_to_unit_cube
+from ilov3splat_ns.fields.mlp import make_mlp
 
 
 @dataclass

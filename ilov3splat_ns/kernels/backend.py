@@ -12,12 +12,13 @@ from typing import Dict, Optional, Tuple, Union
 import torch
 from torch import Tensor
 from typing_extensions import Literal
+from ilov3splat_ns.errors import Ilov3SplatError
 
 BackendName = Literal["auto", "gsplat", "reference"]
 BACKENDS = ("auto", "gsplat", "reference")
 
 
-class RasterizerBackendError(ValueError):
+class RasterizerBackendError(Ilov3SplatError):
     """Unknown backend name, or a backend that cannot run on the requested device."""
 
 

@@ -35,6 +35,7 @@ import torch
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
+from ilov3splat_ns.errors import Ilov3SplatError
 
 COHERENT_PRIMES = (1, 2654435761, 805459861)
 """tcnn's default ``CoherentPrime`` hash factors for x, y, z (1 keeps neighbouring x in one cache line)."""
@@ -44,10 +45,9 @@ TCNN_FEATURES_PER_LEVEL = (1, 2, 4, 8)
 """The per-level feature counts tcnn compiles its grid kernels for."""
 
 _UINT32 = 0xFFFFFFFF
-_THIS_FILE = "ilov3splat_ns/kernels/hash_grid.py"
 
 
-class HashGridConfigError(ValueError):
+class HashGridConfigError(Ilov3SplatError):
     """A hash-grid configuration or input is invalid."""
 
 
@@ -101,7 +101,7 @@ class HashGridConfig(InstantiateConfig):
         """Raises :class:`HashGridConfigError` naming the bad field."""
 
         def bad(name: str, why: str) -> HashGridConfigError:
-            return HashGridConfigError(f"{_THIS_FILE}: HashGridConfig.{name} = {getattr(self, name)!r} {why}")
+            return HashGridConfigError(f"HashGridConfig.{name} = {getattr(self, name)!r} {why}")
 
         if not 1 <= self.num_levels <= 128:
             raise bad("num_levels", "must be in [1, 128] (tcnn's MAX_N_LEVELS)")
@@ -506,7 +506,7 @@ class HashGridEncoding(nn.Module):
         if config.implementation == "tcnn" and not tcnn_available():
             reason = _TCNN_IMPORT_ERROR or "torch sees no CUDA device"
             warnings.warn(
-                f"{_THIS_FILE}: implementation='tcnn' but tinycudann is unusable ({reason}); "
+                f"implementation='tcnn' but tinycudann is unusable ({reason}); "
                 f"using the pure-PyTorch reference (same parameters, slower).",
                 stacklevel=2,
             )
@@ -550,7 +550,7 @@ class HashGridEncoding(nn.Module):
                 encoding = tcnn.Encoding(3, self.tcnn_encoding_config(), dtype=_tcnn_dtype(self.config.tcnn_dtype))
             if encoding.params.numel() != self.n_params:
                 raise RuntimeError(
-                    f"{_THIS_FILE}: tinycudann allocated {encoding.params.numel()} grid parameters, the reference "
+                    f"tinycudann allocated {encoding.params.numel()} grid parameters, the reference "
                     f"layout has {self.n_params}; this tinycudann version lays the grid out differently."
                 )
             self._tcnn_encoding = encoding
@@ -570,12 +570,12 @@ class HashGridEncoding(nn.Module):
         """
         if x.ndim < 1 or x.shape[-1] != 3 or not x.is_floating_point():
             raise HashGridConfigError(
-                f"{_THIS_FILE}: HashGridEncoding input must be a float tensor [..., 3], got "
+                f"HashGridEncoding input must be a float tensor [..., 3], got "
                 f"{tuple(x.shape)} {x.dtype}; pass contracted positions from contract_to_unit_cube()."
             )
         if x.device != self.params.device:
             raise HashGridConfigError(
-                f"{_THIS_FILE}: HashGridEncoding input is on {x.device} but its params are on "
+                f"HashGridEncoding input is on {x.device} but its params are on "
                 f"{self.params.device}; move the module or the positions."
             )
         lead = x.shape[:-1]
@@ -589,166 +589,3 @@ class HashGridEncoding(nn.Module):
             torch_impl = hash_grid_fused if batched else hash_grid_reference
             out = torch_impl(flat, self.params, self.levels, self.features_per_level, self.config.chunk_size)
         return out.reshape(*lead, self.out_dim)
-
-
-def ilov3splat_language_grids() -> Tuple[HashGridConfig, HashGridConfig]:
-    """The authors' two grids (METHOD.md §3): 12 levels each, 2^19 entries, 16→128 and 128→512, 4 features."""
-    common = dict(num_levels=12, features_per_level=4, log2_hashmap_size=19)
-    return (
-        HashGridConfig(base_resolution=16, max_resolution=128, **common),
-        HashGridConfig(base_resolution=128, max_resolution=512, **common),
-    )
-
-
-@dataclass
-class MultiGridConfig(InstantiateConfig):
-    """Several hash grids evaluated at the same points, their features concatenated in order."""
-
-    _target: Type = field(default_factory=lambda: MultiGridEncoding)
-    grids: Tuple[HashGridConfig, ...] = field(default_factory=ilov3splat_language_grids)
-    """The grids; the default is the authors' two grids (96-d code)."""
-
-    @property
-    def out_dim(self) -> int:
-        """Sum of the grids' widths."""
-        return sum(grid.out_dim for grid in self.grids)
-
-
-class MultiGridEncoding(nn.Module):
-    """Concatenation of several :class:`HashGridEncoding` (state_dict keys ``grids.{i}.params``).
-
-    Args:
-        config: the grids.
-    """
-
-    def __init__(self, config: MultiGridConfig) -> None:
-        super().__init__()
-        if len(config.grids) == 0:
-            raise HashGridConfigError(f"{_THIS_FILE}: MultiGridConfig.grids is empty; give at least one grid.")
-        self.config = config
-        self.grids = nn.ModuleList([HashGridEncoding(grid) for grid in config.grids])
-
-    @property
-    def out_dim(self) -> int:
-        """Sum of the grids' widths."""
-        return self.config.out_dim
-
-    def forward(self, x: Tensor) -> Tensor:
-        """[..., 3] positions in [0, 1] -> [..., out_dim], grid 0's features first."""
-        return torch.cat([grid(x) for grid in self.grids], dim=-1)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Helpers
-# --------------------------------------------------------------------------------------------------------------
-
-
-def contract_to_unit_cube(positions: Tensor, aabb: Tensor, contract: bool = False) -> Tensor:
-    """Maps world positions into the hash grid's domain [0, 1]^3.
-
-    Without contraction the scene box maps linearly onto [0, 1]^3 and points outside are clamped to its faces
-    (nerfstudio's ``SceneBox.get_normalized_positions`` plus a clamp). With contraction, the box is first mapped
-    to [-1, 1]^3 and mip-NeRF 360's contraction with the L∞ norm (nerfstudio's ``SceneContraction(order=inf)``)
-    folds everything outside it into [-2, 2]^3, then ``(y + 2) / 4`` gives [0, 1]^3: the box itself occupies
-    the centre [0.25, 0.75]^3.
-
-    Args:
-        positions: [..., 3] world positions.
-        aabb: [2, 3] box (min corner, max corner), as nerfstudio's ``SceneBox.aabb``.
-        contract: apply the L∞ scene contraction instead of clamping.
-
-    Returns:
-        [..., 3] positions in [0, 1].
-    """
-    # Checked where the box lives (nerfstudio's SceneBox stays on the CPU), then moved: checking after the move
-    # would make every training step wait for the GPU.
-    aabb = torch.as_tensor(aabb, dtype=positions.dtype)
-    if aabb.shape != (2, 3):
-        raise HashGridConfigError(f"{_THIS_FILE}: aabb must be [2, 3] (min, max), got {tuple(aabb.shape)}.")
-    if not bool((aabb[1] > aabb[0]).all()):
-        raise HashGridConfigError(
-            f"{_THIS_FILE}: aabb max must exceed min on every axis, got {aabb.tolist()}; check the scene box."
-        )
-    aabb = aabb.to(positions.device)
-    extent = aabb[1] - aabb[0]
-    if not contract:
-        unit = (positions - aabb[0]) / extent
-    else:
-        centred = (positions - (aabb[0] + aabb[1]) / 2) / (extent / 2)
-        norm = centred.abs().amax(dim=-1, keepdim=True)
-        # clamp the divisor so the unused branch of `where` cannot produce inf/nan gradients near the centre
-        safe = norm.clamp_min(1.0)
-        contracted = torch.where(norm < 1, centred, (2 - 1 / safe) * (centred / safe))
-        unit = (contracted + 2) / 4
-    return unit.clamp(0.0, 1.0)
-
-
-class _TcnnMLP(nn.Module):
-    """tinycudann MLP whose output is cast back to float32 (tcnn computes in float16 on most GPUs)."""
-
-    def __init__(self, network: nn.Module) -> None:
-        super().__init__()
-        self.network = network
-
-    def forward(self, x: Tensor) -> Tensor:
-        lead = x.shape[:-1]
-        out = self.network(x.reshape(-1, x.shape[-1]))
-        return out.float().reshape(*lead, out.shape[-1])
-
-
-def make_mlp(
-    in_dim: int,
-    hidden_dim: int,
-    num_hidden_layers: int,
-    out_dim: int,
-    implementation: Literal["auto", "tcnn", "torch"] = "torch",
-) -> nn.Module:
-    """An MLP head: ``num_hidden_layers`` hidden ReLU layers of width ``hidden_dim``, then a linear output.
-
-    ``implementation="torch"`` builds ``nn.Sequential`` of ``nn.Linear``/``nn.ReLU``. ``"auto"``/``"tcnn"``
-    build tinycudann's FullyFusedMLP (widths 16-128) or CutlassMLP (other widths) when tinycudann imports and
-    CUDA is present (``"tcnn"`` warns when it falls back to torch). The two have different parameter layouts
-    (tcnn: one flat, padded ``params``), so their state_dicts do not interchange.
-
-    Args:
-        in_dim: input width.
-        hidden_dim: width of each hidden layer.
-        num_hidden_layers: number of hidden layers (0: a single linear layer).
-        out_dim: output width.
-        implementation: "auto", "tcnn" or "torch".
-
-    Returns:
-        A module mapping [..., in_dim] to [..., out_dim] (float32).
-    """
-    if min(in_dim, hidden_dim, out_dim) < 1 or num_hidden_layers < 0:
-        raise HashGridConfigError(
-            f"{_THIS_FILE}: make_mlp needs positive widths and num_hidden_layers >= 0, got in_dim={in_dim}, "
-            f"hidden_dim={hidden_dim}, num_hidden_layers={num_hidden_layers}, out_dim={out_dim}."
-        )
-    if implementation not in ("auto", "tcnn", "torch"):
-        raise HashGridConfigError(
-            f"{_THIS_FILE}: make_mlp implementation must be auto, tcnn or torch, got {implementation!r}."
-        )
-    if implementation in ("auto", "tcnn") and num_hidden_layers >= 1:
-        if tcnn_available():
-            network_config = {
-                "otype": "FullyFusedMLP" if hidden_dim in (16, 32, 64, 128) else "CutlassMLP",
-                "activation": "ReLU",
-                "output_activation": "None",
-                "n_neurons": hidden_dim,
-                "n_hidden_layers": num_hidden_layers,
-            }
-            return _TcnnMLP(_import_tcnn().Network(in_dim, out_dim, network_config))
-        if implementation == "tcnn":
-            warnings.warn(
-                f"{_THIS_FILE}: make_mlp(implementation='tcnn') but tinycudann is unusable "
-                f"({_TCNN_IMPORT_ERROR or 'torch sees no CUDA device'}); building a torch MLP.",
-                stacklevel=2,
-            )
-    layers: List[nn.Module] = []
-    width = in_dim
-    for _ in range(num_hidden_layers):
-        layers += [nn.Linear(width, hidden_dim), nn.ReLU(inplace=True)]
-        width = hidden_dim
-    layers.append(nn.Linear(width, out_dim))
-    return nn.Sequential(*layers)

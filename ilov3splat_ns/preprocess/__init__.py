@@ -1,20 +1,7 @@
-"""Semantic cache of a scene from foundation models (METHOD.md §1): SAM "whole" masks, CLIP embeddings of the
-mask crops and of a multi-scale tile pyramid, DINOv2 features reduced by PCA.
+"""Producers of the semantic cache: `ilov3splat-preprocess` (SAM "whole" masks, CLIP embeddings of the mask crops
+and of a multi-scale tile pyramid, DINOv2 features reduced by PCA; docs/method.md §1) and the SYNTHETIC oracle
+(`ilov3splat-oracle-cache`, from a scene's instance ground truth).
 
-    ilov3splat-preprocess --data SCENE [options]
-
-writes SCENE/ilov3splat_cache/ in the layout of docs/cache_layout.md (producer "preprocess"); see
+Both write SCENE/<cache>/ in the layout of `ilov3splat_ns.formats.cache` (docs/cache_layout.md); see
 docs/preprocessing.md for usage, weights and timings.
 """
-
-from ilov3splat_ns.preprocess.cli import PreprocessConfig, PreprocessReport, entrypoint, preprocess_scene
-from ilov3splat_ns.preprocess.models import MissingWeightsError, PreprocessError
-
-__all__ = [
-    "MissingWeightsError",
-    "PreprocessConfig",
-    "PreprocessError",
-    "PreprocessReport",
-    "entrypoint",
-    "preprocess_scene",
-]

@@ -22,7 +22,7 @@ from typing import Any, Callable, Dict, List, Literal, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from ilov3splat_ns.data.caches import (
+from ilov3splat_ns.formats.cache import (
     DEFAULT_CACHE_DIR_NAME,
     CacheError,
     CacheWriter,
@@ -44,21 +44,19 @@ from ilov3splat_ns.preprocess.dino_features import (
     dino_grid,
     pca_fit_indices,
 )
+from ilov3splat_ns.encoders.clip import build_clip, clip_text_encoder_spec, clip_weights_name, resolve_clip_weights
 from ilov3splat_ns.preprocess.models import (
     DINO_PATCH_SIZE,
     PreprocessError,
-    build_clip,
     build_dino,
     build_sam,
-    clip_dim_of,
-    clip_weights_name,
     dino_weights_name,
-    resolve_clip_weights,
     resolve_device,
     resolve_dino_weights,
     resolve_sam_checkpoint,
     sam_weights_name,
 )
+from ilov3splat_ns.utils.cli import one_line_errors
 from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, generate_id_map, make_mask_generator
 
 PRODUCER = "preprocess"
@@ -92,8 +90,8 @@ class PreprocessConfig:
     seed: int = 0
     """Seed of --random-weights."""
 
-    sam_model_type: Literal["vit_h", "vit_l", "vit_b", "mobile_sam", "tiny-test"] = "vit_h"
-    """SAM image encoder (mobile_sam needs the mobile_sam package; tiny-test is a test-only model)."""
+    sam_model_type: str = "vit_h"
+    """SAM image encoder: vit_h, vit_l, vit_b or mobile_sam (needs the mobile_sam package)."""
     sam_checkpoint: Optional[str] = None
     """SAM checkpoint path or URL; default: the official file in $TORCH_HOME/hub/checkpoints/."""
     sam_points_per_side: int = 32
@@ -124,7 +122,7 @@ class PreprocessConfig:
     """Masks with fewer visible pixels after painting are dropped."""
 
     clip_model: str = "ViT-B-16"
-    """open_clip model name (tiny-test: test-only model)."""
+    """open_clip model name (its text tower answers queries on the trained run)."""
     clip_pretrained: str = "laion2b_s34b_b88k"
     """open_clip pretrained tag or checkpoint file path."""
     clip_cache_dir: Optional[Path] = None
@@ -150,7 +148,7 @@ class PreprocessConfig:
     dino: bool = True
     """Write the DINOv2 features."""
     dino_model: str = "dinov2_vits14"
-    """DINOv2 model (dinov2_vits14, dinov2_vitb14, dinov2_vitl14; tiny-test: test-only model)."""
+    """DINOv2 model: dinov2_vits14, dinov2_vitb14 or dinov2_vitl14."""
     dino_weights: Optional[Path] = None
     """DINOv2 checkpoint; default: $TORCH_HOME/hub/checkpoints/<model>_pretrain.pth (the official file)."""
     dino_hub_dir: Optional[Path] = None
@@ -459,8 +457,11 @@ def preprocess_scene(
                                         "dino": config.dino_model if config.dino else None}}
     if config.random_weights:
         extra["note"] = RANDOM_WEIGHTS_NOTE
-    writer = CacheWriter(scene_dir, PRODUCER, configs, synthetic=False, clip_dim=clip_dim_of(config.clip_model),
-                         dino_dim=config.dino_dim, cache_dir_name=config.cache_dir_name, extra=extra)
+    # The text tower that matches these image embeddings, recorded for the model, queries and evaluation.
+    text_encoder = clip_text_encoder_spec(config.clip_model, config.clip_pretrained, config.random_weights,
+                                          config.seed)
+    writer = CacheWriter(scene_dir, PRODUCER, configs, text_encoder, synthetic=False, dino_dim=config.dino_dim,
+                         cache_dir_name=config.cache_dir_name, extra=extra)
     seconds: Dict[str, float] = {}
     warned: List[str] = []
 
@@ -573,14 +574,11 @@ def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
     config = tyro.cli(PreprocessConfig, args=argv)
     warnings.formatwarning = _format_warning
     try:
-        report = preprocess_scene(config)
+        with one_line_errors():
+            report = preprocess_scene(config)
     except KeyboardInterrupt:
-        print("ilov3splat-preprocess: interrupted; finished views are kept, rerun the same command to resume",
-              file=sys.stderr)
+        print("interrupted: finished views are kept; rerun the same command to resume", file=sys.stderr)
         sys.exit(130)
-    except (ValueError, FileNotFoundError) as err:  # PreprocessError, CacheError
-        print(f"ilov3splat-preprocess: {err}", file=sys.stderr)
-        sys.exit(1)
     cache = report.cache
     done = ", ".join(f"{s} {report.computed[s]} new / {report.reused[s]} kept" for s in report.computed)
     label = " (RANDOM WEIGHTS: for tests/timing only)" if config.random_weights else ""

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torchvision.ops import roi_align
 
-from ilov3splat_ns.preprocess.models import ClipImageEncoder
+from ilov3splat_ns.encoders.clip import ClipImageEncoder
 
 BACKGROUNDS = {"black": 0.0, "grey": 0.5}
 """Value (RGB in [0, 1]) of suppressed / padded pixels. LangSplat: black."""

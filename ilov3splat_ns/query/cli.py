@@ -4,12 +4,14 @@
     ilov3splat-eval-instances --load-config RUN/config.yml --gt SCENE/gt_points.npz
     ilov3splat-eval-selection --load-config RUN/config.yml
 
-Bad input (missing run, empty text, a run without instance features, missing ground truth) prints one line and
-exits 1. Outputs are written atomically.
+Each reads the run through `TrainedRun`: the text encoder is the one the run's semantic cache recorded, the
+clustering is the one saved beside the checkpoint. Bad input (missing run, empty text, a run without instance
+features, missing ground truth) prints `error: <one line>` and exits 2. Outputs are written atomically.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import sys
 import time
@@ -21,20 +23,47 @@ import numpy as np
 import torch
 import tyro
 
+from ilov3splat_ns.encoders.base import TextEncoder
+from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.query.clustering import ClusteringConfig
-from ilov3splat_ns.query.scene_query import QueryError, TrainedRun, write_json
+from ilov3splat_ns.query.scene_query import (
+    DEFAULT_MIN_SCORE,
+    QueryError,
+    answer_queries,
+    render_instances,
+    render_selection,
+    write_json,
+    write_selection_ply,
+)
+from ilov3splat_ns.trained_run import TrainedRun
+from ilov3splat_ns.utils.cli import run_cli
 
 
 @dataclass
 class TextEncoderOptions:
-    """Which text encoder embeds the queries."""
+    """The text encoder: by default the one the run's semantic cache recorded (nothing to choose)."""
 
     kind: Literal["auto", "oracle", "clip"] = "auto"
-    """auto: the oracle encoder for synthetic oracle caches, else open_clip."""
-    clip_model: str = "ViT-B-16"
-    """open_clip model (must be the one the cache's image embeddings came from)."""
-    clip_pretrained: str = "laion2b_s34b_b88k"
-    """open_clip pretrained tag or local checkpoint file."""
+    """auto: the run's own encoder; oracle / clip only assert which kind it must be."""
+    clip_model: Optional[str] = None
+    """Only asserts the run's open_clip model (the run records it)."""
+    clip_pretrained: Optional[str] = None
+    """A local checkpoint file (or tag) of the run's CLIP model, used instead of the recorded weights (e.g. offline)."""
+
+
+def _encoder(run: TrainedRun, options: TextEncoderOptions) -> TextEncoder:
+    spec = run.semantics.text_encoder
+    if options.kind != "auto" and options.kind != spec.kind:
+        raise QueryError(f"--text.kind {options.kind}: the run was trained with {spec.describe()}; drop the flag")
+    if options.clip_model is not None and options.clip_model != spec.model:
+        raise QueryError(f"--text.clip-model {options.clip_model}: the run was trained with {spec.describe()}; drop "
+                         f"the flag")  # fmt: skip
+    return run.text_encoder(options.clip_pretrained)
+
+
+def _check_threshold(flag: str, value: float, low: float, high: float) -> None:
+    if not math.isfinite(value) or not low <= value <= high:
+        raise QueryError(f"{flag} {value}: must be a number in [{low}, {high}]")
 
 
 @dataclass
@@ -51,8 +80,10 @@ class QueryConfig:
     """Keep clusters with mean relevancy >= threshold (absolute) or >= threshold x the best (relative)."""
     threshold_mode: Literal["relative", "absolute"] = "relative"
     """How threshold is read (authors' settings: relative 0.85)."""
-    min_score: float = 0.55
+    min_score: float = DEFAULT_MIN_SCORE
     """Clusters below this mean relevancy never match (0.5 is a tie with the canonical negatives "object", ...)."""
+    score_level: Literal["instance", "semantic"] = "instance"
+    """Score instances, or stage-1 clusters returning all their instances (the paper's order)."""
     output_dir: Optional[Path] = None
     """Output folder; default RUN/queries/."""
     masks: Literal["eval", "none"] = "eval"
@@ -67,13 +98,6 @@ def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "query"
 
 
-def _encoder(run: TrainedRun, options: TextEncoderOptions):
-    from ilov3splat_ns.query.text_encoders import text_encoder_for_scene
-
-    return text_encoder_for_scene(run.scene_dir, options.kind, options.clip_model, options.clip_pretrained,
-                                  run.model.device)  # fmt: skip
-
-
 def run_query(config: QueryConfig) -> Dict:
     """`ilov3splat-query`; returns the JSON summary."""
     from ilov3splat_ns.query.export import write_mask_png
@@ -81,26 +105,30 @@ def run_query(config: QueryConfig) -> Dict:
     if not config.queries or any(not q.strip() for q in config.queries):
         raise QueryError('empty query text: pass one or more non-empty queries, e.g. ilov3splat-query '
                          '--load-config RUN/config.yml "red toy chair"')  # fmt: skip
+    _check_threshold("--threshold", config.threshold, 0.0, 1.0)
+    _check_threshold("--min-score", config.min_score, 0.0, 1.0)
     run = TrainedRun.load(config.load_config)
     out = config.output_dir or config.load_config.parent / "queries"
     start = time.perf_counter()
-    labels = run.instances(config.clustering)
+    instances = run.clustering(config.clustering)
     cluster_s = time.perf_counter() - start
     start = time.perf_counter()
-    results = run.query(list(config.queries), _encoder(run, config.text), config.negatives, config.threshold,
-                        config.threshold_mode, clustering=config.clustering, min_score=config.min_score)  # fmt: skip
+    results = answer_queries(run, list(config.queries), _encoder(run, config.text), config.negatives,
+                             config.threshold, config.threshold_mode, clustering=config.clustering,
+                             min_score=config.min_score, score_level=config.score_level)  # fmt: skip
     query_s = time.perf_counter() - start
     summary: Dict = {"config": str(config.load_config), "checkpoint": str(run.checkpoint),
-                     "num_gaussians": int(labels.shape[0]), "num_instances": int(labels.max() + 1),
+                     "text_encoder": run.semantics.text_encoder.describe(),
+                     "num_gaussians": run.num_gaussians, "num_instances": instances.num_instances,
                      "clustering_s": round(cluster_s, 3), "query_s": round(query_s, 3), "queries": []}  # fmt: skip
     for result in results:
         entry = result.summary()
         name = _slug(result.text)
         if not result.selection.is_empty:
             entry["ply"] = str(out / f"{name}.ply")
-            run.write_ply(out / f"{name}.ply", result.selection.mask)
+            write_selection_ply(run, out / f"{name}.ply", result.selection.mask)
             if config.masks == "eval":
-                for stem, mask in run.render_selection(result.selection.mask).items():
+                for stem, mask in render_selection(run, result.selection.mask).items():
                     write_mask_png(out / name / f"{stem}.png", mask)
                 entry["masks"] = str(out / name)
         summary["queries"].append(entry)
@@ -146,7 +174,7 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
             points, instance = gt["points"], gt["instance"]
     except (OSError, ValueError, KeyError) as err:
         raise QueryError(f"--gt {gt_path}: not a gt_points.npz with 'points' and 'instance' ({err})") from None
-    labels = run.instances(config.clustering)
+    labels = run.clustering(config.clustering).labels.numpy()
     nearest = map_gt_points_to_gaussians(points, run.gaussians_in_scene_frame())
     scores = instance_segmentation_scores(labels_at_points(labels, nearest), instance, config.iou_threshold)
     results = {"config": str(config.load_config), "gt": str(gt_path), "miou": scores.miou, "macc": scores.macc,
@@ -155,7 +183,7 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
                                 for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip
     write_json(config.output_path or config.load_config.parent / "eval_instances.json", results)
     if config.write_renders:
-        for stem, image in run.render_instances(labels).items():
+        for stem, image in render_instances(run, labels).items():
             with atomic_open(config.load_config.parent / "instances" / f"{stem}.png") as f:
                 Image.fromarray(image).save(f, format="PNG")
     print(f"instance segmentation: mIoU {scores.miou:.4f}, mAcc@{config.iou_threshold} {scores.macc:.4f} over "
@@ -182,15 +210,15 @@ class EvalSelectionConfig:
 def eval_selection(config: EvalSelectionConfig) -> Dict:
     """`ilov3splat-eval-selection`: per (eval view, category) IoU, then mIoU and mAcc@0.25."""
     from ilov3splat_ns.query.metrics import mask_iou, selection_scores
-    from ilov3splat_ns.synthetic.ground_truth import load_ground_truth
 
+    _check_threshold("--threshold", config.threshold, 0.0, 1.0)
     run = TrainedRun.load(config.load_config)
     gt = load_ground_truth(run.scene_dir, require_points=False)
     categories = list(gt.categories)
-    results = run.query(categories, _encoder(run, config.text), threshold=config.threshold,
-                        clustering=config.clustering)  # fmt: skip
+    results = answer_queries(run, categories, _encoder(run, config.text), threshold=config.threshold,
+                             clustering=config.clustering)  # fmt: skip
     # Every category's selection in one render per view, and each view's instance map read once.
-    rendered = run.render_selection(torch.stack([result.selection.mask for result in results], dim=-1))
+    rendered = render_selection(run, torch.stack([result.selection.mask for result in results], dim=-1))
     instance_maps = {stem: gt.instance_map(stem) for stem in rendered}
     for stem, masks in rendered.items():
         if instance_maps[stem].shape != masks.shape[:2]:
@@ -213,25 +241,16 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     return output
 
 
-def _main(function, config_type) -> None:
-    config = tyro.cli(config_type)
-    try:
-        function(config)
-    except (QueryError, ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(1) from None
-
-
 def query_entrypoint() -> None:
-    _main(run_query, QueryConfig)
+    run_cli(run_query, QueryConfig)
 
 
 def eval_instances_entrypoint() -> None:
-    _main(eval_instances, EvalInstancesConfig)
+    run_cli(eval_instances, EvalInstancesConfig)
 
 
 def eval_selection_entrypoint() -> None:
-    _main(eval_selection, EvalSelectionConfig)
+    run_cli(eval_selection, EvalSelectionConfig)
 
 
 if __name__ == "__main__":

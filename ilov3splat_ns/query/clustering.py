@@ -19,6 +19,8 @@ from typing import Dict, Literal, Optional, Tuple, Union
 import numpy as np
 import torch
 from torch import Tensor
+from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.formats.instances import InstanceLabels
 
 ArrayLike = Union[Tensor, np.ndarray]
 
@@ -26,7 +28,7 @@ NOISE = -1
 """Label of Gaussians that belong to no cluster / instance."""
 
 
-class ClusteringInputError(ValueError):
+class ClusteringInputError(Ilov3SplatError):
     """The clustering received arrays of the wrong shape / values, or a backend that is not installed."""
 
 
@@ -66,44 +68,6 @@ class ClusteringConfig:
     """CUDA nearest-neighbour search: distance-matrix entries per chunk (2^28 float32 = 1 GiB)."""
 
 
-@dataclass
-class InstanceLabels:
-    """Result of :func:`cluster_instances`. ``K`` instances, ids 0..K-1 numbered by their first Gaussian."""
-
-    labels: Tensor
-    """[N] int64 instance id per Gaussian, -1 = noise (stage-1 noise or stage-2 DBSCAN noise)."""
-    semantic_labels: Tensor
-    """[N] int64 stage-1 (HDBSCAN) cluster per Gaussian, -1 = noise; equals labels when spatial_refine is off."""
-    instance_semantic: Tensor
-    """[K] int64 stage-1 cluster each instance came from."""
-    counts: Tensor
-    """[K] int64 Gaussians per instance."""
-    centroids: Tensor
-    """[K, 3] float32 mean position per instance."""
-    bbox_min: Tensor
-    """[K, 3] float32 axis-aligned box, lower corner."""
-    bbox_max: Tensor
-    """[K, 3] float32 axis-aligned box, upper corner."""
-    spatial_eps: Optional[Tensor]
-    """[C] float64 DBSCAN radius per stage-1 cluster (inf: too small to split); None if stage 2 was off / idle."""
-    backend: str
-    """HDBSCAN backend that ran."""
-    num_clustered: int
-    """Gaussians HDBSCAN saw (N, or the reduction's subsample size)."""
-    timings: Dict[str, float] = field(default_factory=dict)
-    """Seconds per step (hdbscan, assign_features, dbscan, assign_spatial), for benchmarks."""
-
-    @property
-    def num_instances(self) -> int:
-        """K."""
-        return int(self.counts.shape[0])
-
-    @property
-    def num_semantic(self) -> int:
-        """Number of stage-1 clusters."""
-        return int(self.semantic_labels.max().item()) + 1 if self.semantic_labels.numel() else 0
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # Input handling
 
@@ -113,14 +77,14 @@ def _to_numpy(name: str, array: ArrayLike, dtype) -> np.ndarray:
         array = array.detach().cpu().numpy()
     elif not isinstance(array, np.ndarray):
         raise ClusteringInputError(
-            f"ilov3splat_ns/query/clustering.py: `{name}` must be a torch.Tensor or numpy.ndarray, "
+            f"`{name}` must be a torch.Tensor or numpy.ndarray, "
             f"got {type(array).__name__}."
         )
     return np.ascontiguousarray(array, dtype=dtype)
 
 
 def _check_inputs(features: np.ndarray, positions: np.ndarray, opacities: Optional[np.ndarray]) -> None:
-    where = "ilov3splat_ns/query/clustering.py"
+    where = "clustering"
     if features.ndim != 2:
         raise ClusteringInputError(f"{where}: `instance_features` must be [N, D], got {features.shape}.")
     n = features.shape[0]
@@ -151,7 +115,7 @@ def _importable(name: str) -> bool:
 
 def resolve_backend(backend: str, on_cuda: bool) -> str:
     """The HDBSCAN implementation ``backend`` stands for on this machine (see ClusteringConfig.backend)."""
-    where = "ilov3splat_ns/query/clustering.py"
+    where = "clustering"
     if backend == "auto":
         if on_cuda and _importable("cuml"):
             return "cuml"

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from ilov3splat_ns.utils.io import atomic_open
+from ilov3splat_ns.errors import Ilov3SplatError
 
 ArrayLike = Union[Tensor, np.ndarray]
 PathLike = Union[str, Path]
@@ -27,7 +28,7 @@ NOISE_GREY = (0.5, 0.5, 0.5)
 """Colour of noise Gaussians (label -1) in :func:`instance_colors`."""
 
 
-class ExportInputError(ValueError):
+class ExportInputError(Ilov3SplatError):
     """An export function received arrays of the wrong shape or a file it cannot read."""
 
 
@@ -36,7 +37,7 @@ def _np(name: str, array: ArrayLike) -> np.ndarray:
         array = array.detach().cpu().numpy()
     if not isinstance(array, np.ndarray):
         raise ExportInputError(
-            f"ilov3splat_ns/query/export.py: `{name}` must be a torch.Tensor or numpy.ndarray, "
+            f"`{name}` must be a torch.Tensor or numpy.ndarray, "
             f"got {type(array).__name__}."
         )
     return np.asarray(array, dtype=np.float32)
@@ -44,7 +45,7 @@ def _np(name: str, array: ArrayLike) -> np.ndarray:
 
 def _check_shape(name: str, array: np.ndarray, shape: tuple) -> None:
     if array.shape != shape:
-        raise ExportInputError(f"ilov3splat_ns/query/export.py: `{name}` must have shape {shape}, got {array.shape}.")
+        raise ExportInputError(f"`{name}` must have shape {shape}, got {array.shape}.")
 
 
 def ply_property_names(num_rest_coeffs: int) -> list:
@@ -80,7 +81,7 @@ def write_gaussians_ply(
     """
     means_np = _np("means", means)
     if means_np.ndim != 2 or means_np.shape[1] != 3:
-        raise ExportInputError(f"ilov3splat_ns/query/export.py: `means` must be [N, 3], got {means_np.shape}.")
+        raise ExportInputError(f"`means` must be [N, 3], got {means_np.shape}.")
     n = means_np.shape[0]
     scales_np = _np("scales", scales)
     _check_shape("scales", scales_np, (n, 3))
@@ -89,7 +90,7 @@ def write_gaussians_ply(
     opacities_np = _np("opacities", opacities)
     if opacities_np.shape not in ((n,), (n, 1)):
         raise ExportInputError(
-            f"ilov3splat_ns/query/export.py: `opacities` must be [N] or [N, 1] with N={n}, got {opacities_np.shape}."
+            f"`opacities` must be [N] or [N, 1] with N={n}, got {opacities_np.shape}."
         )
     opacities_np = opacities_np.reshape(n)
     sh_dc_np = _np("sh_dc", sh_dc)
@@ -103,7 +104,7 @@ def write_gaussians_ply(
         sh_rest_np = _np("sh_rest", sh_rest)
         if sh_rest_np.ndim != 3 or sh_rest_np.shape[0] != n or sh_rest_np.shape[2] != 3:
             raise ExportInputError(
-                f"ilov3splat_ns/query/export.py: `sh_rest` must be [N, K, 3] with N={n}, got {sh_rest_np.shape}."
+                f"`sh_rest` must be [N, K, 3] with N={n}, got {sh_rest_np.shape}."
             )
         num_rest = sh_rest_np.shape[1]
         rest_np = sh_rest_np.transpose(0, 2, 1).reshape(n, 3 * num_rest)  # channel-major, as ns-export
@@ -115,7 +116,7 @@ def write_gaussians_ply(
     if not np.isfinite(columns).all():
         bad = int((~np.isfinite(columns).all(axis=1)).sum())
         raise ExportInputError(
-            f"ilov3splat_ns/query/export.py: {bad} Gaussians have NaN/Inf parameters; drop them before writing "
+            f"{bad} Gaussians have NaN/Inf parameters; drop them before writing "
             f"{path} (keep = isfinite(params).all(-1))."
         )
     names = ply_property_names(num_rest)
@@ -147,7 +148,7 @@ def read_gaussians_ply(path: PathLike) -> Dict[str, np.ndarray]:
         file order (as an object array).
     """
     path = Path(path)
-    where = f"ilov3splat_ns/query/export.py: {path}"
+    where = f"{path}"
     if not path.is_file():
         raise FileNotFoundError(f"{where}: no such file; check the path.")
     with open(path, "rb") as f:
@@ -213,7 +214,7 @@ def write_mask_png(path: PathLike, mask: ArrayLike) -> None:
         mask = mask.detach().cpu().numpy()
     mask = np.asarray(mask)
     if mask.ndim != 2:
-        raise ExportInputError(f"ilov3splat_ns/query/export.py: `mask` must be [H, W], got {mask.shape}.")
+        raise ExportInputError(f"`mask` must be [H, W], got {mask.shape}.")
     with atomic_open(path) as f:
         Image.fromarray((mask.astype(bool).astype(np.uint8) * 255), mode="L").save(f, format="PNG")
 

@@ -13,6 +13,7 @@ from typing import Callable, List, Literal, NamedTuple, Optional, Sequence, Tupl
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from ilov3splat_ns.errors import Ilov3SplatError
 
 CANONICAL_NEGATIVES = ("object", "things", "stuff", "texture")
 """LERF's canonical negative phrases, encoded with the same CLIP text encoder as the query."""
@@ -21,11 +22,10 @@ DEFAULT_TEMPERATURE = 0.1
 """Softmax temperature of the LERF relevancy (LERF multiplies the cosine similarities by 10)."""
 
 
-class RelevancyInputError(ValueError):
+class RelevancyInputError(Ilov3SplatError):
     """The relevancy / selection functions received tensors of the wrong shape."""
 
 
-_WHERE = "ilov3splat_ns/query/relevancy.py"
 
 
 def default_scales() -> Tensor:
@@ -57,16 +57,16 @@ def lerf_relevancy(
         [N] (one query) or [Q, N] relevancy in (0, 1).
     """
     if embeddings.ndim != 2:
-        raise RelevancyInputError(f"{_WHERE}: `embeddings` must be [N, D], got {tuple(embeddings.shape)}.")
+        raise RelevancyInputError(f"`embeddings` must be [N, D], got {tuple(embeddings.shape)}.")
     dim = embeddings.shape[1]
     if positive.ndim not in (1, 2) or positive.shape[-1] != dim:
         raise RelevancyInputError(
-            f"{_WHERE}: `positive` must be [D] or [Q, D] with D={dim}, got {tuple(positive.shape)}; "
+            f"`positive` must be [D] or [Q, D] with D={dim}, got {tuple(positive.shape)}; "
             f"encode the query with the same CLIP model as the embeddings."
         )
     if negatives.ndim != 2 or negatives.shape[0] < 1 or negatives.shape[1] != dim:
         raise RelevancyInputError(
-            f"{_WHERE}: `negatives` must be [M, D] with M ≥ 1 and D={dim}, got {tuple(negatives.shape)}; "
+            f"`negatives` must be [M, D] with M ≥ 1 and D={dim}, got {tuple(negatives.shape)}; "
             f"encode CANONICAL_NEGATIVES with the CLIP text encoder."
         )
     single = positive.ndim == 1
@@ -102,7 +102,7 @@ class ClusterIndex(NamedTuple):
 def cluster_index(labels: Tensor) -> ClusterIndex:
     """Group the Gaussians by label (-1 = noise, left out)."""
     if labels.ndim != 1:
-        raise RelevancyInputError(f"{_WHERE}: `labels` must be [N], got {tuple(labels.shape)}.")
+        raise RelevancyInputError(f"`labels` must be [N], got {tuple(labels.shape)}.")
     labels = labels.long()
     members = torch.nonzero(labels >= 0, as_tuple=False).reshape(-1)
     member_labels = labels[members]
@@ -130,7 +130,7 @@ def cluster_mean_relevancy(relevancy: Tensor, labels: Union[Tensor, ClusterIndex
     index = labels if isinstance(labels, ClusterIndex) else cluster_index(labels)
     if relevancy.shape[-1] != index.num_points:
         raise RelevancyInputError(
-            f"{_WHERE}: `labels` must be [N] with N = relevancy.shape[-1] = {relevancy.shape[-1]}, "
+            f"`labels` must be [N] with N = relevancy.shape[-1] = {relevancy.shape[-1]}, "
             f"got N={index.num_points}."
         )
     device = relevancy.device
@@ -160,7 +160,7 @@ def representative_indices(labels: Tensor, max_per_cluster: int = 256, seed: int
         [n] int64 indices into the N Gaussians.
     """
     if labels.ndim != 1:
-        raise RelevancyInputError(f"{_WHERE}: `labels` must be [N], got {tuple(labels.shape)}.")
+        raise RelevancyInputError(f"`labels` must be [N], got {tuple(labels.shape)}.")
     valid = torch.nonzero(labels >= 0, as_tuple=False).reshape(-1)
     if valid.numel() == 0:
         return valid
@@ -225,9 +225,9 @@ def best_scale_relevancy(
     """
     scales_t = default_scales() if scales is None else torch.as_tensor(scales, dtype=torch.float32).reshape(-1)
     if scales_t.numel() == 0:
-        raise RelevancyInputError(f"{_WHERE}: `scales` is empty; pass None for the default 20 scales.")
+        raise RelevancyInputError(f"`scales` is empty; pass None for the default 20 scales.")
     if top_k < 1:
-        raise RelevancyInputError(f"{_WHERE}: `top_k` must be ≥ 1, got {top_k}.")
+        raise RelevancyInputError(f"`top_k` must be ≥ 1, got {top_k}.")
     single = positive.ndim == 1
     best_score: Optional[Tensor] = None
     best_rel: Optional[Tensor] = None
@@ -322,16 +322,16 @@ def _check_selection_inputs(
     semantic_labels: Optional[Tensor], mode: str,
 ) -> None:
     if relevancy.ndim not in (1, 2):
-        raise RelevancyInputError(f"{_WHERE}: `relevancy` must be [N] or [Q, N], got {tuple(relevancy.shape)}.")
+        raise RelevancyInputError(f"`relevancy` must be [N] or [Q, N], got {tuple(relevancy.shape)}.")
     n = relevancy.shape[-1]
     if labels.ndim != 1 or labels.shape[0] != n:
-        raise RelevancyInputError(f"{_WHERE}: `labels` must be [N] with N={n}, got {tuple(labels.shape)}.")
+        raise RelevancyInputError(f"`labels` must be [N] with N={n}, got {tuple(labels.shape)}.")
     if semantic_labels is not None and tuple(semantic_labels.shape) != (n,):
         raise RelevancyInputError(
-            f"{_WHERE}: `semantic_labels` must be [N] with N={n}, got {tuple(semantic_labels.shape)}."
+            f"`semantic_labels` must be [N] with N={n}, got {tuple(semantic_labels.shape)}."
         )
     if positions is not None and tuple(positions.shape) != (n, 3):
-        raise RelevancyInputError(f"{_WHERE}: `positions` must be [N, 3] with N={n}, got {tuple(positions.shape)}.")
+        raise RelevancyInputError(f"`positions` must be [N, 3] with N={n}, got {tuple(positions.shape)}.")
     if negative_relevancy is not None:
         per_query = (
             negative_relevancy.ndim == 3 and relevancy.ndim == 2 and negative_relevancy.shape[0] == relevancy.shape[0]
@@ -339,11 +339,11 @@ def _check_selection_inputs(
         ok = negative_relevancy.shape[-1] == n and (negative_relevancy.ndim in (1, 2) or per_query)
         if not ok:
             raise RelevancyInputError(
-                f"{_WHERE}: `negative_relevancy` must be [N], [P, N] (shared by all queries) or [Q, P, N] "
+                f"`negative_relevancy` must be [N], [P, N] (shared by all queries) or [Q, P, N] "
                 f"with N={n}, got {tuple(negative_relevancy.shape)}."
             )
     if mode not in ("relative", "absolute"):
-        raise RelevancyInputError(f"{_WHERE}: `mode` must be 'relative' or 'absolute', got {mode!r}.")
+        raise RelevancyInputError(f"`mode` must be 'relative' or 'absolute', got {mode!r}.")
 
 
 def select_instances(
@@ -355,6 +355,7 @@ def select_instances(
     positions: Optional[Tensor] = None,
     semantic_labels: Optional[Tensor] = None,
     min_score: float = 0.0,
+    instance_boxes: Optional[Tuple[Tensor, Tensor, Tensor]] = None,
 ) -> Union[Selection, List[Selection]]:
     """Keep the clusters whose mean relevancy passes the threshold (METHOD.md §6).
 
@@ -381,6 +382,8 @@ def select_instances(
         positions: [N, 3] Gaussian means, for the instances' centroid and box.
         semantic_labels: [N] stage-1 labels (each instance lies in one stage-1 cluster), or None.
         min_score: eligibility floor on a cluster's mean relevancy.
+        instance_boxes: (centroids [K, 3], bbox_min [K, 3], bbox_max [K, 3]) per instance id, as the clustering
+            computed them (`InstanceLabels`); used instead of recomputing them from `positions`.
 
     Returns:
         One :class:`Selection` for [N] relevancy, a list of Q for [Q, N].
@@ -448,7 +451,11 @@ def select_instances(
             indices = order[starts[k] : starts[k] + counts[k]]
             mask[indices] = True
             centroid = bbox = None
-            if positions is not None:
+            if instance_boxes is not None:
+                label = int(instance_ids[k])
+                centroid = instance_boxes[0][label].float()
+                bbox = torch.stack([instance_boxes[1][label], instance_boxes[2][label]])
+            elif positions is not None:
                 pts = positions[indices.to(positions.device)]
                 centroid = pts.float().mean(dim=0)
                 bbox = torch.stack([pts.amin(dim=0), pts.amax(dim=0)])

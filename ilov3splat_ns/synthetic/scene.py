@@ -35,7 +35,8 @@ import numpy as np
 import tyro
 from PIL import Image
 
-from ilov3splat_ns.synthetic.ground_truth import (
+from ilov3splat_ns.utils.cli import run_cli
+from ilov3splat_ns.formats.ground_truth import (
     DEPTH_DIR,
     GT_POINTS_FILE,
     INSTANCE_MAP_DIR,
@@ -54,6 +55,7 @@ from ilov3splat_ns.synthetic.primitives import (
     allocate_counts,
     cast_rays,
 )
+from ilov3splat_ns.errors import Ilov3SplatError
 
 SCENE_MARKER = "synthetic_scene.json"
 """File that marks a folder as written by this generator (only such folders are replaced by --overwrite)."""
@@ -63,7 +65,7 @@ RAY_CHUNK = 1 << 17
 """Rays cast at once; bounds the float64 temporaries to some hundred MB."""
 
 
-class SyntheticSceneError(ValueError):
+class SyntheticSceneError(Ilov3SplatError):
     """Bad generator configuration or output folder; the message names the flag and how to fix it."""
 
 
@@ -626,14 +628,12 @@ class SyntheticSceneCLI:
 
 def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
     """Console script ilov3splat-synthetic."""
-    # OmitArgPrefixes: scene flags read --seed rather than --scene.seed.
-    args = tyro.cli(SyntheticSceneCLI, args=argv, config=(tyro.conf.OmitArgPrefixes,))
-    try:
+    def generate(args: SyntheticSceneCLI) -> None:
         path = generate_scene(args.scene, args.output_dir, overwrite=args.overwrite)
-    except SyntheticSceneError as err:
-        print(f"ilov3splat-synthetic: error: {err}", file=sys.stderr)
-        sys.exit(2)
-    print(f"Wrote synthetic scene: {summarize_scene(path)}")
+        print(f"Wrote synthetic scene: {summarize_scene(path)}")
+
+    # OmitArgPrefixes: scene flags read --seed rather than --scene.seed.
+    run_cli(generate, SyntheticSceneCLI, argv, (tyro.conf.OmitArgPrefixes,))
 
 
 if __name__ == "__main__":

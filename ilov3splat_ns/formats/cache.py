@@ -1,9 +1,9 @@
 """Versioned on-disk semantic cache of a scene: layout, a resumable writer and a lazy, validating reader.
 
-Layout v1 (full description in docs/cache_layout.md), inside the scene folder:
+Layout v2 (full description in docs/cache_layout.md), inside the scene folder:
 
     SCENE/ilov3splat_cache/
-        manifest.json            format, version, producer, dims, per-stage config + hash, per-view sizes
+        manifest.json            format, version, producer, dims, text encoder, per-stage config + hash, views
         masks/<stem>.npy         int16|int32 [H, W]          "whole"-mask id per pixel, -1 = no mask
         clip/<stem>.npy          float16 [K, D]              unit CLIP embedding of mask k (row k <-> id k)
         pyramid/<stem>.npy       float16 [S, gh, gw, D]      optional: CLIP of square tiles at S scales
@@ -26,12 +26,17 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Protocol, Seque
 import numpy as np
 import torch
 
+from ilov3splat_ns.encoders.base import TextEncoderError, TextEncoderSpec
+from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.utils.io import atomic_open, atomic_write_text
 
 CACHE_FORMAT = "ilov3splat-cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+"""2: the manifest records the text encoder that matches its language targets."""
 DEFAULT_CACHE_DIR_NAME = "ilov3splat_cache"
 MANIFEST_NAME = "manifest.json"
+SEMANTICS_METADATA_KEY = "ilov3splat_semantics"
+"""Key of the `SemanticsRecord` in nerfstudio's dataset metadata (data manager -> model)."""
 STAGE_RECORD_NAME = "_stage.json"
 
 STAGES = ("masks", "clip", "pyramid", "dino")
@@ -50,7 +55,7 @@ _STEM_PATTERN = re.compile(r"[^/\\\x00]+")
 _UNIT_NORM_TOLERANCE = 1e-2  # float16 rounding of a unit 512-d vector moves its norm by ~1e-4
 
 
-class CacheError(ValueError):
+class CacheError(Ilov3SplatError):
     """A semantic cache is missing, stale or malformed; the message names the file/view and the fix."""
 
 
@@ -67,23 +72,6 @@ def build_command(scene_dir: Union[str, Path], producer: Optional[str] = None) -
         return f"`{PREPROCESS_COMMAND} --data {scene_dir}` (or `{ORACLE_COMMAND} --data {scene_dir}` for a " \
                f"synthetic scene with ground truth)"
     return f"`{PREPROCESS_COMMAND} --data {scene_dir}`"
-
-
-@runtime_checkable
-class TextEncoder(Protocol):
-    """What turns query strings into embeddings comparable with the cache's CLIP embeddings.
-
-    Implemented by `ilov3splat_ns.data.oracle.OracleTextEncoder` (synthetic scenes) and by the CLIP text encoder.
-    """
-
-    @property
-    def embedding_dim(self) -> int:
-        """D, the dimension of the returned embeddings (the cache's clip_dim)."""
-        ...
-
-    def encode_text(self, texts: Sequence[str]) -> torch.Tensor:
-        """Unit-normalised float32 embeddings [Q, D] of Q strings."""
-        ...
 
 
 def grid_shape(height: int, width: int, long_side: int) -> Tuple[int, int]:
@@ -267,6 +255,9 @@ class SemanticSource(Protocol):
     def dino_dim(self) -> Optional[int]: ...
 
     @property
+    def text_encoder(self) -> TextEncoderSpec: ...
+
+    @property
     def location(self) -> Path: ...
 
     @property
@@ -281,6 +272,53 @@ class SemanticSource(Protocol):
     def validate_view(self, stem: str) -> None: ...
 
     def view(self, stem: str) -> ViewCache: ...
+
+
+@dataclass(frozen=True)
+class SemanticsRecord:
+    """What a consumer of the semantic cache needs, as its producer recorded it.
+
+    The data manager builds it from the cache it opened and hands it to the model (nerfstudio's dataset
+    metadata); the model sizes its heads from it and keeps it in every checkpoint, so queries, evaluation and the
+    viewer know the cache and the text encoder a run was trained with.
+    """
+
+    producer: str
+    """Who wrote the cache: "preprocess", "oracle" or "langsplat"."""
+    cache_dir_name: str
+    """The cache's folder inside the scene."""
+    clip_dim: int
+    """D of the language targets."""
+    dino_dim: Optional[int]
+    """D of the DINO targets, None when the cache has no DINO stage."""
+    synthetic: bool
+    """Whether the semantics come from ground truth (oracle) rather than foundation models."""
+    text_encoder: TextEncoderSpec
+    """The text encoder whose embeddings match the language targets."""
+
+    @classmethod
+    def of(cls, source: "SemanticSource") -> "SemanticsRecord":
+        return cls(source.producer, source.location.name, source.clip_dim, source.dino_dim, source.synthetic,
+                   source.text_encoder)  # fmt: skip
+
+    def to_json(self) -> Dict[str, Any]:
+        return {"producer": self.producer, "cache_dir_name": self.cache_dir_name, "clip_dim": self.clip_dim,
+                "dino_dim": self.dino_dim, "synthetic": self.synthetic,
+                "text_encoder": self.text_encoder.to_json()}  # fmt: skip
+
+    @classmethod
+    def from_json(cls, data: Any, where: str) -> "SemanticsRecord":
+        if not isinstance(data, Mapping):
+            raise CacheError(f"{where}: the semantics record must be an object")
+        try:
+            dino_dim = data["dino_dim"]
+            return cls(str(data["producer"]), str(data["cache_dir_name"]), int(data["clip_dim"]),
+                       None if dino_dim is None else int(dino_dim), bool(data["synthetic"]),
+                       TextEncoderSpec.from_json(data["text_encoder"], where))  # fmt: skip
+        except (KeyError, TypeError, ValueError) as err:
+            if isinstance(err, TextEncoderError):
+                raise
+            raise CacheError(f"{where}: malformed semantics record ({type(err).__name__}: {err})") from None
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -300,6 +338,7 @@ class SemanticCache:
         self.views: Dict[str, Mapping[str, Any]] = dict(manifest["views"])
         self._clip_dim = int(manifest["clip_dim"])
         self._dino_dim = int(manifest["dino_dim"]) if "dino" in self.stages else None
+        self._text_encoder = TextEncoderSpec.from_json(manifest["text_encoder"], str(self.root / MANIFEST_NAME))
         self.pyramid_scales: Optional[Tuple[float, ...]] = (
             tuple(float(s) for s in self.stages["pyramid"]["scales"]) if "pyramid" in self.stages else None
         )
@@ -352,6 +391,11 @@ class SemanticCache:
     @property
     def dino_dim(self) -> Optional[int]:
         return self._dino_dim
+
+    @property
+    def text_encoder(self) -> TextEncoderSpec:
+        """The text encoder the producer recorded (matches the clip and pyramid embeddings)."""
+        return self._text_encoder
 
     @property
     def location(self) -> Path:
@@ -489,6 +533,12 @@ def _validate_manifest(manifest: Any, path: Path, scene_dir: Path) -> None:
             fail(f"'{key}' must be a positive integer", producer)
     if not isinstance(manifest.get("synthetic"), bool):
         fail("'synthetic' must be true or false", producer)
+    try:
+        spec = TextEncoderSpec.from_json(manifest.get("text_encoder"), str(path))
+    except TextEncoderError as err:
+        fail(str(err).split(": ", 1)[-1], producer)
+    if spec.dim != manifest["clip_dim"]:
+        fail(f"text_encoder 'dim' {spec.dim} differs from clip_dim {manifest['clip_dim']}", producer)
     stages = manifest.get("stages")
     if not isinstance(stages, dict):
         fail("'stages' must be an object", producer)
@@ -542,7 +592,7 @@ class CacheWriter:
         stage_configs: stage name -> JSON-serialisable config; "masks" and "clip" are required; "pyramid"'s
             config must hold "scales" (increasing tile sides as fractions of the image height).
         synthetic: whether the semantics come from ground truth rather than foundation models.
-        clip_dim: D of the clip and pyramid embeddings.
+        text_encoder: the text encoder that matches the clip/pyramid embeddings (its dim is D).
         dino_dim: Dd of the dino features.
         cache_dir_name: folder name inside the scene.
         extra: producer information stored under "producer_info" in the manifest.
@@ -553,8 +603,8 @@ class CacheWriter:
         scene_dir: Union[str, Path],
         producer: str,
         stage_configs: Mapping[str, Mapping[str, Any]],
+        text_encoder: TextEncoderSpec,
         synthetic: bool = False,
-        clip_dim: int = 512,
         dino_dim: int = 16,
         cache_dir_name: str = DEFAULT_CACHE_DIR_NAME,
         extra: Optional[Mapping[str, Any]] = None,
@@ -563,11 +613,12 @@ class CacheWriter:
         self.root = self.scene_dir / cache_dir_name
         self.producer = producer
         self.synthetic = bool(synthetic)
-        self.clip_dim = int(clip_dim)
+        self.text_encoder = text_encoder
+        self.clip_dim = int(text_encoder.dim)
         self.dino_dim = int(dino_dim)
         self.extra = dict(extra or {})
         if self.clip_dim <= 0 or self.dino_dim <= 0:
-            raise CacheError(f"clip_dim and dino_dim must be positive, got {clip_dim}, {dino_dim}")
+            raise CacheError(f"clip_dim and dino_dim must be positive, got {self.clip_dim}, {dino_dim}")
         for stage in stage_configs:
             if stage not in STAGES:
                 raise CacheError(f"unknown cache stage '{stage}'; stages are {', '.join(STAGES)}")
@@ -747,6 +798,7 @@ class CacheWriter:
             "synthetic": self.synthetic,
             "clip_dim": self.clip_dim,
             "dino_dim": self.dino_dim,
+            "text_encoder": self.text_encoder.to_json(),
             "stages": stages,
             "views": views,
         }

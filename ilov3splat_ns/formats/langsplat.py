@@ -19,7 +19,8 @@ from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
-from ilov3splat_ns.data.caches import (
+from ilov3splat_ns.encoders.base import TextEncoderSpec
+from ilov3splat_ns.formats.cache import (
     CacheError,
     CacheNotFoundError,
     NpyHeader,
@@ -30,6 +31,8 @@ from ilov3splat_ns.data.caches import (
 
 LANGSPLAT_DIR_NAME = "language_features"
 LANGSPLAT_LEVELS = ("default", "s", "m", "l")
+LANGSPLAT_CLIP = ("ViT-B-16", "laion2b_s34b_b88k")
+"""The open_clip model and weights LangSplat's preprocessing embeds with (its published settings)."""
 
 
 class LangSplatCache:
@@ -81,6 +84,10 @@ class LangSplatCache:
     @property
     def dino_dim(self) -> Optional[int]:
         return None
+
+    @property
+    def text_encoder(self) -> TextEncoderSpec:
+        return TextEncoderSpec("clip", self.clip_dim, *LANGSPLAT_CLIP)
 
     @property
     def location(self) -> Path:

@@ -22,31 +22,22 @@ from typing import Dict, List, Mapping, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from ilov3splat_ns.data.caches import (
-    grid_shape,
+from ilov3splat_ns.encoders.base import TextEncoderSpec
+from ilov3splat_ns.encoders.oracle import ORACLE_SCHEME, category_embedding, hashed_gaussian, normalize_category
+from ilov3splat_ns.formats.cache import (
     DEFAULT_CACHE_DIR_NAME,
     CacheError,
     CacheWriter,
     SemanticCache,
-    TextEncoder,
+    grid_shape,
     transforms_frame_paths,
 )
-
-__all__ = [
-    "OracleCacheConfig",
-    "OracleTextEncoder",
-    "TextEncoder",
-    "build_oracle_cache",
-    "category_embedding",
-    "entrypoint",
-    "normalize_category",
-    "oracle_view_arrays",
-]
+from ilov3splat_ns.formats.ground_truth import load_ground_truth
+from ilov3splat_ns.utils.cli import run_cli
 
 ORACLE_PRODUCER = "oracle"
 BACKGROUND_CATEGORY = "background"
 """Category of the visible background's pseudo-instance (the table) in oracle caches."""
-EMBEDDING_SCHEME = "oracle-category-hash-v1"
 SYNTHETIC_NOTE = ("SYNTHETIC oracle semantics from ground-truth instances: not SAM/CLIP/DINO outputs; results "
                   "measure the 3D pipeline only")
 
@@ -82,83 +73,11 @@ class OracleCacheConfig:
     SAM and CLIP would; off: background pixels get no mask and no language target."""
 
 
-def normalize_category(name: str) -> str:
-    """Canonical form of a category name / query: lower case, single spaces."""
-    return " ".join(str(name).strip().lower().split())
-
-
-def _hashed_gaussian(namespace: str, key: str, dim: int, seed: int) -> np.ndarray:
-    """A float64 standard normal vector [dim] determined by (namespace, key, seed) only (sha256, not hash())."""
-    digest = hashlib.sha256(f"ilov3splat-oracle/{namespace}/{seed}/{key}".encode("utf8")).digest()
-    return np.random.default_rng(int.from_bytes(digest[:8], "little")).standard_normal(dim)
-
-
-def category_embedding(name: str, dim: int = 512, seed: int = 0) -> np.ndarray:
-    """Unit pseudo-language embedding [dim] float32 of a category name (independent of the other categories)."""
-    vector = _hashed_gaussian("category", normalize_category(name), dim, seed)
-    return (vector / np.linalg.norm(vector)).astype(np.float32)
-
-
 def instance_feature(instance_id: int, dim: int = 16, seed: int = 0) -> np.ndarray:
     """Unit pseudo-DINO vector [dim] float32 of an instance id (0 = background gets one too)."""
-    vector = _hashed_gaussian("instance", str(int(instance_id)), dim, seed)
+    vector = hashed_gaussian("instance", str(int(instance_id)), dim, seed)
     return (vector / np.linalg.norm(vector)).astype(np.float32)
 
-
-class OracleTextEncoder:
-    """Text encoder of oracle caches: a category name gives exactly its cached embedding.
-
-    Any other string gets a deterministic embedding orthogonal to every category's (when D exceeds the number
-    of categories), so canonical negatives ("object", "stuff", ...) and unknown words are far from all objects.
-
-    Args:
-        categories: the scene's category names.
-        embedding_dim: D (the cache's clip_dim).
-        seed: the cache's seed.
-    """
-
-    def __init__(self, categories: Sequence[str], embedding_dim: int = 512, seed: int = 0):
-        self._dim = int(embedding_dim)
-        self.seed = int(seed)
-        self.categories = sorted({normalize_category(c) for c in categories})
-        self._known = {c: category_embedding(c, self._dim, self.seed) for c in self.categories}
-        basis = np.stack(list(self._known.values()), axis=1) if self._known else np.zeros((self._dim, 0))
-        # Orthonormal basis of the categories' span, to project unknown strings out of it.
-        self._basis = np.linalg.qr(basis)[0] if basis.shape[1] < self._dim else None
-
-    @classmethod
-    def from_cache(
-        cls, scene_dir: Union[str, Path], cache_dir_name: str = DEFAULT_CACHE_DIR_NAME
-    ) -> "OracleTextEncoder":
-        """The encoder matching an oracle cache (its categories, dimension and seed)."""
-        cache = SemanticCache.open(scene_dir, cache_dir_name)
-        if cache.producer != ORACLE_PRODUCER:
-            raise CacheError(f"{cache.root}: producer is '{cache.producer}', not an oracle cache; use the CLIP text "
-                             f"encoder for it")
-        config = cache.stages["clip"]["config"]
-        return cls(config["categories"], cache.clip_dim, config["seed"])
-
-    @property
-    def embedding_dim(self) -> int:
-        return self._dim
-
-    def embed(self, text: str) -> np.ndarray:
-        """Unit embedding [D] float32 of one string."""
-        key = normalize_category(text)
-        if key in self._known:
-            return self._known[key]
-        vector = _hashed_gaussian("unknown", key, self._dim, self.seed)
-        if self._basis is not None:
-            vector = vector - self._basis @ (self._basis.T @ vector)
-        return (vector / np.linalg.norm(vector)).astype(np.float32)
-
-    def encode_text(self, texts: Sequence[str]) -> torch.Tensor:
-        """Unit embeddings [Q, D] float32 of Q strings."""
-        if isinstance(texts, str):
-            texts = [texts]
-        if len(texts) == 0:
-            return torch.zeros(0, self._dim)
-        return torch.from_numpy(np.stack([self.embed(t) for t in texts]))
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -244,7 +163,7 @@ def oracle_view_arrays(
         fractions = counts / counts.sum(axis=0, keepdims=True)
         vectors = np.stack([instance_feature(i, config.dino_dim, config.seed) for i in all_ids])  # [K+1, Dd]
         features = np.einsum("kij,kd->ijd", fractions, vectors.astype(np.float64))
-        projection = _hashed_gaussian("position", "uv", 2 * config.dino_dim, config.seed).reshape(2, config.dino_dim)
+        projection = hashed_gaussian("position", "uv", 2 * config.dino_dim, config.seed).reshape(2, config.dino_dim)
         u = (np.arange(w) + 0.5) / w - 0.5
         v = (np.arange(h) + 0.5) / h - 0.5
         uv = np.stack(np.broadcast_arrays(u[None, :], v[:, None]), axis=-1)  # [h, w, 2]
@@ -277,8 +196,6 @@ def _scene_stems(scene_dir: Path, instance_map_paths: Mapping[str, Path]) -> Lis
 
 def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
     """Write the oracle cache of `config.data` and return it opened for reading."""
-    from ilov3splat_ns.synthetic.ground_truth import load_ground_truth  # the ground-truth layout's own reader
-
     scene_dir = Path(config.data)
     if config.clip_dim < 2 or config.dino_dim < 1:
         raise CacheError(f"--clip-dim must be >= 2 and --dino-dim >= 1, got {config.clip_dim}, {config.dino_dim}")
@@ -292,7 +209,7 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
     background_rule = "own mask where depth > 0" if config.background_mask else "no mask"
     stage_configs: Dict[str, Dict[str, object]] = {
         "masks": {"source": "ground-truth instance maps", "background": background_rule, "mask_order": "instance id"},
-        "clip": {"embedding": EMBEDDING_SCHEME, "seed": config.seed, "categories": categories},
+        "clip": {"embedding": ORACLE_SCHEME, "seed": config.seed, "categories": categories},
     }
     if config.pyramid:
         stage_configs["pyramid"] = {"scales": [float(s) for s in config.pyramid_scales],
@@ -302,8 +219,10 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
         stage_configs["dino"] = {"long_side": config.dino_long_side, "seed": config.seed,
                                  "position_weight": config.dino_position_weight,
                                  "feature": "cell mean of per-instance unit vectors + linear position code"}
+    text_encoder = TextEncoderSpec("oracle", config.clip_dim, ORACLE_SCHEME, seed=config.seed,
+                                   categories=tuple(categories))
     writer = CacheWriter(
-        scene_dir, ORACLE_PRODUCER, stage_configs, synthetic=True, clip_dim=config.clip_dim,
+        scene_dir, ORACLE_PRODUCER, stage_configs, text_encoder, synthetic=True,
         dino_dim=config.dino_dim, cache_dir_name=config.cache_dir_name,
         extra={"note": SYNTHETIC_NOTE, "instance_categories": {str(k): v for k, v in
                                                                sorted(gt.instance_categories.items())}},
@@ -326,16 +245,12 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
 
 def entrypoint() -> None:
     """Console script `ilov3splat-oracle-cache`."""
-    import tyro
-
-    config = tyro.cli(OracleCacheConfig)
-    try:
+    def build(config: OracleCacheConfig) -> None:
         cache = build_oracle_cache(config)
-    except (ValueError, FileNotFoundError) as err:  # CacheError and GroundTruthError are ValueErrors
-        print(f"ilov3splat-oracle-cache: {err}", file=sys.stderr)
-        sys.exit(1)
-    print(f"wrote a SYNTHETIC oracle semantic cache ({len(cache.views)} views, {len(cache.stages)} stages: "
-          f"{', '.join(cache.stages)}) to {cache.root}")
+        print(f"wrote a SYNTHETIC oracle semantic cache ({len(cache.views)} views, {len(cache.stages)} stages: "
+              f"{', '.join(cache.stages)}) to {cache.root}")
+
+    run_cli(build, OracleCacheConfig)
 
 
 if __name__ == "__main__":

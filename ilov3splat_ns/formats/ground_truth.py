@@ -24,6 +24,7 @@ import numpy as np
 from PIL import Image
 
 from ilov3splat_ns.utils.io import atomic_open, atomic_write_bytes, atomic_write_text
+from ilov3splat_ns.errors import Ilov3SplatError
 
 GROUND_TRUTH_VERSION = 1
 INSTANCES_JSON = "instances.json"
@@ -34,7 +35,7 @@ BACKGROUND_ID = 0
 MAX_INSTANCE_ID = 65535
 
 
-class GroundTruthError(ValueError):
+class GroundTruthError(Ilov3SplatError):
     """Ground truth is malformed; the message names the file and what to fix."""
 
 

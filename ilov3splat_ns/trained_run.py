@@ -1,0 +1,238 @@
+"""A trained `ns-train ilov3splat` run as one object: what queries, evaluation, export and the viewer read.
+
+    run = TrainedRun.load(Path("outputs/scene/ilov3splat/<timestamp>/config.yml"))
+    encoder = run.text_encoder()        # the encoder the run's cache recorded: no flags, no defaults
+    clustering = run.clustering()       # two-stage clustering, saved beside the checkpoint
+    codes = run.language_codes()        # per-Gaussian language codes; run.decode_language(codes, scale)
+    image, alpha = run.render(camera, values)   # composite any per-Gaussian values [N, C] into a camera
+
+Consumers read nothing else of the model. The run knows its cache and text encoder from the record the model keeps
+in every checkpoint (`SemanticsRecord`), and its clustering from `formats.instances`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
+from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.formats.cache import SemanticsRecord
+from ilov3splat_ns.formats.instances import ClusteringFileError, InstanceLabels, load_clustering, save_clustering
+
+METHOD_NAME = "ilov3splat"
+
+
+class RunError(Ilov3SplatError):
+    """A run cannot be opened for queries (no config, no checkpoint, another method, no semantic heads)."""
+
+
+def _checkpoint_fingerprint(path: Path) -> str:
+    stat = path.stat()
+    return f"{path.name}:{stat.st_size}:{int(stat.st_mtime)}"
+
+
+class TrainedRun:
+    """An ilov3splat pipeline in eval mode with its checkpoint, semantics record and saved clustering.
+
+    Args:
+        pipeline: the loaded (or live, during training) nerfstudio pipeline.
+        checkpoint: the loaded checkpoint file; None for a live pipeline (its clustering is kept in memory).
+        config_path: the run's config.yml, when loaded from disk.
+    """
+
+    def __init__(self, pipeline, checkpoint: Optional[Path] = None, config_path: Optional[Path] = None) -> None:
+        self.pipeline = pipeline
+        self._model = pipeline.model
+        self.checkpoint = checkpoint
+        self.config_path = config_path
+        self._clusterings: Dict[str, InstanceLabels] = {}
+        self._text_encoders: Dict[Optional[str], TextEncoder] = {}
+        if not getattr(self._model, "has_semantics", False):
+            where = config_path or "this run"
+            raise RunError(f"{where}: the run has no semantic heads (trained with --pipeline.model.semantics False, "
+                           f"without a semantic cache, or by another method); train ilov3splat on a scene with a "
+                           f"semantic cache first")  # fmt: skip
+
+    # ---------------------------------------------------------------------------------------------------------
+    # Opening
+
+    @classmethod
+    def load(cls, config_path: Path) -> "TrainedRun":
+        """Open a run from its config.yml (latest checkpoint), from any working directory."""
+        config_path = Path(config_path)
+        if not config_path.is_file():
+            raise RunError(f"--load-config {config_path}: no such file; pass a run's config.yml")
+        checkpoint_dir = config_path.parent / "nerfstudio_models"
+        if not sorted(checkpoint_dir.glob("step-*.ckpt")):
+            raise RunError(f"{checkpoint_dir}: no checkpoint (step-*.ckpt); train the run (or let it save) first")
+        method = _method_name(config_path)
+        if method != METHOD_NAME:
+            raise RunError(f"--load-config {config_path}: a {method!r} run has no instance or language features; "
+                           f"train with `ns-train {METHOD_NAME}`")  # fmt: skip
+        import os
+
+        from nerfstudio.utils.eval_utils import eval_setup
+
+        os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # nerfstudio 1.1.5 checkpoints
+
+        def locate(config):
+            return _resolve_run_paths(config, config_path)
+
+        _, pipeline, checkpoint, _ = eval_setup(config_path, test_mode="test", update_config_callback=locate)
+        return cls(pipeline, Path(checkpoint), config_path)
+
+    @property
+    def scene_dir(self) -> Path:
+        """The scene folder the run was trained on."""
+        data = Path(self.pipeline.datamanager.dataparser.config.data)
+        return data if data.is_dir() else data.parent
+
+    @property
+    def semantics(self) -> SemanticsRecord:
+        """The cache and text encoder the run was trained with (from its checkpoint)."""
+        record = self._model.semantics_record
+        if record is None:
+            raise RunError("the run carries no semantics record (trained with explicit widths and no cache); "
+                           "retrain on a scene with a semantic cache")  # fmt: skip
+        return record
+
+    def text_encoder(self, weights: Optional[str] = None) -> TextEncoder:
+        """The text encoder matching the run's language targets (built once); `weights` overrides a CLIP tag."""
+        if weights not in self._text_encoders:
+            self._text_encoders[weights] = build_text_encoder(self.semantics.text_encoder, self.device, weights)
+        return self._text_encoders[weights]
+
+    @property
+    def device(self) -> torch.device:
+        return self._model.device
+
+    # ---------------------------------------------------------------------------------------------------------
+    # Per-Gaussian values
+
+    @property
+    def num_gaussians(self) -> int:
+        return int(self._model.num_points)
+
+    @property
+    def means(self) -> Tensor:
+        """[N, 3] Gaussian means in the dataparser's (training) frame."""
+        return self._model.means.detach()
+
+    @property
+    def opacities(self) -> Tensor:
+        """[N] opacities in [0, 1]."""
+        return torch.sigmoid(self._model.opacities.detach()).squeeze(-1)
+
+    @property
+    def instance_features(self) -> Tensor:
+        """[N, instance_dim] learned instance features."""
+        return self._model.instance_features.detach()
+
+    def language_codes(self, indices: Optional[Tensor] = None) -> Tensor:
+        """[N, code_dim] per-Gaussian language codes ([M] `indices` only, when given)."""
+        return self._model.language_codes(indices)
+
+    def decode_language(self, codes: Tensor, scale: float) -> Tensor:
+        """[M, clip_dim] unit embeddings of codes [M, code_dim] at a tile scale."""
+        return self._model.decode_language(codes, scale)
+
+    def gaussian_parameters(self, index: Optional[Tensor] = None) -> Dict[str, Tensor]:
+        """CPU copies of the 3DGS parameters (means, scales, quats, opacities logits [n], features_dc,
+        features_rest) of the Gaussians `index` (bool [N] or int [n]; all when None), for PLY export."""
+        names = ("means", "scales", "quats", "opacities", "features_dc", "features_rest")
+        params = {name: self._model.gauss_params[name].detach() for name in names}
+        if index is not None:
+            index = index.to(self.device)
+            params = {name: value[index] for name, value in params.items()}
+        params["opacities"] = params["opacities"].squeeze(-1)
+        return {name: value.cpu() for name, value in params.items()}
+
+    def gaussians_in_scene_frame(self) -> np.ndarray:
+        """[N, 3] Gaussian means mapped back to the scene's own world frame (undoing the dataparser transform)."""
+        outputs = self.pipeline.datamanager.train_dataparser_outputs
+        transform = outputs.dataparser_transform.cpu().double().numpy()  # [3, 4]
+        means = self.means.cpu().double().numpy() / float(outputs.dataparser_scale)
+        return (means - transform[:, 3]) @ transform[:, :3]  # rotation is orthonormal: inverse = transpose
+
+    # ---------------------------------------------------------------------------------------------------------
+    # Rendering
+
+    def render(self, camera, values: Tensor) -> Tuple[Tensor, Tensor]:
+        """Composite per-Gaussian values [N, C] into one camera: ([H, W, C], alpha [H, W, 1])."""
+        return self._model.render_channels(camera, values)
+
+    def eval_views(self) -> List[Tuple[str, object]]:
+        """(image stem, camera) of each eval view."""
+        dataset = self.pipeline.datamanager.eval_dataset
+        names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
+        return [(names[i], dataset.cameras[i : i + 1]) for i in range(len(names))]
+
+    # ---------------------------------------------------------------------------------------------------------
+    # The saved clustering
+
+    def clustering_path(self) -> Optional[Path]:
+        """Where the clustering of this checkpoint is saved (None for a live pipeline)."""
+        return self.checkpoint.with_suffix(".instances.npz") if self.checkpoint is not None else None
+
+    def clustering(self, config=None, rebuild: bool = False) -> InstanceLabels:
+        """The two-stage clustering of this checkpoint with `config` (a ClusteringConfig), saved beside it.
+
+        The file records the checkpoint's fingerprint and the settings; a file of another checkpoint or setting,
+        or an unreadable one, is rebuilt. A live pipeline (the viewer during training) keeps it in memory.
+        """
+        from ilov3splat_ns.query.clustering import ClusteringConfig, cluster_instances
+
+        config = config or ClusteringConfig()
+        source = _checkpoint_fingerprint(self.checkpoint) if self.checkpoint is not None else "live"
+        key = hashlib.sha256(json.dumps({"checkpoint": source, "config": asdict(config)}, sort_keys=True,
+                                        default=str).encode()).hexdigest()  # fmt: skip
+        if key in self._clusterings and not rebuild:
+            return self._clusterings[key]
+        path = self.clustering_path()
+        if path is not None and path.exists() and not rebuild:
+            try:
+                result = load_clustering(path, key, self.num_gaussians)
+                self._clusterings[key] = result
+                return result
+            except ClusteringFileError:
+                pass  # another checkpoint or setting, or unreadable: rebuilt below
+        result = cluster_instances(self.instance_features.cpu(), self.means.cpu(), self.opacities.cpu(), config)
+        result.parameters, result.source = asdict(config), source
+        if path is not None:
+            save_clustering(path, result, key)
+        self._clusterings[key] = result
+        return result
+
+
+def _method_name(config_path: Path) -> str:
+    """The method of a saved run, read from config.yml without building it."""
+    for line in config_path.read_text(encoding="utf8", errors="replace").splitlines():
+        if line.startswith("method_name:"):
+            return line.split(":", 1)[1].strip().strip("'\"")
+    return "unknown"
+
+
+def _resolve_run_paths(config, config_path: Path):
+    """Make a saved run's relative `output_dir` and `--data` absolute, so it opens from any directory.
+
+    nerfstudio stores both as typed, relative to the directory training ran in; config.yml sits at
+    output_dir/experiment/method/timestamp/, which gives both the output folder and that directory.
+    """
+    saved_output = Path(config.output_dir)
+    output_dir = config_path.resolve().parent.parents[2]
+    config.output_dir = output_dir
+    datamanager = config.pipeline.datamanager
+    data = datamanager.data if datamanager.data is not None else datamanager.dataparser.data
+    if data is not None and not Path(data).is_absolute() and not Path(data).exists():
+        training_dir = Path.cwd() if saved_output.is_absolute() else output_dir.parents[len(saved_output.parts) - 1]
+        if (training_dir / data).exists():
+            datamanager.data = datamanager.dataparser.data = training_dir / data
+    return config

@@ -1,0 +1,94 @@
+"""One way to fail: every console script runs through `run_cli`, nerfstudio's CLIs through `nerfstudio_boundary`.
+
+A user-facing error (`Ilov3SplatError`) or an operating-system error (full disk, permission denied, a path under a
+file) ends the command with one line on stderr, `error: <message>`, and exit status 2, with no traceback.
+Set ILOV3SPLAT_TRACEBACK=1 to see the traceback instead. Other exceptions are bugs and keep their traceback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import sys
+from typing import Any, Callable, Iterator, Optional, Sequence, Tuple, Type, TypeVar
+
+from ilov3splat_ns.errors import Ilov3SplatError
+
+EXIT_BAD_INPUT = 2
+"""Exit status for bad input (as argparse and tyro use for a bad flag)."""
+
+ConfigT = TypeVar("ConfigT")
+
+_OS_HINTS = {
+    errno.ENOSPC: "the disk is full; free space or write elsewhere (--output-dir)",
+    errno.EDQUOT: "the disk quota is exceeded; free space or write elsewhere (--output-dir)",
+    errno.EACCES: "permission denied; fix the permissions or write elsewhere (--output-dir)",
+    errno.EPERM: "operation not permitted; fix the permissions or write elsewhere (--output-dir)",
+    errno.EROFS: "the file system is read-only; write elsewhere (--output-dir)",
+    errno.ENOTDIR: "a part of the path is a file, not a folder; choose another path",
+    errno.EISDIR: "the path is a folder, not a file; choose another path",
+    errno.EEXIST: "the path exists and is in the way; remove it or choose another path",
+}
+
+
+def os_error_message(err: OSError) -> str:
+    """One line for an OSError: the path, the errno's meaning and the fix."""
+    path = err.filename if err.filename is not None else "(no path)"
+    hint = _OS_HINTS.get(err.errno or -1, "check the path")
+    reason = err.strerror or type(err).__name__
+    return f"{path}: {reason}: {hint}"
+
+
+def user_error_message(err: BaseException) -> Optional[str]:
+    """The one-line message of a user-facing error, or None for a bug (whose traceback should show)."""
+    if isinstance(err, Ilov3SplatError):
+        return str(err)
+    if isinstance(err, OSError) and err.errno is not None:
+        return os_error_message(err)
+    return None
+
+
+@contextlib.contextmanager
+def one_line_errors() -> Iterator[None]:
+    """Turn user-facing errors raised inside into `error: ...` on stderr and exit status 2."""
+    try:
+        yield
+    except (Ilov3SplatError, OSError) as err:
+        message = user_error_message(err)
+        if message is None or os.environ.get("ILOV3SPLAT_TRACEBACK"):
+            raise
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_BAD_INPUT) from None
+
+
+def run_cli(
+    main: Callable[[ConfigT], Any],
+    config_type: Type[ConfigT],
+    args: Optional[Sequence[str]] = None,
+    tyro_config: Tuple[Any, ...] = (),
+) -> None:
+    """Parse `config_type` with tyro (a bad flag exits 2 with tyro's usage message), then run `main`."""
+    import tyro
+
+    config = tyro.cli(config_type, args=args, config=tyro_config or None)
+    with one_line_errors():
+        main(config)
+
+
+def _under_nerfstudio_cli() -> bool:
+    """ns-train & co., also run as `python -m nerfstudio.scripts.train` (argv[0] is then that file)."""
+    script = os.path.abspath(sys.argv[0]) if sys.argv and sys.argv[0] else ""
+    parts = script.replace("\\", "/").split("/")
+    return os.path.basename(script).startswith("ns-") or parts[-3:-1] == ["nerfstudio", "scripts"]
+
+
+@contextlib.contextmanager
+def nerfstudio_boundary() -> Iterator[None]:
+    """Where nerfstudio's CLIs (ns-train, ns-eval, ns-viewer, ...) call into our code (data manager and model
+    setup): under those CLIs our errors read as in our own scripts; called from Python they propagate."""
+    if not _under_nerfstudio_cli():
+        yield
+        return
+    with one_line_errors():
+        yield
