@@ -31,10 +31,10 @@ from typing import Callable, Dict, List
 import numpy as np
 import torch
 
+from ilov3splat_ns.encoders.clip import build_clip
 from ilov3splat_ns.formats.cache import grid_shape
 from ilov3splat_ns.preprocess.clip_embeddings import embed_masks, embed_pyramid, pyramid_scales
 from ilov3splat_ns.preprocess.dino_features import CovarianceAccumulator, dino_grid
-from ilov3splat_ns.encoders.clip import build_clip
 from ilov3splat_ns.preprocess.models import DINO_PATCH_SIZE, build_dino, build_sam
 from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, generate_id_map, make_mask_generator
 from ilov3splat_ns.utils.io import atomic_write_text
@@ -56,8 +56,13 @@ def rectangle_id_map(height: int, width: int, num_masks: int, seed: int = 1) -> 
     """[H, W] int32 id map of `num_masks` random rectangles painted larger first (all visible, ids 0..K-1)."""
     rng = np.random.default_rng(seed)
     id_map = np.full((height, width), -1, dtype=np.int32)
-    sides = sorted(((int(rng.integers(height // 20, height // 2)), int(rng.integers(width // 20, width // 2)))
-                    for _ in range(num_masks)), key=lambda s: -s[0] * s[1])
+    sides = sorted(
+        (
+            (int(rng.integers(height // 20, height // 2)), int(rng.integers(width // 20, width // 2)))
+            for _ in range(num_masks)
+        ),
+        key=lambda s: -s[0] * s[1],
+    )
     for k, (h, w) in enumerate(sides):
         y, x = rng.integers(0, height - h), rng.integers(0, width - w)
         id_map[y : y + h, x : x + w] = k
@@ -122,9 +127,15 @@ def main(argv=None) -> int:
     image_t = torch.from_numpy(image).to(device).permute(2, 0, 1).float() / 255
     rows: List[Dict[str, object]] = []
 
-    settings = MaskGeneratorSettings(points_per_side=args.points_per_side, points_per_batch=args.points_per_batch,
-                                     pred_iou_thresh=0.0, stability_score_thresh=0.0, crop_n_layers=args.crop_n_layers,
-                                     min_mask_region_area=0, nms_score_thresh=-1.0)
+    settings = MaskGeneratorSettings(
+        points_per_side=args.points_per_side,
+        points_per_batch=args.points_per_batch,
+        pred_iou_thresh=0.0,
+        stability_score_thresh=0.0,
+        crop_n_layers=args.crop_n_layers,
+        min_mask_region_area=0,
+        nms_score_thresh=-1.0,
+    )
     for sam_type in args.sam_models:
         generator = make_mask_generator(build_sam(sam_type, None, True, 0, device), settings)
         counts = {}
@@ -133,10 +144,16 @@ def main(argv=None) -> int:
             counts.update(generate_id_map(generator, image, settings)[1])
 
         result = timed(run_sam, device, args.repeats)
-        prompts = args.points_per_side ** 2 * (1 + sum(4 ** (i + 1) for i in range(args.crop_n_layers)))
-        rows.append({"stage": "masks", "model": f"SAM {sam_type}", **result,
-                     "notes": f"{prompts} prompts, {counts.get('proposals')} proposals -> {counts.get('painted')} "
-                              f"masks; filters off (upper bound)"})
+        prompts = args.points_per_side**2 * (1 + sum(4 ** (i + 1) for i in range(args.crop_n_layers)))
+        rows.append(
+            {
+                "stage": "masks",
+                "model": f"SAM {sam_type}",
+                **result,
+                "notes": f"{prompts} prompts, {counts.get('proposals')} proposals -> {counts.get('painted')} "
+                f"masks; filters off (upper bound)",
+            }
+        )
         generator = None  # free the SAM before the next one is built
         if device.type == "cuda":
             torch.cuda.empty_cache()
@@ -144,17 +161,29 @@ def main(argv=None) -> int:
     clip = build_clip(args.clip_model, "", None, True, 0, device, half=True)
     id_map = torch.from_numpy(rectangle_id_map(args.height, args.width, args.num_masks).astype(np.int64))
     num_masks = int(id_map.max()) + 1
-    result = timed(lambda: embed_masks(clip, image_t, id_map, num_masks, args.clip_batch_size, 0.0), device,
-                   args.repeats)
+    result = timed(
+        lambda: embed_masks(clip, image_t, id_map, num_masks, args.clip_batch_size, 0.0), device, args.repeats
+    )
     half = " fp16" if device.type == "cuda" else ""
-    rows.append({"stage": "clip", "model": f"CLIP {args.clip_model}{half}", **result,
-                 "notes": f"{num_masks} mask crops at {clip.image_size} px"})
+    rows.append(
+        {
+            "stage": "clip",
+            "model": f"CLIP {args.clip_model}{half}",
+            **result,
+            "notes": f"{num_masks} mask crops at {clip.image_size} px",
+        }
+    )
     scales = pyramid_scales(args.num_scales, 0.05, 0.5) if args.num_scales > 1 else (0.05,)
     grid = grid_shape(args.height, args.width, args.grid_long_side)
-    result = timed(lambda: embed_pyramid(clip, image_t, scales, grid, args.clip_batch_size, 0.0), device,
-                   args.repeats)
-    rows.append({"stage": "pyramid", "model": f"CLIP {args.clip_model}{half}", **result,
-                 "notes": f"{len(scales)} scales x {grid[0]}x{grid[1]} = {len(scales) * grid[0] * grid[1]} tiles"})
+    result = timed(lambda: embed_pyramid(clip, image_t, scales, grid, args.clip_batch_size, 0.0), device, args.repeats)
+    rows.append(
+        {
+            "stage": "pyramid",
+            "model": f"CLIP {args.clip_model}{half}",
+            **result,
+            "notes": f"{len(scales)} scales x {grid[0]}x{grid[1]} = {len(scales) * grid[0] * grid[1]} tiles",
+        }
+    )
     clip = None
 
     dino = build_dino(args.dino_model, None, None, True, 0, device)
@@ -163,8 +192,14 @@ def main(argv=None) -> int:
     accumulator.add(dino.features(image_t, dgrid))
     pca = accumulator.fit(16)
     result = timed(lambda: pca.project(dino.features(image_t, dgrid)), device, args.repeats)
-    rows.append({"stage": "dino", "model": f"DINOv2 {args.dino_model}", **result,
-                 "notes": f"{dgrid[0]}x{dgrid[1]} patches, PCA to 16"})
+    rows.append(
+        {
+            "stage": "dino",
+            "model": f"DINOv2 {args.dino_model}",
+            **result,
+            "notes": f"{dgrid[0]}x{dgrid[1]} patches, PCA to 16",
+        }
+    )
 
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     print(f"\nRANDOM weights, {args.width}x{args.height} image, {name}, median of {args.repeats} after a warm-up\n")
@@ -174,8 +209,13 @@ def main(argv=None) -> int:
         peak = "" if row["peak_gib"] is None else f"{row['peak_gib']:.2f}"
         print(f"| {row['stage']} | {row['model']} | {row['seconds']:.3f} | {peak} | {row['notes']} |")
     if args.json is not None:
-        atomic_write_text(args.json, json.dumps({"device": name, "width": args.width, "height": args.height,
-                                                 "random_weights": True, "rows": rows}, indent=1))
+        atomic_write_text(
+            args.json,
+            json.dumps(
+                {"device": name, "width": args.width, "height": args.height, "random_weights": True, "rows": rows},
+                indent=1,
+            ),
+        )
     return 0
 
 

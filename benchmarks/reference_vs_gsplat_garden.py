@@ -96,12 +96,17 @@ def time_renderer(render: Callable, scene: Dict, device: torch.device, repeats: 
             total.append(1000 * (t3 - t2))
     peak_mb = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None
     grads = {k: v.grad.detach() for k, v in params.items()}
-    return {
-        "forward_ms": statistics.median(fwd),
-        "forward_backward_ms": statistics.median(total),
-        "peak_memory_mb": peak_mb,
-        "visible_gaussians": int((meta["radii"] > 0).sum()),
-    }, rgb.detach(), alpha.detach(), grads
+    return (
+        {
+            "forward_ms": statistics.median(fwd),
+            "forward_backward_ms": statistics.median(total),
+            "peak_memory_mb": peak_mb,
+            "visible_gaussians": int((meta["radii"] > 0).sum()),
+        },
+        rgb.detach(),
+        alpha.detach(),
+        grads,
+    )
 
 
 def main() -> None:
@@ -116,12 +121,15 @@ def main() -> None:
 
     fixture = args.fixture if args.fixture is not None else DEFAULT_FIXTURE
     if not fixture.is_file():
-        print(f"reference_vs_gsplat_garden.py: skipped, fixture not found at {fixture} (pass --fixture PATH)",
-              file=sys.stderr)
+        print(
+            f"reference_vs_gsplat_garden.py: skipped, fixture not found at {fixture} (pass --fixture PATH)",
+            file=sys.stderr,
+        )
         sys.exit(0 if args.fixture is None else 2)
     if args.downscale < 1 or args.repeats < 1 or args.scale_factor <= 0:
-        print("reference_vs_gsplat_garden.py: --downscale and --repeats must be >= 1, --scale-factor > 0",
-              file=sys.stderr)
+        print(
+            "reference_vs_gsplat_garden.py: --downscale and --repeats must be >= 1, --scale-factor > 0", file=sys.stderr
+        )
         sys.exit(2)
     try:
         device = torch.device(args.device)
@@ -129,8 +137,9 @@ def main() -> None:
         print(f"reference_vs_gsplat_garden.py: --device {args.device!r} is not a torch device", file=sys.stderr)
         sys.exit(2)
     if device.type == "cuda" and not torch.cuda.is_available():
-        print("reference_vs_gsplat_garden.py: --device cuda but CUDA is not available; use --device cpu",
-              file=sys.stderr)
+        print(
+            "reference_vs_gsplat_garden.py: --device cuda but CUDA is not available; use --device cpu", file=sys.stderr
+        )
         sys.exit(2)
 
     scene, cameras = load_scene(fixture, args.scale_factor, device)
@@ -162,10 +171,19 @@ def main() -> None:
         entry: Dict = {"camera": c}
         outputs = {}
         for name, fn in renderers.items():
+
             def render(params, fn=fn):
                 return fn(
-                    params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
-                    viewmat, K, width, height, packed=False,
+                    params["means"],
+                    params["quats"],
+                    params["scales"],
+                    params["opacities"],
+                    params["colors"],
+                    viewmat,
+                    K,
+                    width,
+                    height,
+                    packed=False,
                 )
 
             timing, rgb, alpha, grads = time_renderer(render, scene, device, args.repeats)

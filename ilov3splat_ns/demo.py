@@ -28,8 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List
 
-import tyro
-
 from ilov3splat_ns.formats.cache import CacheError, SemanticCache
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
@@ -146,8 +144,11 @@ def run_demo(config: DemoConfig) -> Dict:
         "metrics": metrics,
         "query": query_summary,
         "instance_segmentation": {"miou": instances["miou"], "macc": instances["macc"]},
-        "text_selection": {"miou": selection["miou"], "macc": selection["macc"],
-                           "per_category": selection["per_category"]},
+        "text_selection": {
+            "miou": selection["miou"],
+            "macc": selection["macc"],
+            "per_category": selection["per_category"],
+        },
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
@@ -169,8 +170,10 @@ def run_demo(config: DemoConfig) -> Dict:
         f"{selection['macc']:.3f} |",
         "",
         f"Query {config.query!r}: {len(query_summary['instances'])} instance(s)"
-        + "".join(f"\n- #{i['id']}: {i['num_gaussians']} Gaussians, score {i['score']:.3f}, centroid {i['centroid']}"
-                  for i in query_summary["instances"])
+        + "".join(
+            f"\n- #{i['id']}: {i['num_gaussians']} Gaussians, score {i['score']:.3f}, centroid {i['centroid']}"
+            for i in query_summary["instances"]
+        )
         + f"\n  masks of the eval views: `{out / 'query'}`, Gaussians: `{query_summary.get('ply', '-')}`",
     ]
     lines += ["", "Timings: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items())]

@@ -17,13 +17,13 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from ilov3splat_ns.data.targets import pixel_centers_uv
-from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
+from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
+from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics
 from ilov3splat_ns.losses import SemanticLossSchedule
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
-from ilov3splat_ns.errors import Ilov3SplatError
 
 # torchvision's AlexNet checkpoint that torchmetrics' LPIPS downloads when it is constructed.
 _LPIPS_ALEXNET_CHECKPOINT = "alexnet-owt-7be5be79.pth"
@@ -228,8 +228,10 @@ class Ilov3SplatModel(SplatfactoModel):
         if self.config.semantics and not self.semantic_supervision:
             CONSOLE.log("[yellow]No semantic supervision from the data manager: training the RGB model only.")
         elif self.semantics_record is not None:
-            CONSOLE.log(f"Semantic heads sized from {self.semantics_record.cache_dir_name}: clip_dim "
-                        f"{self.semantics_record.clip_dim}, text encoder {self.semantics_record.text_encoder.describe()}")
+            CONSOLE.log(
+                f"Semantic heads sized from {self.semantics_record.cache_dir_name}: clip_dim "
+                f"{self.semantics_record.clip_dim}, text encoder {self.semantics_record.text_encoder.describe()}"
+            )
         return super().get_training_callbacks(training_callback_attributes)
 
     # ---------------------------------------------------------------------------------------------------------
@@ -400,7 +402,9 @@ class Ilov3SplatModel(SplatfactoModel):
             backend=backend,
         )
         if self.training:
-            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+            self.strategy.step_pre_backward(
+                self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info
+            )
 
         background = self._get_background_color()
         rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)

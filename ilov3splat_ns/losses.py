@@ -12,6 +12,7 @@ from typing import Literal, NamedTuple, Optional
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
 from ilov3splat_ns.errors import Ilov3SplatError
 
 
@@ -31,9 +32,7 @@ def _check_pixels(name: str, tensor: Tensor, num_pixels: int, ndim: int) -> None
 def _check_valid(valid: Tensor, num_pixels: int) -> None:
     _check_pixels("valid", valid, num_pixels, ndim=1)
     if valid.dtype != torch.bool:
-        raise LossInputError(
-            f"`valid` must be a bool mask, got {valid.dtype}; pass e.g. `ids >= 0`."
-        )
+        raise LossInputError(f"`valid` must be a bool mask, got {valid.dtype}; pass e.g. `ids >= 0`.")
 
 
 def _check_pred_target(pred: Tensor, target: Tensor, shape_label: str) -> None:
@@ -41,9 +40,7 @@ def _check_pred_target(pred: Tensor, target: Tensor, shape_label: str) -> None:
     if pred.ndim != 2:
         raise LossInputError(f"`pred` must be {shape_label}, got {tuple(pred.shape)}.")
     if target.shape != pred.shape:
-        raise LossInputError(
-            f"`target` shape {tuple(target.shape)} != `pred` shape {tuple(pred.shape)}."
-        )
+        raise LossInputError(f"`target` shape {tuple(target.shape)} != `pred` shape {tuple(pred.shape)}.")
 
 
 def _zero_like_graph(tensor: Tensor) -> Tensor:
@@ -123,14 +120,10 @@ def instance_contrastive_loss(
         InstanceLossTerms(total, positive, negative), each 0-d; zeros (still on the graph) if no pixel has a mask.
     """
     if instance_features.ndim != 2:
-        raise LossInputError(
-            f"`instance_features` must be [P, Di], got {tuple(instance_features.shape)}."
-        )
+        raise LossInputError(f"`instance_features` must be [P, Di], got {tuple(instance_features.shape)}.")
     _check_pixels("mask_ids", mask_ids, instance_features.shape[0], ndim=1)
     if mask_ids.dtype not in (torch.int64, torch.int32, torch.int16, torch.uint8):
-        raise LossInputError(
-            f"`mask_ids` must be an integer tensor (−1 = no mask), got {mask_ids.dtype}."
-        )
+        raise LossInputError(f"`mask_ids` must be an integer tensor (−1 = no mask), got {mask_ids.dtype}.")
     if reduction not in ("paper", "mean"):
         raise LossInputError(f"`reduction` must be 'paper' or 'mean', got {reduction!r}.")
 

@@ -6,7 +6,6 @@ import os
 from pathlib import Path
 
 import pytest
-
 from tiny_models import register as register_tiny_models
 
 # The few-layer test-only SAM / CLIP / DINO (tests/tiny_models.py), usable as "tiny-test" in every test.

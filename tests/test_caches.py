@@ -13,8 +13,9 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
 from ilov3splat_ns.encoders.base import TextEncoder, TextEncoderSpec, build_text_encoder
-from ilov3splat_ns.encoders.oracle import OracleTextEncoder, category_embedding
+from ilov3splat_ns.encoders.oracle import category_embedding
 from ilov3splat_ns.formats.cache import (
     CacheError,
     CacheNotFoundError,
@@ -30,7 +31,6 @@ from ilov3splat_ns.preprocess.oracle import (
     instance_feature,
     oracle_view_arrays,
 )
-from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
 
 H, W = 24, 32
 
@@ -48,8 +48,12 @@ def random_view(rng, height=H, width=W, num_masks=3, clip_dim=8, dino_dim=4, sca
     }
 
 
-STAGE_CONFIGS = {"masks": {"model": "sam-test"}, "clip": {"model": "clip-test"},
-                 "pyramid": {"scales": [0.1, 0.3]}, "dino": {"model": "dino-test"}}
+STAGE_CONFIGS = {
+    "masks": {"model": "sam-test"},
+    "clip": {"model": "clip-test"},
+    "pyramid": {"scales": [0.1, 0.3]},
+    "dino": {"model": "dino-test"},
+}
 
 
 def write_cache(scene: Path, views: dict, stage_configs=STAGE_CONFIGS, producer="preprocess") -> SemanticCache:
@@ -77,7 +81,13 @@ def test_round_trip_and_manifest(cache_scene):
     cache = SemanticCache.open(scene)
     manifest = json.loads((scene / "ilov3splat_cache" / "manifest.json").read_text())
     assert manifest["format"] == "ilov3splat-cache" and manifest["version"] == 2
-    assert manifest["text_encoder"] == {"kind": "clip", "dim": 8, "model": "test", "pretrained": "", "random_weights_seed": None}
+    assert manifest["text_encoder"] == {
+        "kind": "clip",
+        "dim": 8,
+        "model": "test",
+        "pretrained": "",
+        "random_weights_seed": None,
+    }
     assert manifest["producer"] == "preprocess" and manifest["synthetic"] is False
     assert (manifest["clip_dim"], manifest["dino_dim"]) == (8, 4)
     assert manifest["stages"]["pyramid"]["scales"] == [0.1, 0.3]
@@ -239,7 +249,7 @@ def test_bad_manifest_rejected(cache_scene, edit, expected):
 
 def test_corrupt_manifest_rejected(cache_scene):
     scene, _ = cache_scene
-    (scene / "ilov3splat_cache" / "manifest.json").write_text("{\"format\": ")
+    (scene / "ilov3splat_cache" / "manifest.json").write_text('{"format": ')
     with pytest.raises(CacheError, match="corrupt manifest"):
         SemanticCache.open(scene)
 
@@ -276,7 +286,10 @@ def test_langsplat_reader_exposes_whole_level(tmp_path):
     folder = tmp_path / "language_features"
     folder.mkdir()
     rows, cols = np.mgrid[:H, :W]
-    box = lambda y0, y1, x0, x1: (rows >= y0) & (rows < y1) & (cols >= x0) & (cols < x1)
+
+    def box(y0, y1, x0, x1):
+        return (rows >= y0) & (rows < y1) & (cols >= x0) & (cols < x1)
+
     levels = [
         [box(0, 5, 0, 5), box(2, 8, 2, 8)],  # default: 2 masks
         [box(0, 3, 0, 3)],  # s: 1
@@ -331,10 +344,15 @@ def write_ground_truth_scene(scene: Path, num_views: int = 3) -> dict:
     Instances: 1, 2 = mug (two instances of one category), 3 = book, 300 = lamp (id > 255, only in view 0)."""
     (scene / "instances").mkdir(parents=True)
     categories = {1: "mug", 2: "mug", 3: "book", 300: "lamp"}
-    (scene / "instances.json").write_text(json.dumps({
-        "version": 1, "categories": ["mug", "book", "lamp"],
-        "instances": {str(k): {"category": v} for k, v in categories.items()},
-    }))
+    (scene / "instances.json").write_text(
+        json.dumps(
+            {
+                "version": 1,
+                "categories": ["mug", "book", "lamp"],
+                "instances": {str(k): {"category": v} for k, v in categories.items()},
+            }
+        )
+    )
     maps = {}
     for i in range(num_views):
         instance_map = np.zeros((H, W), dtype=np.uint16)
@@ -347,16 +365,25 @@ def write_ground_truth_scene(scene: Path, num_views: int = 3) -> dict:
         Image.fromarray(instance_map).save(scene / "instances" / f"{stem}.png")
         maps[stem] = instance_map
     frames = [{"file_path": f"images/{stem}.png", "transform_matrix": np.eye(4).tolist()} for stem in maps]
-    (scene / "transforms.json").write_text(json.dumps({"w": W, "h": H, "fl_x": 30, "fl_y": 30, "cx": W / 2,
-                                                       "cy": H / 2, "frames": frames}))
+    (scene / "transforms.json").write_text(
+        json.dumps({"w": W, "h": H, "fl_x": 30, "fl_y": 30, "cx": W / 2, "cy": H / 2, "frames": frames})
+    )
     return {"categories": categories, "maps": maps}
 
 
 @pytest.fixture()
 def oracle_scene(tmp_path):
     gt = write_ground_truth_scene(tmp_path)
-    config = OracleCacheConfig(data=tmp_path, clip_dim=32, dino_dim=6, pyramid_scales=(0.25, 0.5),
-                               pyramid_grid_long_side=8, dino_long_side=8, seed=5, background_mask=False)
+    config = OracleCacheConfig(
+        data=tmp_path,
+        clip_dim=32,
+        dino_dim=6,
+        pyramid_scales=(0.25, 0.5),
+        pyramid_grid_long_side=8,
+        dino_long_side=8,
+        seed=5,
+        background_mask=False,
+    )
     return tmp_path, gt, config, build_oracle_cache(config)
 
 
@@ -444,9 +471,19 @@ def test_oracle_pyramid_and_dino_values(oracle_scene):
     position = view.dino[1, 5].astype(np.float32) - projection_free
     assert 0 < np.linalg.norm(position) < 0.1 * np.sqrt(6)  # a little position code, no more
     # A cell straddling two instances is the area-weighted mean of their vectors (plus the same position code).
-    other = build_oracle_cache(OracleCacheConfig(data=scene, clip_dim=32, dino_dim=6, pyramid=False,
-                                                 dino_long_side=8, seed=5, dino_position_weight=0.0,
-                                                 cache_dir_name="no_position", background_mask=False))
+    other = build_oracle_cache(
+        OracleCacheConfig(
+            data=scene,
+            clip_dim=32,
+            dino_dim=6,
+            pyramid=False,
+            dino_long_side=8,
+            seed=5,
+            dino_position_weight=0.0,
+            cache_dir_name="no_position",
+            background_mask=False,
+        )
+    )
     cell = other.view("frame_00001").dino[2, 0].astype(np.float32)  # rows 8..11, cols 0..3: cols 3 rows 8-9 mug
     fraction_mug = 2 / 16
     expected_cell = fraction_mug * instance_feature(1, 6, 5) + (1 - fraction_mug) * instance_feature(0, 6, 5)
@@ -456,8 +493,22 @@ def test_oracle_pyramid_and_dino_values(oracle_scene):
 
 def test_oracle_cli(oracle_scene, tmp_path_factory, monkeypatch, capsys):
     scene, _, _, _ = oracle_scene
-    monkeypatch.setattr(sys, "argv", ["ilov3splat-oracle-cache", "--data", str(scene), "--clip-dim", "16",
-                                      "--dino-dim", "3", "--no-pyramid", "--cache-dir-name", "cli_cache"])
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        [
+            "ilov3splat-oracle-cache",
+            "--data",
+            str(scene),
+            "--clip-dim",
+            "16",
+            "--dino-dim",
+            "3",
+            "--no-pyramid",
+            "--cache-dir-name",
+            "cli_cache",
+        ],
+    )
     entrypoint()
     assert "SYNTHETIC" in capsys.readouterr().out
     cache = SemanticCache.open(scene, "cli_cache")
@@ -518,13 +569,17 @@ def test_targets_hand_computed():
     expected0 = unit(0.25 * m1 + 0.75 * tile0)
     # Pixel 1: uv (.1, .1) is left/above the first tile centre (.25): clamped to tile (0, 0); scale .3 = last.
     expected1 = unit(0.25 * m0 + 0.75 * unit(pyramid[1, 0, 0]))
+
     # Pixel 2: u = .375 -> grid x = .375·2 − .5 = .25, v = .125 -> clamped 0; scale .2 halfway; mask cell (0, 1) = 0.
-    spatial = lambda s: 0.75 * pyramid[s, 0, 0] + 0.25 * pyramid[s, 0, 1]
+    def spatial(s):
+        return 0.75 * pyramid[s, 0, 0] + 0.25 * pyramid[s, 0, 1]
+
     expected2 = unit(0.25 * m0 + 0.75 * unit(0.5 * spatial(0) + 0.5 * spatial(1)))
     # Pixel 3: no mask at cell (0, 3): the tile alone (scale clamped to .1), tile (0, 1).
     expected3 = unit(pyramid[0, 0, 1])
-    np.testing.assert_allclose(clip_target[:4].numpy(), np.stack([expected0, expected1, expected2, expected3]),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        clip_target[:4].numpy(), np.stack([expected0, expected1, expected2, expected3]), atol=1e-5
+    )
     # Pixel 4: mask 1 and the empty tile (1, 1): the mask alone.
     np.testing.assert_allclose(clip_target[4].numpy(), m1, atol=1e-6)
     assert mask_ids.tolist() == [1, 0, 0, -1, 1] and valid.all()
@@ -556,13 +611,20 @@ def test_targets_bilinear_matches_grid_sample():
     rng = np.random.default_rng(6)
     pyramid = unit(rng.normal(size=(1, 5, 7, 8))).astype(np.float16)
     dino = rng.normal(size=(3, 4, 5)).astype(np.float16)
-    view = ViewCache("v", 10, 14, np.full((10, 14), -1, np.int16), np.zeros((0, 8), np.float16), pyramid, (0.2,),
-                     dino)
+    view = ViewCache("v", 10, 14, np.full((10, 14), -1, np.int16), np.zeros((0, 8), np.float16), pyramid, (0.2,), dino)
     uv = torch.rand(200, 2, generator=torch.Generator().manual_seed(0)) * 1.2 - 0.1
     target, valid, _, dino_target = sample_view_targets(view, uv, torch.full((200,), 0.2))
     grid = (uv * 2 - 1)[None, None]  # [1, 1, P, 2] in (x, y)
-    reference = lambda fmap: F.grid_sample(torch.from_numpy(fmap.astype(np.float32)).permute(2, 0, 1)[None], grid,
-                                           mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0].T
+
+    def reference(fmap):
+        return F.grid_sample(
+            torch.from_numpy(fmap.astype(np.float32)).permute(2, 0, 1)[None],
+            grid,
+            mode="bilinear",
+            padding_mode="border",
+            align_corners=False,
+        )[0, :, 0].T
+
     torch.testing.assert_close(target, F.normalize(reference(pyramid[0]), dim=-1), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(dino_target, reference(dino), atol=1e-5, rtol=1e-5)
     assert valid.all()
@@ -572,8 +634,16 @@ def test_targets_on_memmapped_cache_match_in_memory(cache_scene):
     scene, views = cache_scene
     view = SemanticCache.open(scene).view("frame_00002")
     arrays = views["frame_00002"]
-    in_memory = ViewCache("m", H, W, arrays["masks"].astype(np.int16), arrays["clip"].astype(np.float16),
-                          arrays["pyramid"].astype(np.float16), (0.1, 0.3), arrays["dino"].astype(np.float16))
+    in_memory = ViewCache(
+        "m",
+        H,
+        W,
+        arrays["masks"].astype(np.int16),
+        arrays["clip"].astype(np.float16),
+        arrays["pyramid"].astype(np.float16),
+        (0.1, 0.3),
+        arrays["dino"].astype(np.float16),
+    )
     generator = torch.Generator().manual_seed(1)
     rows, cols = torch.randint(0, H, (300,), generator=generator), torch.randint(0, W, (300,), generator=generator)
     uv = pixel_centers_uv(rows, cols, H, W)

@@ -13,11 +13,9 @@ import torch
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 from PIL import Image
 
-from ilov3splat_ns.encoders.base import TextEncoderSpec
-from ilov3splat_ns.formats.cache import SemanticCache
-from ilov3splat_ns.encoders.base import build_text_encoder
-from ilov3splat_ns.formats.cache import CacheError, CacheNotFoundError, CacheWriter
 from ilov3splat_ns.data.datamanager import Ilov3SplatDataManager, Ilov3SplatDataManagerConfig, sizes_compatible
+from ilov3splat_ns.encoders.base import TextEncoderSpec, build_text_encoder
+from ilov3splat_ns.formats.cache import CacheError, CacheNotFoundError, CacheWriter, SemanticCache
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 
 H, W, NUM_VIEWS = 24, 32, 12
@@ -59,14 +57,29 @@ def make_scene(scene: Path) -> dict:
         angle = 2 * np.pi * i / NUM_VIEWS
         position = np.array([3 * np.cos(angle), 3 * np.sin(angle), 1.0])
         frames.append({"file_path": f"images/{stem}.png", "transform_matrix": look_at_origin(position).tolist()})
-    (scene / "transforms.json").write_text(json.dumps({
-        "camera_model": "OPENCV", "w": W, "h": H, "fl_x": 30.0, "fl_y": 30.0, "cx": W / 2, "cy": H / 2,
-        "frames": frames,
-    }))
-    (scene / "instances.json").write_text(json.dumps({
-        "version": 1, "categories": ["mug", "book", "lamp"],
-        "instances": {str(k): {"category": v} for k, v in CATEGORIES.items()},
-    }))
+    (scene / "transforms.json").write_text(
+        json.dumps(
+            {
+                "camera_model": "OPENCV",
+                "w": W,
+                "h": H,
+                "fl_x": 30.0,
+                "fl_y": 30.0,
+                "cx": W / 2,
+                "cy": H / 2,
+                "frames": frames,
+            }
+        )
+    )
+    (scene / "instances.json").write_text(
+        json.dumps(
+            {
+                "version": 1,
+                "categories": ["mug", "book", "lamp"],
+                "instances": {str(k): {"category": v} for k, v in CATEGORIES.items()},
+            }
+        )
+    )
     return maps
 
 
@@ -74,8 +87,17 @@ def make_scene(scene: Path) -> dict:
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("dm_scene")
     maps = make_scene(root)
-    build_oracle_cache(OracleCacheConfig(data=root, clip_dim=16, dino_dim=4, pyramid_scales=(0.1, 0.3),
-                                         pyramid_grid_long_side=8, dino_long_side=8, background_mask=False))
+    build_oracle_cache(
+        OracleCacheConfig(
+            data=root,
+            clip_dim=16,
+            dino_dim=4,
+            pyramid_scales=(0.1, 0.3),
+            pyramid_grid_long_side=8,
+            dino_long_side=8,
+            background_mask=False,
+        )
+    )
     return root, maps
 
 
@@ -106,7 +128,7 @@ def test_every_batch_carries_its_own_views_semantics(scene):
         image = batch["image"]
         assert semantics.mask_ids.shape == image.shape[:2] and semantics.mask_ids.dtype == torch.int64
         # Alignment: the instance encoded in the image's red channel equals the cached mask's instance.
-        red_instance = (image[..., 0].float() * (255 if image.dtype == torch.float32 else 1) / RED_PER_INSTANCE)
+        red_instance = image[..., 0].float() * (255 if image.dtype == torch.float32 else 1) / RED_PER_INSTANCE
         np.testing.assert_array_equal(instance_ids_of(semantics), red_instance.round().numpy().astype(np.int64))
         view_index = int(round(float(image[0, 0, 1]) * (255 if image.dtype == torch.float32 else 1) / 10))
         assert semantics.stem == f"frame_{view_index:05d}"
@@ -204,8 +226,17 @@ def test_synthetic_scene_end_to_end(small_scene):
     from ilov3splat_ns.formats.ground_truth import load_ground_truth
 
     cache_dir_name = "test_datamanager_oracle_cache"  # the session scene is shared: keep out of the default name
-    build_oracle_cache(OracleCacheConfig(data=small_scene, clip_dim=16, dino_dim=4, pyramid_grid_long_side=8,
-                                         dino_long_side=8, cache_dir_name=cache_dir_name, background_mask=False))
+    build_oracle_cache(
+        OracleCacheConfig(
+            data=small_scene,
+            clip_dim=16,
+            dino_dim=4,
+            pyramid_grid_long_side=8,
+            dino_long_side=8,
+            cache_dir_name=cache_dir_name,
+            background_mask=False,
+        )
+    )
     gt = load_ground_truth(small_scene, require_points=False)
     datamanager = make_datamanager(small_scene, cache_dir_name=cache_dir_name)
     encoder = build_text_encoder(SemanticCache.open(small_scene, cache_dir_name).text_encoder)

@@ -143,7 +143,18 @@ def test_authors_grids_parameter_counts_match_tcnn_formula():
     levels = grid_levels(coarse)
     # R^3 rounded up to a multiple of 8 (29^3 = 24389 -> 24392, 61^3 = 226981 -> 226984), capped at 2^19
     assert [lv.table_size for lv in levels] == [
-        4096, 8000, 13824, 24392, 42880, 74088, 125000, 226984, 389024, 524288, 524288, 524288
+        4096,
+        8000,
+        13824,
+        24392,
+        42880,
+        74088,
+        125000,
+        226984,
+        389024,
+        524288,
+        524288,
+        524288,
     ]
     assert [lv.resolution for lv in levels[:9]] == [16, 20, 24, 29, 35, 42, 50, 61, 73]
     assert [lv.dense for lv in levels] == [True] * 9 + [False] * 3
@@ -558,8 +569,16 @@ def test_reference_matches_tcnn_kernel_transcription_on_gpu(cfg):
             ((n + 255) // 256, L),
             (256,),
             (
-                np.uint32(n), np.uint32(F), offsets.data_ptr(), np.uint32(cfg["base_resolution"]), log2_scale,
-                grid.data_ptr(), x.data_ptr(), out.data_ptr(), scales.data_ptr(), resolutions.data_ptr(),
+                np.uint32(n),
+                np.uint32(F),
+                offsets.data_ptr(),
+                np.uint32(cfg["base_resolution"]),
+                log2_scale,
+                grid.data_ptr(),
+                x.data_ptr(),
+                out.data_ptr(),
+                scales.data_ptr(),
+                resolutions.data_ptr(),
             ),
         )
         torch.cuda.synchronize()
@@ -583,8 +602,10 @@ def test_reference_matches_tcnn_kernel_transcription_on_gpu(cfg):
     fp32_error = float((out32 - ours_device_scales).abs().max())
     scale_error = float((out32 - ours).abs().max())
     fp16_error = float((results["grid_f16"][0] - ours_half_tables).abs().max())
-    print(f"\n{cfg}: scale ulp {ulp}; max |transcription - reference|: fp32 {fp32_error:.3g} (own scales "
-          f"{scale_error:.3g}), fp16 {fp16_error:.3g}")
+    print(
+        f"\n{cfg}: scale ulp {ulp}; max |transcription - reference|: fp32 {fp32_error:.3g} (own scales "
+        f"{scale_error:.3g}), fp16 {fp16_error:.3g}"
+    )
     assert fp32_error < 2e-6
     assert scale_error < 1e-3
     assert fp16_error < 1e-2  # fp16 weights and fp16 accumulation of 8 weighted O(1) values

@@ -77,9 +77,7 @@ def test_instance_scores_against_a_loop_on_random_labels():
     keep = gt >= 0
     for i, g in enumerate(scores.gt_ids):
         in_g = (gt == g) & keep
-        ious = [
-            (in_g & (pred == p)).sum() / (in_g | ((pred == p) & keep)).sum() for p in np.unique(pred[pred >= 0])
-        ]
+        ious = [(in_g & (pred == p)).sum() / (in_g | ((pred == p) & keep)).sum() for p in np.unique(pred[pred >= 0])]
         assert scores.best_iou[i] == pytest.approx(max(ious))
 
 

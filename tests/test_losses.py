@@ -155,9 +155,7 @@ def test_contrastive_gradients_hand_value():
     (grad_pos,) = torch.autograd.grad(terms.positive, features)
     expected_neg = torch.tensor([[0, 1], [0, 1], [0, -2 / 3], [0, -2 / 3], [0, -2 / 3], [0, 0]], dtype=torch.float)
     torch.testing.assert_close(grad_neg, expected_neg)
-    expected_pos = torch.tensor(
-        [[-0.5, 0], [0.5, 0], [0, 0], [0, 1 / 3], [0, -1 / 3], [0, 0]], dtype=torch.float
-    )
+    expected_pos = torch.tensor([[-0.5, 0], [0.5, 0], [0, 0], [0, 1 / 3], [0, -1 / 3], [0, 0]], dtype=torch.float)
     torch.testing.assert_close(grad_pos, expected_pos)
 
 

@@ -10,15 +10,17 @@ from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.scene_box import SceneBox
 
 from ilov3splat_ns.encoders.base import TextEncoderSpec
+from ilov3splat_ns.fields.encoding import MultiGridConfig
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModel, Ilov3SplatModelConfig, SemanticConfigError
-from ilov3splat_ns.fields.encoding import MultiGridConfig
 from ilov3splat_ns.kernels.hash_grid import HashGridConfig
 
 
 def small_language_field() -> LanguageFieldConfig:
-    grid = HashGridConfig(num_levels=4, features_per_level=2, log2_hashmap_size=12, base_resolution=4, max_resolution=32)
+    grid = HashGridConfig(
+        num_levels=4, features_per_level=2, log2_hashmap_size=12, base_resolution=4, max_resolution=32
+    )
     return LanguageFieldConfig(grids=MultiGridConfig(grids=(grid,)), code_dim=6, hidden_dim=16)
 
 
@@ -152,8 +154,12 @@ def make_model_with_record(record: SemanticsRecord, **overrides) -> Ilov3SplatMo
     config = Ilov3SplatModelConfig(language_field=small_language_field(), dino_code_dim=3, decoder_hidden_dim=16,
                                    decoder_hidden_layers=1, **overrides)  # fmt: skip
     points = torch.rand(50, 3) - 0.5
-    return config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4,
-                        seed_points=(points, torch.zeros(50, 3)), metadata={SEMANTICS_METADATA_KEY: record})
+    return config.setup(
+        scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])),
+        num_train_data=4,
+        seed_points=(points, torch.zeros(50, 3)),
+        metadata={SEMANTICS_METADATA_KEY: record},
+    )
 
 
 def test_heads_are_sized_from_the_cache_record() -> None:
@@ -163,8 +169,11 @@ def test_heads_are_sized_from_the_cache_record() -> None:
     assert model.semantic_heads.dino_decoder(torch.zeros(2, 3)).shape == (2, 7)
     # the same width passed explicitly is fine; another one is one clear error at setup, before any step
     assert make_model_with_record(_record(24, 7), clip_dim=24).semantic_heads is not None
-    with pytest.raises(SemanticConfigError, match=r"--pipeline.model.clip-dim 512 contradicts the semantic cache "
-                                                  r"alt_cache \(oracle, clip_dim 24\); drop the flag"):
+    with pytest.raises(
+        SemanticConfigError,
+        match=r"--pipeline.model.clip-dim 512 contradicts the semantic cache "
+        r"alt_cache \(oracle, clip_dim 24\); drop the flag",
+    ):
         make_model_with_record(_record(24, 7), clip_dim=512)
 
 
@@ -186,6 +195,8 @@ def test_checkpoint_keeps_the_semantics_record() -> None:
     assert fresh.semantics_record == _record(24, 7)
     # a scene cache rebuilt with another width refuses the checkpoint in one line
     other = make_model_with_record(_record(32, 7))
-    with pytest.raises(SemanticConfigError, match="trained on cache alt_cache \\(clip_dim 24, dino_dim 7\\) but the "
-                                                  "scene's cache now has clip_dim 32"):
+    with pytest.raises(
+        SemanticConfigError,
+        match="trained on cache alt_cache \\(clip_dim 24, dino_dim 7\\) but the scene's cache now has clip_dim 32",
+    ):
         other.set_extra_state(state["_extra_state"])

@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from tiny_models import tiny_test_dino
 
-from ilov3splat_ns.formats.cache import CacheNotFoundError, SemanticCache, grid_shape
 from ilov3splat_ns.encoders.clip import ClipError, build_clip, resolve_clip_weights
 from ilov3splat_ns.encoders.weights import MissingWeightsError, WeightsError
 from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.formats.cache import CacheNotFoundError, SemanticCache, grid_shape
 from ilov3splat_ns.preprocess.cli import PreprocessConfig, PreprocessWarning, entrypoint, preprocess_scene, scene_views
 from ilov3splat_ns.preprocess.clip_embeddings import (
     iter_tile_crops,
@@ -38,7 +39,6 @@ from ilov3splat_ns.preprocess.models import (
     build_sam,
     resolve_sam_checkpoint,
 )
-from tiny_models import tiny_test_dino
 from ilov3splat_ns.preprocess.sam_masks import _whole_level_predictor_class, mask_nms, paint_masks
 
 STAGES = ("masks", "clip", "pyramid", "dino")
@@ -47,12 +47,27 @@ STAGES = ("masks", "clip", "pyramid", "dino")
 def tiny_config(scene: Path, **overrides) -> PreprocessConfig:
     """Test-only tiny random models; SAM filters off so random weights still give masks."""
     settings = dict(
-        data=scene, device="cpu", random_weights=True, progress=False,
-        sam_model_type="tiny-test", clip_model="tiny-test", dino_model="tiny-test",
-        sam_points_per_side=6, sam_pred_iou_thresh=0.0, sam_stability_score_thresh=0.0, sam_box_nms_thresh=1.0,
-        sam_crop_n_layers=0, sam_min_mask_region_area=0, mask_nms_iou_thresh=1.0, mask_nms_inner_thresh=1.0,
-        mask_nms_score_thresh=-1.0, mask_min_visible_pixels=4,
-        pyramid_num_scales=3, pyramid_grid_long_side=8, dino_short_side=56, dino_pca_views=4,
+        data=scene,
+        device="cpu",
+        random_weights=True,
+        progress=False,
+        sam_model_type="tiny-test",
+        clip_model="tiny-test",
+        dino_model="tiny-test",
+        sam_points_per_side=6,
+        sam_pred_iou_thresh=0.0,
+        sam_stability_score_thresh=0.0,
+        sam_box_nms_thresh=1.0,
+        sam_crop_n_layers=0,
+        sam_min_mask_region_area=0,
+        mask_nms_iou_thresh=1.0,
+        mask_nms_inner_thresh=1.0,
+        mask_nms_score_thresh=-1.0,
+        mask_min_visible_pixels=4,
+        pyramid_num_scales=3,
+        pyramid_grid_long_side=8,
+        dino_short_side=56,
+        dino_pca_views=4,
     )
     settings.update(overrides)
     return PreprocessConfig(**settings)
@@ -140,13 +155,13 @@ def test_cached_rows_match_direct_recomputation(built):
     np.testing.assert_allclose(clip.encode(crop)[0].numpy(), np.asarray(view.clip[k], np.float32), atol=2e-3)
     boxes = tile_boxes(48, 64, (0.05, 0.275, 0.5), (6, 8)).reshape(3, 6, 8, 4)
     tile = next(iter_tile_crops(image, boxes[2, 1, 7][None], 64, 0.0, 1))
-    np.testing.assert_allclose(clip.encode(tile)[0].numpy(), np.asarray(view.pyramid[2, 1, 7], np.float32),
-                               atol=2e-3)
+    np.testing.assert_allclose(clip.encode(tile)[0].numpy(), np.asarray(view.pyramid[2, 1, 7], np.float32), atol=2e-3)
     dino = build_dino("tiny-test", None, None, True, 0, torch.device("cpu"))
     with np.load(scene / "ilov3splat_cache" / "dino" / "_pca.npz") as data:
         pca = DinoPca(data["mean"], data["components"], float(data["scale"]), int(data["num_samples"]))
-    np.testing.assert_allclose(pca.project(dino.features(image, (4, 5))), np.asarray(view.dino, np.float32),
-                               atol=2e-3, rtol=2e-3)
+    np.testing.assert_allclose(
+        pca.project(dino.features(image, (4, 5))), np.asarray(view.dino, np.float32), atol=2e-3, rtol=2e-3
+    )
 
 
 def test_dino_scene_pca_projection(built):
@@ -158,7 +173,7 @@ def test_dino_scene_pca_projection(built):
         assert fit_views == ["frame_00000", "frame_00003", "frame_00006", "frame_00009"]  # 4 evenly spaced
     feats = np.concatenate([np.asarray(cache.view(s).dino, np.float64).reshape(-1, 16) for s in fit_views])
     np.testing.assert_allclose(feats.mean(axis=0), 0, atol=2e-3)
-    assert abs((feats ** 2).sum(axis=1).mean() - 1.0) < 5e-3
+    assert abs((feats**2).sum(axis=1).mean() - 1.0) < 5e-3
     # principal components are uncorrelated with decreasing variance
     cov = np.cov(feats.T, bias=True)
     np.testing.assert_allclose(cov - np.diag(np.diag(cov)), 0, atol=2e-3)
@@ -172,7 +187,8 @@ def test_data_manager_reads_the_cache(built):
 
     scene, _ = built
     datamanager = Ilov3SplatDataManagerConfig(
-        dataparser=NerfstudioDataParserConfig(data=scene, downscale_factor=1), cache_images="gpu",
+        dataparser=NerfstudioDataParserConfig(data=scene, downscale_factor=1),
+        cache_images="gpu",
     ).setup(device="cpu", test_mode="val")
     _, batch = datamanager.next_train(0)
     semantics = batch["semantics"]
@@ -193,8 +209,11 @@ def test_resume_after_interruption_is_bitwise_identical(built, scene):
         preprocess_scene(tiny_config(scene), after_view=crash_after_three)
     with pytest.raises(CacheNotFoundError, match="unfinished build"):
         SemanticCache.open(scene)
-    assert sorted(p.stem for p in (scene / "ilov3splat_cache" / "masks").glob("*.npy")) == \
-        ["frame_00000", "frame_00001", "frame_00002"]
+    assert sorted(p.stem for p in (scene / "ilov3splat_cache" / "masks").glob("*.npy")) == [
+        "frame_00000",
+        "frame_00001",
+        "frame_00002",
+    ]
     report = preprocess_scene(tiny_config(scene))
     assert report.computed == {s: 7 for s in STAGES} and report.reused == {s: 3 for s in STAGES}
     assert cache_files(scene) == cache_files(reference_scene)
@@ -216,8 +235,9 @@ def test_changed_clip_setting_recomputes_clip_and_pyramid_only(built, scene):
     after = {s: {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (root / s).glob("*.npy")} for s in STAGES}
     assert after["masks"] == before["masks"] and after["dino"] == before["dino"]  # untouched files
     for stage in ("clip", "pyramid"):
-        assert all(after[stage][n][1] != before[stage][n][1] for n in before[stage] if
-                   np.load(root / stage / n).size > 0)
+        assert all(
+            after[stage][n][1] != before[stage][n][1] for n in before[stage] if np.load(root / stage / n).size > 0
+        )
     # and a DINO setting recomputes dino only
     report = preprocess_scene(tiny_config(scene, clip_background="grey", dino_short_side=84))
     assert report.computed == {"masks": 0, "clip": 0, "pyramid": 0, "dino": 10} and report.models_loaded == ["dino"]
@@ -232,7 +252,7 @@ def test_per_view_pca_and_optional_stages(scene):
     for stem in cache.stems[:3]:
         dino = np.asarray(cache.view(stem).dino, np.float64).reshape(-1, 16)
         np.testing.assert_allclose(dino.mean(axis=0), 0, atol=2e-3)  # each view centred on its own mean
-        assert abs((dino ** 2).sum(axis=1).mean() - 1.0) < 5e-3
+        assert abs((dino**2).sum(axis=1).mean() - 1.0) < 5e-3
 
 
 def test_real_architectures_with_random_weights(tmp_path, base_scene):
@@ -240,9 +260,16 @@ def test_real_architectures_with_random_weights(tmp_path, base_scene):
     scene = tmp_path / "one"
     (scene / "images").mkdir(parents=True)
     shutil.copy(base_scene / "images" / "frame_00000.png", scene / "images" / "frame_00000.png")
-    report = preprocess_scene(tiny_config(scene, clip_model="ViT-B-32", dino_model="dinov2_vits14",
-                                          mask_min_visible_pixels=60, pyramid_num_scales=2,
-                                          pyramid_grid_long_side=3))
+    report = preprocess_scene(
+        tiny_config(
+            scene,
+            clip_model="ViT-B-32",
+            dino_model="dinov2_vits14",
+            mask_min_visible_pixels=60,
+            pyramid_num_scales=2,
+            pyramid_grid_long_side=3,
+        )
+    )
     view = report.cache.view("frame_00000")
     assert report.cache.clip_dim == 512 and view.clip.shape[1] == 512 and view.clip.shape[0] >= 1
     assert view.pyramid.shape == (2, 2, 3, 512) and view.dino.shape == (4, 5, 16)
@@ -310,8 +337,14 @@ def test_empty_mask_set_writes_all_minus_one(scene):
 
 def test_missing_weights_are_one_line_errors(tmp_path, scene, monkeypatch, capsys):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch_home"))  # empty: no checkpoint anywhere
-    real = dict(random_weights=False, sam_model_type="vit_b", clip_model="ViT-B-16", dino_model="dinov2_vits14",
-                download=False, clip_cache_dir=tmp_path / "hf")
+    real = dict(
+        random_weights=False,
+        sam_model_type="vit_b",
+        clip_model="ViT-B-16",
+        dino_model="dinov2_vits14",
+        download=False,
+        clip_cache_dir=tmp_path / "hf",
+    )
     with pytest.raises(MissingWeightsError) as err:
         preprocess_scene(tiny_config(scene, **real))
     message = str(err.value)
@@ -338,8 +371,9 @@ def test_missing_weights_are_one_line_errors(tmp_path, scene, monkeypatch, capsy
         resolve_clip_weights("ViT-B-16", "no_such_tag", None, False)
     # the CLI: one line on stderr, exit code 2, no traceback
     with pytest.raises(SystemExit) as exit_info:
-        entrypoint(["--data", str(scene), "--sam-model-type", "vit_b", "--no-download", "--device", "cpu",
-                    "--no-progress"])
+        entrypoint(
+            ["--data", str(scene), "--sam-model-type", "vit_b", "--no-download", "--device", "cpu", "--no-progress"]
+        )
     assert exit_info.value.code == 2
     stderr = capsys.readouterr().err.strip()
     assert stderr.count("\n") == 0 and stderr.startswith("error: SAM vit_b checkpoint not found")
@@ -347,11 +381,40 @@ def test_missing_weights_are_one_line_errors(tmp_path, scene, monkeypatch, capsy
 
 
 def test_cli_with_random_weights(scene, capsys):
-    entrypoint(["--data", str(scene), "--random-weights", "--device", "cpu", "--no-progress",
-                "--sam-model-type", "tiny-test", "--clip-model", "tiny-test", "--dino-model", "tiny-test",
-                "--sam-points-per-side", "4", "--sam-pred-iou-thresh", "0", "--sam-stability-score-thresh", "0",
-                "--sam-crop-n-layers", "0", "--sam-min-mask-region-area", "0", "--mask-nms-score-thresh", "-1",
-                "--pyramid-num-scales", "2", "--pyramid-grid-long-side", "4", "--dino-short-side", "28"])
+    entrypoint(
+        [
+            "--data",
+            str(scene),
+            "--random-weights",
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--sam-model-type",
+            "tiny-test",
+            "--clip-model",
+            "tiny-test",
+            "--dino-model",
+            "tiny-test",
+            "--sam-points-per-side",
+            "4",
+            "--sam-pred-iou-thresh",
+            "0",
+            "--sam-stability-score-thresh",
+            "0",
+            "--sam-crop-n-layers",
+            "0",
+            "--sam-min-mask-region-area",
+            "0",
+            "--mask-nms-score-thresh",
+            "-1",
+            "--pyramid-num-scales",
+            "2",
+            "--pyramid-grid-long-side",
+            "4",
+            "--dino-short-side",
+            "28",
+        ]
+    )
     out = capsys.readouterr().out
     assert "RANDOM WEIGHTS" in out and "10 views" in out and "masks 10 new / 0 kept" in out
     assert SemanticCache.open(scene).view("frame_00002").dino.shape == (2, 3, 16)
@@ -394,10 +457,10 @@ def box_mask(y0, y1, x0, x1, shape=(20, 20)):
 
 
 def test_mask_nms_rules():
-    big = box_mask(0, 20, 0, 20)                     # 400 px
-    part = box_mask(2, 6, 2, 7)                      # 20 px, fully inside big, covers 5 % of it
-    near_dup = box_mask(10, 20, 0, 20)               # 200 px
-    dup = box_mask(10, 20, 0, 19)                    # 190 px, IoU 0.95 with near_dup
+    big = box_mask(0, 20, 0, 20)  # 400 px
+    part = box_mask(2, 6, 2, 7)  # 20 px, fully inside big, covers 5 % of it
+    near_dup = box_mask(10, 20, 0, 20)  # 200 px
+    dup = box_mask(10, 20, 0, 19)  # 190 px, IoU 0.95 with near_dup
     low = box_mask(0, 3, 15, 20)
     masks = torch.from_numpy(np.stack([big, part, near_dup, dup, low]))
     # near_dup and dup are themselves parts of big; with containment off, IoU and score decide
@@ -417,18 +480,18 @@ def test_mask_nms_rules():
 def test_paint_masks_larger_first():
     big = box_mask(0, 10, 0, 10, (10, 12))
     small = box_mask(2, 4, 2, 4, (10, 12))
-    hidden = box_mask(2, 4, 2, 3, (10, 12))           # 2 px on the left half of small
+    hidden = box_mask(2, 4, 2, 3, (10, 12))  # 2 px on the left half of small
     side = box_mask(0, 10, 10, 12, (10, 12))
-    covered = box_mask(5, 7, 5, 7, (10, 12))          # 4 px, like small (tie broken by input order)
-    tiny = box_mask(5, 6, 5, 6, (10, 12))             # 1 px on covered
+    covered = box_mask(5, 7, 5, 7, (10, 12))  # 4 px, like small (tie broken by input order)
+    tiny = box_mask(5, 6, 5, 6, (10, 12))  # 1 px on covered
     masks = np.stack([small, big, side, hidden, covered, tiny])
     ids = paint_masks(masks, np.ones(6), min_visible_pixels=1)
     expected = np.full((10, 12), -1)
-    expected[big] = 0            # largest first: id 0
-    expected[side] = 1           # 20 px
-    expected[small] = 2          # 4 px, input index 0: before `covered` (equal area and score)
-    expected[covered] = 3        # 4 px (3 visible)
-    expected[hidden] = 4         # 2 px, on top of small
+    expected[big] = 0  # largest first: id 0
+    expected[side] = 1  # 20 px
+    expected[small] = 2  # 4 px, input index 0: before `covered` (equal area and score)
+    expected[covered] = 3  # 4 px (3 visible)
+    expected[hidden] = 4  # 2 px, on top of small
     expected[tiny] = 5
     np.testing.assert_array_equal(ids, expected)
     # masks left with fewer visible pixels than the minimum (small: 2, hidden: 2, tiny: 1) are dropped, their
@@ -436,7 +499,7 @@ def test_paint_masks_larger_first():
     ids = paint_masks(masks, np.ones(6), min_visible_pixels=3)
     expected = np.zeros((10, 12), dtype=int)
     expected[side] = 1
-    expected[covered] = 2        # now 4 visible pixels
+    expected[covered] = 2  # now 4 visible pixels
     np.testing.assert_array_equal(ids, expected)
     # ties in area are broken by score
     ids = paint_masks(np.stack([small, covered]), np.array([0.1, 0.9]))
@@ -446,7 +509,7 @@ def test_paint_masks_larger_first():
 
 def test_mask_boxes_and_crops():
     id_map = torch.full((6, 8), -1)
-    id_map[1:3, 2:6] = 0      # 2 x 4 box
+    id_map[1:3, 2:6] = 0  # 2 x 4 box
     id_map[4, 7] = 1
     id_map[5, 0] = 1
     boxes = mask_boxes(id_map, 2)
@@ -492,9 +555,12 @@ def test_covariance_pca_matches_svd():
         assert abs(abs(float(pca.components[:, k] @ vt[k])) - 1) < 1e-5
         assert pca.components[np.abs(pca.components[:, k]).argmax(), k] > 0  # sign rule
     projected = pca.project(torch.from_numpy(data).float()).astype(np.float64)
-    assert abs((projected ** 2).sum(axis=1).mean() - 1) < 1e-5
-    np.testing.assert_allclose(np.var(projected, axis=0) / np.var(projected, axis=0).sum(),
-                               singular[:3] ** 2 / (singular[:3] ** 2).sum(), rtol=1e-4)
+    assert abs((projected**2).sum(axis=1).mean() - 1) < 1e-5
+    np.testing.assert_allclose(
+        np.var(projected, axis=0) / np.var(projected, axis=0).sum(),
+        singular[:3] ** 2 / (singular[:3] ** 2).sum(),
+        rtol=1e-4,
+    )
     assert dino_grid(1080, 1920, 518, 14) == (37, 66)  # docs/cache_layout.md's 1080p example
     assert pca_fit_indices(10, 4) == [0, 3, 6, 9] and pca_fit_indices(3, 32) == [0, 1, 2]
 

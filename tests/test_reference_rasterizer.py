@@ -48,8 +48,12 @@ def _random_scene(n, width, height, n_cams=1, seed=0, dtype=torch.float32, devic
     focal = 0.8 * width
     z = 2.0 + 3.0 * torch.rand(n, generator=g, dtype=torch.float64)
     means = torch.stack(
-        [(torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 1.3 * width / focal * z,
-         (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 1.3 * height / focal * z, z], dim=-1
+        [
+            (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 1.3 * width / focal * z,
+            (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 1.3 * height / focal * z,
+            z,
+        ],
+        dim=-1,
     )
     radius_px = 1.5 + (max_radius - 1.5) * torch.rand(n, generator=g, dtype=torch.float64)
     scales = (radius_px / 3 * z / focal)[:, None] * (0.5 + torch.rand(n, 3, generator=g, dtype=torch.float64))
@@ -69,8 +73,19 @@ def _random_scene(n, width, height, n_cams=1, seed=0, dtype=torch.float32, devic
     return out
 
 
-def gsplat_kernel_port(means2d, conics, colors, opacities, radii, depths, width, height, tile_size=16,
-                       backgrounds=None, per_pixel_means2d=None):
+def gsplat_kernel_port(
+    means2d,
+    conics,
+    colors,
+    opacities,
+    radii,
+    depths,
+    width,
+    height,
+    tile_size=16,
+    backgrounds=None,
+    per_pixel_means2d=None,
+):
     """Line-by-line port of gsplat 1.4.0's rasterize_to_pixels_fwd.cu over gsplat's own pure-torch tile lists.
 
     Autograd-differentiable. With `per_pixel_means2d` [C, H*W, N, 2] every pixel reads its own copy of the
@@ -91,7 +106,8 @@ def gsplat_kernel_port(means2d, conics, colors, opacities, radii, depths, width,
                 tile = (c * tile_h + ty) * tile_w + tx
                 ys, xs = torch.meshgrid(
                     torch.arange(ty * tile_size, min((ty + 1) * tile_size, height)),
-                    torch.arange(tx * tile_size, min((tx + 1) * tile_size, width)), indexing="ij",
+                    torch.arange(tx * tile_size, min((tx + 1) * tile_size, width)),
+                    indexing="ij",
                 )
                 ys, xs = ys.flatten(), xs.flatten()
                 px, py = xs.to(dtype) + 0.5, ys.to(dtype) + 0.5
@@ -500,8 +516,15 @@ def test_means2d_grad_and_absgrad_equal_brute_force(small_steps):
     m2d = meta["means2d"].detach()
     per_pixel = m2d[:, None].expand(-1, height * width, -1, -1).clone().requires_grad_(True)  # [C, HW, N, 2]
     ref_rgb, ref_alpha = gsplat_kernel_port(
-        m2d, meta["conics"].detach(), colors.expand(2, -1, -1), meta["opacities"].detach(), meta["radii"],
-        meta["depths"].detach(), width, height, per_pixel_means2d=per_pixel,
+        m2d,
+        meta["conics"].detach(),
+        colors.expand(2, -1, -1),
+        meta["opacities"].detach(),
+        meta["radii"],
+        meta["depths"].detach(),
+        width,
+        height,
+        per_pixel_means2d=per_pixel,
     )
     torch.testing.assert_close(rgb.detach(), ref_rgb, atol=1e-12, rtol=0)
     ((ref_rgb * w_rgb).sum() + (ref_alpha * w_alpha).sum()).backward()
@@ -525,8 +548,14 @@ def test_means2d_grad_equals_finite_differences():
 
     def loss(m2d):
         out, a, _ = reference_rasterize_to_pixels(
-            m2d, meta["conics"].detach(), colors.detach()[None], meta["opacities"].detach(), meta["radii"],
-            meta["depths"].detach(), 20, 16,
+            m2d,
+            meta["conics"].detach(),
+            colors.detach()[None],
+            meta["opacities"].detach(),
+            meta["radii"],
+            meta["depths"].detach(),
+            20,
+            16,
         )
         return (out.sum() + 2 * a.sum()).item()
 
@@ -629,8 +658,17 @@ def test_equals_gsplat_cuda(sh_degree, render_mode, rasterize_mode):
     for fn in (rasterization, reference_rasterization):
         params = [t.clone().requires_grad_(True) for t in (means, quats, scales, opacities, colors)]
         rgb, alpha, meta = fn(
-            *params, viewmats, Ks, width, height, sh_degree=sh_degree, packed=False, backgrounds=bg,
-            render_mode=render_mode, rasterize_mode=rasterize_mode, absgrad=True,
+            *params,
+            viewmats,
+            Ks,
+            width,
+            height,
+            sh_degree=sh_degree,
+            packed=False,
+            backgrounds=bg,
+            render_mode=render_mode,
+            rasterize_mode=rasterize_mode,
+            absgrad=True,
         )
         meta["means2d"].retain_grad()
         g = torch.Generator("cuda").manual_seed(1)
@@ -641,8 +679,10 @@ def test_equals_gsplat_cuda(sh_degree, render_mode, rasterize_mode):
     assert torch.equal(meta_g["radii"], meta_r["radii"])
     assert (rgb_g - rgb_r).abs().max() < 2e-4 and (rgb_g - rgb_r).abs().mean() < 1e-6
     assert (alpha_g - alpha_r).abs().max() < 2e-4 and (alpha_g - alpha_r).abs().mean() < 1e-6
-    for name, a, b in [("means2d.grad", meta_g["means2d"].grad, meta_r["means2d"].grad),
-                       ("means2d.absgrad", meta_g["means2d"].absgrad, meta_r["means2d"].absgrad),
-                       *[(f"param{i}.grad", ga, gr) for i, (ga, gr) in enumerate(zip(grads_g, grads_r))]]:
+    for name, a, b in [
+        ("means2d.grad", meta_g["means2d"].grad, meta_r["means2d"].grad),
+        ("means2d.absgrad", meta_g["means2d"].absgrad, meta_r["means2d"].absgrad),
+        *[(f"param{i}.grad", ga, gr) for i, (ga, gr) in enumerate(zip(grads_g, grads_r))],
+    ]:
         rel = (a - b).norm() / b.norm().clamp_min(1e-12)
         assert rel < 1e-3, f"{name}: relative error {rel.item():.2e}"

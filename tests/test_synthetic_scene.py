@@ -197,11 +197,14 @@ def test_same_seed_same_bytes_other_seed_other_layout(tmp_path, scene_dir):
     assert len(first) == 3 * SMALL.num_views + 5
     for name in first:
         assert first[name] == second[name], name
+
     def anchor(obj):
         return np.asarray(getattr(obj.primitive, "center", None) or obj.primitive.base_center)
 
-    shifts = [np.linalg.norm(anchor(a) - anchor(b)) for a, b in zip(build_layout(SMALL)[1:],
-                                                                    build_layout(replace(SMALL, seed=1))[1:])]
+    shifts = [
+        np.linalg.norm(anchor(a) - anchor(b))
+        for a, b in zip(build_layout(SMALL)[1:], build_layout(replace(SMALL, seed=1))[1:])
+    ]
     assert min(shifts) > 1e-3
     seed0 = load_ground_truth(generate_scene(TINY, tmp_path / "seed0"))
     seed1 = load_ground_truth(generate_scene(replace(TINY, seed=1), tmp_path / "seed1"))
@@ -266,8 +269,9 @@ def test_depth_unprojects_onto_the_labelled_primitive_and_colours_match(scene_di
         depth, labels = gt.depth(stem), gt.instance_map(stem)
         rows, cols = np.nonzero(depth > 0)
         z = depth[rows, cols].astype(np.float64)
-        p_cam = np.stack([(cols + 0.5 - meta["cx"]) / meta["fl_x"] * z, -(rows + 0.5 - meta["cy"]) / meta["fl_y"] * z,
-                          -z], axis=-1)
+        p_cam = np.stack(
+            [(cols + 0.5 - meta["cx"]) / meta["fl_x"] * z, -(rows + 0.5 - meta["cy"]) / meta["fl_y"] * z, -z], axis=-1
+        )
         points = p_cam @ c2w[:3, :3].T + c2w[:3, 3]
         for obj in objects:
             mine = labels[rows, cols] == obj.instance_id
@@ -284,8 +288,12 @@ def test_depth_unprojects_onto_the_labelled_primitive_and_colours_match(scene_di
         rgb = rgba[..., :3]
         # Interior pixels of an object (4-neighbours share its label) have the hue of its albedo.
         padded = np.pad(labels, 1, constant_values=0)
-        interior = ((padded[1:-1, 1:-1] == padded[:-2, 1:-1]) & (padded[1:-1, 1:-1] == padded[2:, 1:-1])
-                    & (padded[1:-1, 1:-1] == padded[1:-1, :-2]) & (padded[1:-1, 1:-1] == padded[1:-1, 2:]))
+        interior = (
+            (padded[1:-1, 1:-1] == padded[:-2, 1:-1])
+            & (padded[1:-1, 1:-1] == padded[2:, 1:-1])
+            & (padded[1:-1, 1:-1] == padded[1:-1, :-2])
+            & (padded[1:-1, 1:-1] == padded[1:-1, 2:])
+        )
         for obj in objects[1:]:
             mask = interior & (labels == obj.instance_id)
             if mask.sum() < 4:
@@ -360,8 +368,13 @@ def test_instance_map_uint16_round_trip(tmp_path):
 def test_load_ground_truth_reads_what_was_written(scene_dir):
     gt = load_ground_truth(scene_dir)
     assert gt.categories == ["red ball", "blue box", "green cylinder", "yellow cone"]
-    assert gt.instance_categories == {1: "red ball", 2: "blue box", 3: "green cylinder", 4: "red ball",
-                                      5: "yellow cone"}
+    assert gt.instance_categories == {
+        1: "red ball",
+        2: "blue box",
+        3: "green cylinder",
+        4: "red ball",
+        5: "yellow cone",
+    }
     assert sorted(gt.instance_map_paths) == [f"frame_{i:05d}" for i in range(SMALL.num_views)]
     assert gt.instance_map("frame_00000").shape == (SMALL.height, SMALL.width)
     assert gt.depth("frame_00000").dtype == np.float32
@@ -475,8 +488,24 @@ def test_default_config_fits_the_brief():
 
 def test_cli_writes_scene_and_rejects_bad_input(tmp_path, capsys):
     target = tmp_path / "cli"
-    entrypoint(["--output-dir", str(target), "--num-views", "3", "--width", "16", "--height", "12",
-                "--num-sparse-points", "50", "--num-gt-points", "100", "--seed", "5"])
+    entrypoint(
+        [
+            "--output-dir",
+            str(target),
+            "--num-views",
+            "3",
+            "--width",
+            "16",
+            "--height",
+            "12",
+            "--num-sparse-points",
+            "50",
+            "--num-gt-points",
+            "100",
+            "--seed",
+            "5",
+        ]
+    )
     out = capsys.readouterr().out.strip()
     assert out.count("\n") == 0
     assert "3 views 16x12, 5 instances, 4 categories" in out and str(target) in out

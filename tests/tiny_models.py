@@ -30,15 +30,32 @@ def tiny_test_sam() -> nn.Module:
     image_size, patch, dim = 256, 16, 32
     sam = Sam(
         image_encoder=ImageEncoderViT(
-            img_size=image_size, patch_size=patch, embed_dim=64, depth=2, num_heads=2, mlp_ratio=2,
-            out_chans=dim, qkv_bias=True, norm_layer=partial(nn.LayerNorm, eps=1e-6), use_rel_pos=True,
-            window_size=4, global_attn_indexes=(1,),
+            img_size=image_size,
+            patch_size=patch,
+            embed_dim=64,
+            depth=2,
+            num_heads=2,
+            mlp_ratio=2,
+            out_chans=dim,
+            qkv_bias=True,
+            norm_layer=partial(nn.LayerNorm, eps=1e-6),
+            use_rel_pos=True,
+            window_size=4,
+            global_attn_indexes=(1,),
         ),
-        prompt_encoder=PromptEncoder(embed_dim=dim, image_embedding_size=(image_size // patch,) * 2,
-                                     input_image_size=(image_size, image_size), mask_in_chans=4),
-        mask_decoder=MaskDecoder(num_multimask_outputs=3, transformer_dim=dim,
-                                 transformer=TwoWayTransformer(depth=2, embedding_dim=dim, mlp_dim=64, num_heads=2),
-                                 iou_head_depth=2, iou_head_hidden_dim=32),
+        prompt_encoder=PromptEncoder(
+            embed_dim=dim,
+            image_embedding_size=(image_size // patch,) * 2,
+            input_image_size=(image_size, image_size),
+            mask_in_chans=4,
+        ),
+        mask_decoder=MaskDecoder(
+            num_multimask_outputs=3,
+            transformer_dim=dim,
+            transformer=TwoWayTransformer(depth=2, embedding_dim=dim, mlp_dim=64, num_heads=2),
+            iou_head_depth=2,
+            iou_head_hidden_dim=32,
+        ),
         pixel_mean=[123.675, 116.28, 103.53],
         pixel_std=[58.395, 57.12, 57.375],
     )
@@ -49,17 +66,20 @@ def tiny_test_clip() -> nn.Module:
     """TEST-ONLY CLIP: 64 px input, 2-block 64-wide ViT/16 image tower, 1-block text tower, 64-d embeddings."""
     from open_clip.model import CLIP, CLIPTextCfg, CLIPVisionCfg
 
-    return CLIP(embed_dim=TINY_CLIP_DIM, vision_cfg=CLIPVisionCfg(layers=2, width=64, head_width=32, patch_size=16,
-                                                       image_size=64),
-                text_cfg=CLIPTextCfg(width=32, heads=2, layers=1)).eval()
+    return CLIP(
+        embed_dim=TINY_CLIP_DIM,
+        vision_cfg=CLIPVisionCfg(layers=2, width=64, head_width=32, patch_size=16, image_size=64),
+        text_cfg=CLIPTextCfg(width=32, heads=2, layers=1),
+    ).eval()
 
 
 def tiny_test_dino() -> nn.Module:
     """TEST-ONLY DINO: 2-block 32-wide ViT/14 (timm), 56 px position grid, LayerScale like DINOv2."""
     from timm.models.vision_transformer import VisionTransformer
 
-    return VisionTransformer(img_size=56, patch_size=14, embed_dim=32, depth=2, num_heads=2,
-                             num_classes=0, init_values=1e-5).eval()
+    return VisionTransformer(
+        img_size=56, patch_size=14, embed_dim=32, depth=2, num_heads=2, num_classes=0, init_values=1e-5
+    ).eval()
 
 
 def register() -> None:

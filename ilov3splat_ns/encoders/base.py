@@ -68,7 +68,7 @@ class TextEncoderSpec:
     def from_json(cls, data: Any, where: str) -> "TextEncoderSpec":
         """Parse a manifest / checkpoint record; `where` names its file in the error."""
         if not isinstance(data, Mapping) or data.get("kind") not in ("clip", "oracle"):
-            raise TextEncoderError(f"{where}: 'text_encoder' must be an object with kind \"clip\" or \"oracle\"")
+            raise TextEncoderError(f'{where}: \'text_encoder\' must be an object with kind "clip" or "oracle"')
         dim = data.get("dim")
         if not isinstance(dim, int) or dim <= 0:
             raise TextEncoderError(f"{where}: text_encoder 'dim' must be a positive integer")

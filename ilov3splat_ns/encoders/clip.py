@@ -80,42 +80,50 @@ def resolve_clip_weights(model: str, pretrained: str, cache_dir: Optional[Path],
     import open_clip
 
     if model in EXTRA_ARCHITECTURES:
-        raise ClipError(f"--clip-model {model} is an architecture registered without weights; use it with "
-                        f"--random-weights")
+        raise ClipError(
+            f"--clip-model {model} is an architecture registered without weights; use it with --random-weights"
+        )
     if model not in open_clip.list_models():
-        raise ClipError(f"--clip-model {model!r} is not an open_clip model (e.g. ViT-B-16, ViT-L-14; see "
-                              f"open_clip.list_models())")
+        raise ClipError(
+            f"--clip-model {model!r} is not an open_clip model (e.g. ViT-B-16, ViT-L-14; see open_clip.list_models())"
+        )
     path = Path(pretrained).expanduser()
     if path.is_file():
         return path
     cfg = open_clip.get_pretrained_cfg(model, pretrained)
     if not cfg:
         if os.path.sep in pretrained or path.suffix:
-            raise MissingWeightsError(f"open_clip checkpoint not found at {path}: pass an existing file or a tag to "
-                                      f"--clip-pretrained")
+            raise MissingWeightsError(
+                f"open_clip checkpoint not found at {path}: pass an existing file or a tag to --clip-pretrained"
+            )
         tags = ", ".join(open_clip.list_pretrained_tags_by_model(model)) or "none"
-        raise ClipError(f"--clip-pretrained {pretrained!r} is neither a file nor a tag of {model} "
-                              f"(tags: {tags})")
+        raise ClipError(f"--clip-pretrained {pretrained!r} is neither a file nor a tag of {model} (tags: {tags})")
     hub = os.environ.get("HF_HOME", "~/.cache/huggingface")
     where = str(cache_dir) if cache_dir is not None else f"{hub}/hub"
-    hint = (f"run once with network access (files cached under {where}; set --clip-cache-dir or HF_HOME), or "
-            f"download the checkpoint and pass --clip-pretrained /path/to/open_clip_pytorch_model.bin")
+    hint = (
+        f"run once with network access (files cached under {where}; set --clip-cache-dir or HF_HOME), or "
+        f"download the checkpoint and pass --clip-pretrained /path/to/open_clip_pytorch_model.bin"
+    )
     local = _cached_clip_file(cfg, cache_dir)
     if local is not None:
         return local
     if not download:
-        raise MissingWeightsError(f"open_clip weights {model}/{pretrained} are not in the cache (--no-download): "
-                                  f"{hint}")
+        raise MissingWeightsError(
+            f"open_clip weights {model}/{pretrained} are not in the cache (--no-download): {hint}"
+        )
     host = "huggingface.co" if cfg.get("hf_hub") else urllib.parse.urlparse(cfg.get("url", "")).hostname
     if host and not reachable(host):
         # huggingface_hub would retry for ~50 s, logging every attempt, before giving up
-        raise MissingWeightsError(f"open_clip weights {model}/{pretrained} are not in the cache and {host} cannot be "
-                                  f"reached (offline?): {hint}")
+        raise MissingWeightsError(
+            f"open_clip weights {model}/{pretrained} are not in the cache and {host} cannot be "
+            f"reached (offline?): {hint}"
+        )
     try:
         target = open_clip.pretrained.download_pretrained(cfg, cache_dir=str(cache_dir) if cache_dir else None)
     except Exception as err:
-        raise MissingWeightsError(f"open_clip weights {model}/{pretrained} unavailable ({type(err).__name__}: "
-                                  f"{one_line(err, 100)}): {hint}") from None
+        raise MissingWeightsError(
+            f"open_clip weights {model}/{pretrained} unavailable ({type(err).__name__}: {one_line(err, 100)}): {hint}"
+        ) from None
     if not target or not Path(target).is_file():
         raise MissingWeightsError(f"open_clip weights {model}/{pretrained} unavailable: {hint}")
     return Path(target)
@@ -154,8 +162,9 @@ def clip_dim_of(model: str) -> int:
 
     cfg = open_clip.get_model_config(model)
     if not cfg:
-        raise ClipError(f"--clip-model {model!r} is not an open_clip model (e.g. ViT-B-16; see "
-                              f"open_clip.list_models())")
+        raise ClipError(
+            f"--clip-model {model!r} is not an open_clip model (e.g. ViT-B-16; see open_clip.list_models())"
+        )
     return int(cfg["embed_dim"])
 
 

@@ -74,17 +74,22 @@ def resolve_weights_file(
     path = checkpoint_dir() / name
     if path.is_file():
         return path
-    hint = (f"download {url} to {path} (TORCH_HOME={os.environ.get('TORCH_HOME', '~/.cache/torch')}) or pass "
-            f"{flag} PATH") if url else f"put it at {path} or pass {flag} PATH"
+    hint = (
+        (f"download {url} to {path} (TORCH_HOME={os.environ.get('TORCH_HOME', '~/.cache/torch')}) or pass {flag} PATH")
+        if url
+        else f"put it at {path} or pass {flag} PATH"
+    )
     if not download or url is None:
-        raise MissingWeightsError(f"{what} not found at {path}" + (" (--no-download)" if url and not download else "")
-                                  + f": {hint}")
+        raise MissingWeightsError(
+            f"{what} not found at {path}" + (" (--no-download)" if url and not download else "") + f": {hint}"
+        )
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.hub.download_url_to_file(url, str(path), progress=True)
     except Exception as err:  # offline, proxy, HTTP error: all the same to the user
-        raise MissingWeightsError(f"{what} not found at {path} and its download failed ({type(err).__name__}: "
-                                  f"{one_line(err)}): {hint}") from None
+        raise MissingWeightsError(
+            f"{what} not found at {path} and its download failed ({type(err).__name__}: {one_line(err)}): {hint}"
+        ) from None
     return path
 
 
@@ -97,8 +102,10 @@ def load_state_dict_file(path: Path, what: str, flag: str) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise WeightsError(f"{path}: cannot read the {what} ({type(err).__name__}: {one_line(err)}); "
-                              f"re-download it or pass another file to {flag}") from None
+        raise WeightsError(
+            f"{path}: cannot read the {what} ({type(err).__name__}: {one_line(err)}); "
+            f"re-download it or pass another file to {flag}"
+        ) from None
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
     if not isinstance(state, dict):
@@ -110,8 +117,10 @@ def load_into(model: nn.Module, state: dict, path: Path, what: str, flag: str) -
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:
-        raise WeightsError(f"{path}: does not fit the chosen {what} architecture ({one_line(err, 120)}); check "
-                              f"{flag} and the model type") from None
+        raise WeightsError(
+            f"{path}: does not fit the chosen {what} architecture ({one_line(err, 120)}); check "
+            f"{flag} and the model type"
+        ) from None
 
 
 def reachable(host: str, port: int = 443, timeout: float = 5.0) -> bool:

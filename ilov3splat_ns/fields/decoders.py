@@ -12,8 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ilov3splat_ns.fields.mlp import make_mlp
 from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.fields.mlp import make_mlp
 
 
 class DecoderInputError(Ilov3SplatError):
@@ -100,8 +100,7 @@ class LanguageDecoder(nn.Module):
             return LanguageOutput(embedding=F.normalize(raw, dim=-1), scale=None)
         if scale is not None:
             raise DecoderInputError(
-                "this LanguageDecoder predicts the scale itself "
-                "(scale_conditioned=False); do not pass `scale`."
+                "this LanguageDecoder predicts the scale itself (scale_conditioned=False); do not pass `scale`."
             )
         raw = self.mlp(code)
         embedding = F.normalize(raw[..., : self.clip_dim], dim=-1)

@@ -47,7 +47,7 @@ class MultiGridEncoding(nn.Module):
     def __init__(self, config: MultiGridConfig) -> None:
         super().__init__()
         if len(config.grids) == 0:
-            raise HashGridConfigError(f"MultiGridConfig.grids is empty; give at least one grid.")
+            raise HashGridConfigError("MultiGridConfig.grids is empty; give at least one grid.")
         self.config = config
         self.grids = nn.ModuleList([HashGridEncoding(grid) for grid in config.grids])
 
@@ -84,9 +84,7 @@ def contract_to_unit_cube(positions: Tensor, aabb: Tensor, contract: bool = Fals
     if aabb.shape != (2, 3):
         raise HashGridConfigError(f"aabb must be [2, 3] (min, max), got {tuple(aabb.shape)}.")
     if not bool((aabb[1] > aabb[0]).all()):
-        raise HashGridConfigError(
-            f"aabb max must exceed min on every axis, got {aabb.tolist()}; check the scene box."
-        )
+        raise HashGridConfigError(f"aabb max must exceed min on every axis, got {aabb.tolist()}; check the scene box.")
     aabb = aabb.to(positions.device)
     extent = aabb[1] - aabb[0]
     if not contract:

@@ -54,9 +54,7 @@ def make_mlp(
             f"hidden_dim={hidden_dim}, num_hidden_layers={num_hidden_layers}, out_dim={out_dim}."
         )
     if implementation not in ("auto", "tcnn", "torch"):
-        raise HashGridConfigError(
-            f"make_mlp implementation must be auto, tcnn or torch, got {implementation!r}."
-        )
+        raise HashGridConfigError(f"make_mlp implementation must be auto, tcnn or torch, got {implementation!r}.")
     if implementation in ("auto", "tcnn") and num_hidden_layers >= 1:
         if tcnn_available():
             network_config = {

@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Protocol, Sequence, Tuple, Union, runtime_checkable
 
 import numpy as np
-import torch
 
 from ilov3splat_ns.encoders.base import TextEncoderError, TextEncoderSpec
 from ilov3splat_ns.errors import Ilov3SplatError
@@ -69,8 +68,10 @@ def build_command(scene_dir: Union[str, Path], producer: Optional[str] = None) -
     if producer == "oracle":
         return f"`{ORACLE_COMMAND} --data {scene_dir}`"
     if producer is None and (scene_dir / "instances.json").is_file():
-        return f"`{PREPROCESS_COMMAND} --data {scene_dir}` (or `{ORACLE_COMMAND} --data {scene_dir}` for a " \
-               f"synthetic scene with ground truth)"
+        return (
+            f"`{PREPROCESS_COMMAND} --data {scene_dir}` (or `{ORACLE_COMMAND} --data {scene_dir}` for a "
+            f"synthetic scene with ground truth)"
+        )
     return f"`{PREPROCESS_COMMAND} --data {scene_dir}`"
 
 
@@ -108,8 +109,9 @@ def _json_default(value: Any) -> Any:
 def check_stem(stem: str) -> str:
     """A view key must be a plain file-name stem (it names files in every stage folder)."""
     if not isinstance(stem, str) or not _STEM_PATTERN.fullmatch(stem) or stem in (".", "..") or stem.startswith("_"):
-        raise CacheError(f"invalid view name {stem!r}: use the image file name without extension (no '/', no "
-                         f"leading '_')")
+        raise CacheError(
+            f"invalid view name {stem!r}: use the image file name without extension (no '/', no leading '_')"
+        )
     return stem
 
 
@@ -167,8 +169,9 @@ def read_npy_header(path: Path) -> NpyHeader:
     expected_size = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     actual_size = path.stat().st_size
     if actual_size != expected_size:
-        raise CacheError(f"{path}: corrupt .npy file (truncated or padded: {actual_size} bytes, header declares "
-                         f"{expected_size})")
+        raise CacheError(
+            f"{path}: corrupt .npy file (truncated or padded: {actual_size} bytes, header declares {expected_size})"
+        )
     return NpyHeader(tuple(int(s) for s in shape), dtype, bool(fortran_order), offset)
 
 
@@ -178,7 +181,11 @@ def memmap_npy(path: Path, header: Optional[NpyHeader] = None) -> np.ndarray:
     if int(np.prod(header.shape, dtype=np.int64)) == 0:
         return np.zeros(header.shape, dtype=header.dtype)
     return np.memmap(
-        path, dtype=header.dtype, mode="r", offset=header.offset, shape=header.shape,
+        path,
+        dtype=header.dtype,
+        mode="r",
+        offset=header.offset,
+        shape=header.shape,
         order="F" if header.fortran_order else "C",
     )
 
@@ -552,8 +559,11 @@ def _validate_manifest(manifest: Any, path: Path, scene_dir: Path) -> None:
             fail(f"stage '{stage}' needs a 'config' and a 'config_hash'", producer)
     if "pyramid" in stages:
         scales = stages["pyramid"].get("scales")
-        if (not isinstance(scales, list) or not all(isinstance(s, (int, float)) for s in scales)
-                or not _valid_pyramid_scales(scales)):
+        if (
+            not isinstance(scales, list)
+            or not all(isinstance(s, (int, float)) for s in scales)
+            or not _valid_pyramid_scales(scales)
+        ):
             fail("pyramid 'scales' must be a non-empty increasing list in (0, 1]", producer)
     views = manifest.get("views")
     if not isinstance(views, dict):
@@ -637,8 +647,13 @@ class CacheWriter:
         for stage, config in self.stage_configs.items():
             depends = {d: self.stage_hashes[d] for d in STAGE_DEPENDENCIES.get(stage, ()) if d in self.stage_hashes}
             # Each stage hashes only the width it stores, so a new DINO width does not rerun SAM.
-            dims = ({"clip_dim": self.clip_dim} if stage in ("clip", "pyramid")
-                    else {"dino_dim": self.dino_dim} if stage == "dino" else {})
+            dims = (
+                {"clip_dim": self.clip_dim}
+                if stage in ("clip", "pyramid")
+                else {"dino_dim": self.dino_dim}
+                if stage == "dino"
+                else {}
+            )
             self.stage_hashes[stage] = config_hash({"stage": stage, **dims, **config}, depends)
 
         manifest_path = self.root / MANIFEST_NAME
@@ -696,8 +711,9 @@ class CacheWriter:
         where = f"write_view('{stage}', '{stem}')"
         if stage == "masks":
             if array.ndim != 2 or not np.issubdtype(array.dtype, np.integer) or 0 in array.shape:
-                raise CacheError(f"{where}: masks must be a non-empty integer [H, W] array, got {array.dtype} "
-                                 f"{list(array.shape)}")
+                raise CacheError(
+                    f"{where}: masks must be a non-empty integer [H, W] array, got {array.dtype} {list(array.shape)}"
+                )
             low, high = (int(array.min()), int(array.max()))
             if low < -1:
                 raise CacheError(f"{where}: mask ids must be >= -1 (-1 = no mask), got {low}")
@@ -714,11 +730,13 @@ class CacheWriter:
             expected_ndim = {"clip": 2, "pyramid": 4, "dino": 3}[stage]
             last = self.dino_dim if stage == "dino" else self.clip_dim
             if array.ndim != expected_ndim or array.shape[-1] != last:
-                raise CacheError(f"{where}: expected {expected_ndim} dims with last dim {last}, got "
-                                 f"{list(array.shape)}")
+                raise CacheError(
+                    f"{where}: expected {expected_ndim} dims with last dim {last}, got {list(array.shape)}"
+                )
             if stage == "pyramid" and array.shape[0] != len(self.pyramid_scales or ()):
-                raise CacheError(f"{where}: {array.shape[0]} scales, the pyramid config has "
-                                 f"{len(self.pyramid_scales or ())}")
+                raise CacheError(
+                    f"{where}: {array.shape[0]} scales, the pyramid config has {len(self.pyramid_scales or ())}"
+                )
             if stage != "clip" and 0 in array.shape:
                 raise CacheError(f"{where}: has an empty dimension {list(array.shape)}")
             if stage in ("clip", "pyramid"):
@@ -727,8 +745,9 @@ class CacheWriter:
                 if stage == "pyramid":
                     bad &= norms > 0  # all-zero tile = no embedding there
                 if bad.any():
-                    raise CacheError(f"{where}: embeddings must be unit-normalised (found norm "
-                                     f"{float(norms[bad].flat[0]):.4f})")
+                    raise CacheError(
+                        f"{where}: embeddings must be unit-normalised (found norm {float(norms[bad].flat[0]):.4f})"
+                    )
             array = array.astype(FEATURE_DTYPE)
         if view_extras:
             self._view_extras.setdefault(stem, {}).update(json.loads(json.dumps(view_extras, default=_json_default)))
@@ -749,8 +768,10 @@ class CacheWriter:
             have = {p.stem for p in (self.root / stage).glob("*.npy")}
             for stem in stems:
                 if stem not in have:
-                    raise CacheError(f"{self.root / stage / (stem + '.npy')}: view '{stem}' has masks but no {stage} "
-                                     f"file; write it before finalize()")
+                    raise CacheError(
+                        f"{self.root / stage / (stem + '.npy')}: view '{stem}' has masks but no {stage} "
+                        f"file; write it before finalize()"
+                    )
             for stem in sorted(have - set(stems)):
                 raise CacheError(f"{self.root / stage / (stem + '.npy')}: view '{stem}' has {stage} but no masks")
         if expected_stems is not None:
@@ -764,8 +785,7 @@ class CacheWriter:
         for stem in stems:
             headers = {stage: read_npy_header(self.root / stage / f"{stem}.npy") for stage in self.stage_configs}
             masks_header, clip_header = headers["masks"], headers["clip"]
-            entry = {"height": masks_header.shape[0], "width": masks_header.shape[1],
-                     "num_masks": clip_header.shape[0]}
+            entry = {"height": masks_header.shape[0], "width": masks_header.shape[1], "num_masks": clip_header.shape[0]}
             # Extras of a view kept from an earlier run (its masks not rewritten now) come from the old manifest.
             kept = stem not in self._view_extras and stem not in self._mask_max
             previous = self._previous_views.get(stem) if kept else None
@@ -782,8 +802,10 @@ class CacheWriter:
             if mask_max is None:  # written by an earlier run: check the ids once
                 mask_max = int(np.max(memmap_npy(self.root / "masks" / f"{stem}.npy", masks_header)))
             if mask_max >= entry["num_masks"]:
-                raise CacheError(f"{self.root / 'masks' / (stem + '.npy')}: mask id {mask_max} but clip/{stem}.npy "
-                                 f"has only {entry['num_masks']} rows")
+                raise CacheError(
+                    f"{self.root / 'masks' / (stem + '.npy')}: mask id {mask_max} but clip/{stem}.npy "
+                    f"has only {entry['num_masks']} rows"
+                )
             views[stem] = entry
 
         stages: Dict[str, Dict[str, Any]] = {}
@@ -804,11 +826,13 @@ class CacheWriter:
         }
         if self.extra:
             manifest["producer_info"] = self.extra
-        atomic_write_text(self.root / MANIFEST_NAME,
-                          json.dumps(manifest, indent=1, sort_keys=False, default=_json_default) + "\n")
+        atomic_write_text(
+            self.root / MANIFEST_NAME, json.dumps(manifest, indent=1, sort_keys=False, default=_json_default) + "\n"
+        )
         return SemanticCache.open(self.scene_dir, self.root.name)
 
     def _check_stage(self, stage: str) -> None:
         if stage not in self.stage_configs:
-            raise CacheError(f"stage '{stage}' was not declared in stage_configs (declared: "
-                             f"{', '.join(self.stage_configs)})")
+            raise CacheError(
+                f"stage '{stage}' was not declared in stage_configs (declared: {', '.join(self.stage_configs)})"
+            )

@@ -23,8 +23,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 from PIL import Image
 
-from ilov3splat_ns.utils.io import atomic_open, atomic_write_bytes, atomic_write_text
 from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.utils.io import atomic_open, atomic_write_bytes, atomic_write_text
 
 GROUND_TRUTH_VERSION = 1
 INSTANCES_JSON = "instances.json"
@@ -92,8 +92,9 @@ def save_instance_map(path: Path, instance_map: np.ndarray) -> None:
     """Write an instance map [H, W] (ids 0..65535) as a 16-bit grey PNG, atomically."""
     instance_map = np.asarray(instance_map)
     if instance_map.ndim != 2 or not np.issubdtype(instance_map.dtype, np.integer):
-        raise GroundTruthError(f"{path}: an instance map must be a 2D integer array, got {instance_map.dtype} "
-                               f"{instance_map.shape}")
+        raise GroundTruthError(
+            f"{path}: an instance map must be a 2D integer array, got {instance_map.dtype} {instance_map.shape}"
+        )
     if instance_map.size and (instance_map.min() < 0 or instance_map.max() > MAX_INSTANCE_ID):
         raise GroundTruthError(f"{path}: instance ids must lie in 0..{MAX_INSTANCE_ID}")
     with atomic_open(path) as f:
@@ -182,8 +183,9 @@ def save_gt_points(path: Path, points: np.ndarray, point_instance: np.ndarray) -
     points = np.asarray(points, dtype=np.float32)
     point_instance = np.asarray(point_instance, dtype=np.int32)
     if points.ndim != 2 or points.shape[1] != 3 or point_instance.shape != (points.shape[0],):
-        raise GroundTruthError(f"{path}: need points [N, 3] and instance [N], got {points.shape} and "
-                               f"{point_instance.shape}")
+        raise GroundTruthError(
+            f"{path}: need points [N, 3] and instance [N], got {points.shape} and {point_instance.shape}"
+        )
     atomic_write_bytes(path, npz_bytes({"points": points, "instance": point_instance}))
 
 
@@ -199,8 +201,9 @@ def _read_instances_json(path: Path) -> tuple:
     if not isinstance(document, dict):
         raise GroundTruthError(f"{path}: top level must be an object with 'version', 'categories', 'instances'")
     if document.get("version") != GROUND_TRUTH_VERSION:
-        raise GroundTruthError(f"{path}: unsupported version {document.get('version')!r}, expected "
-                               f"{GROUND_TRUTH_VERSION}")
+        raise GroundTruthError(
+            f"{path}: unsupported version {document.get('version')!r}, expected {GROUND_TRUTH_VERSION}"
+        )
     categories = document.get("categories")
     if not isinstance(categories, list) or not all(isinstance(c, str) and c for c in categories):
         raise GroundTruthError(f"{path}: 'categories' must be a list of non-empty strings")
@@ -212,13 +215,15 @@ def _read_instances_json(path: Path) -> tuple:
     instance_categories: Dict[int, str] = {}
     for key, entry in instances.items():
         if not (isinstance(key, str) and key.isdigit() and 1 <= int(key) <= MAX_INSTANCE_ID):
-            raise GroundTruthError(f"{path}: instance id {key!r} must be an integer string in 1..{MAX_INSTANCE_ID} "
-                                   f"(0 is the background)")
+            raise GroundTruthError(
+                f"{path}: instance id {key!r} must be an integer string in 1..{MAX_INSTANCE_ID} (0 is the background)"
+            )
         if not isinstance(entry, dict) or not isinstance(entry.get("category"), str):
             raise GroundTruthError(f"{path}: instance {key} needs a string 'category'")
         if entry["category"] not in categories:
-            raise GroundTruthError(f"{path}: instance {key} has category {entry['category']!r} that is not in "
-                                   f"'categories'")
+            raise GroundTruthError(
+                f"{path}: instance {key} has category {entry['category']!r} that is not in 'categories'"
+            )
         instance_categories[int(key)] = entry["category"]
     return categories, instance_categories
 
@@ -237,8 +242,10 @@ def _read_gt_points(path: Path, known_ids: set) -> tuple:
     if points.dtype != np.float32 or points.ndim != 2 or points.shape[1] != 3:
         raise GroundTruthError(f"{path}: 'points' must be float32 [N, 3], got {points.dtype} {points.shape}")
     if point_instance.dtype != np.int32 or point_instance.shape != (points.shape[0],):
-        raise GroundTruthError(f"{path}: 'instance' must be int32 [N] with N = {points.shape[0]}, got "
-                               f"{point_instance.dtype} {point_instance.shape}")
+        raise GroundTruthError(
+            f"{path}: 'instance' must be int32 [N] with N = {points.shape[0]}, got "
+            f"{point_instance.dtype} {point_instance.shape}"
+        )
     if not np.isfinite(points).all():
         raise GroundTruthError(f"{path}: 'points' has non-finite values")
     unknown = sorted(set(np.unique(point_instance).tolist()) - known_ids - {BACKGROUND_ID})
@@ -311,8 +318,10 @@ def load_ground_truth(
                 if stem not in frame_sizes:
                     raise GroundTruthError(f"{path}: no frame of transforms.json has image stem '{stem}'")
                 if frame_sizes[stem] != instance_map.shape:
-                    raise GroundTruthError(f"{path}: size {instance_map.shape} (h, w) differs from the image's "
-                                           f"{frame_sizes[stem]} in transforms.json")
+                    raise GroundTruthError(
+                        f"{path}: size {instance_map.shape} (h, w) differs from the image's "
+                        f"{frame_sizes[stem]} in transforms.json"
+                    )
             unknown = sorted(set(np.unique(instance_map).tolist()) - known_ids - {BACKGROUND_ID})
             if unknown:
                 raise GroundTruthError(f"{path}: instance ids {unknown[:10]} are not in {INSTANCES_JSON}")

@@ -81,8 +81,15 @@ def save_clustering(path: Path, result: InstanceLabels, key: str) -> None:
     arrays = {name: getattr(result, name).detach().cpu().numpy() for name in _ARRAYS}
     if result.spatial_eps is not None:
         arrays["spatial_eps"] = result.spatial_eps.detach().cpu().numpy()
-    header = {"format": CLUSTERING_FORMAT, "version": CLUSTERING_VERSION, "key": key, "backend": result.backend,
-              "num_clustered": result.num_clustered, "parameters": result.parameters, "source": result.source}
+    header = {
+        "format": CLUSTERING_FORMAT,
+        "version": CLUSTERING_VERSION,
+        "key": key,
+        "backend": result.backend,
+        "num_clustered": result.num_clustered,
+        "parameters": result.parameters,
+        "source": result.source,
+    }
     buffer = io.BytesIO()
     np.savez(buffer, header=np.array(json.dumps(header, default=str)), **arrays)
     atomic_write_bytes(path, buffer.getvalue())

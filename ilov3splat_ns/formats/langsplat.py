@@ -68,8 +68,10 @@ class LangSplatCache:
         """Open SCENE/language_features/; it must hold at least one `<stem>_s.npy` / `<stem>_f.npy` pair."""
         cache = cls(scene_dir, level, dir_name)
         if not cache.root.is_dir() or not cache._stems:
-            raise CacheNotFoundError(f"{cache.root}: no LangSplat features (<stem>_s.npy, <stem>_f.npy); build them "
-                                     f"with {cache.rebuild_command}")
+            raise CacheNotFoundError(
+                f"{cache.root}: no LangSplat features (<stem>_s.npy, <stem>_f.npy); build them "
+                f"with {cache.rebuild_command}"
+            )
         cache._clip_dim = cache._feature_header(cache._stems[0]).shape[1]
         return cache
 
@@ -95,8 +97,10 @@ class LangSplatCache:
 
     @property
     def rebuild_command(self) -> str:
-        return (f"LangSplat's `python preprocess.py --dataset_path {self.scene_dir}` (or turn langsplat_features off "
-                f"and run `ilov3splat-preprocess --data {self.scene_dir}`)")
+        return (
+            f"LangSplat's `python preprocess.py --dataset_path {self.scene_dir}` (or turn langsplat_features off "
+            f"and run `ilov3splat-preprocess --data {self.scene_dir}`)"
+        )
 
     @property
     def stems(self) -> List[str]:
@@ -132,8 +136,13 @@ class LangSplatCache:
             width=width,
             masks=masks,
             clip=features[offset : offset + count],
-            metadata={"height": height, "width": width, "num_masks": count, "langsplat_level": self.level,
-                      "langsplat_row_offset": offset},
+            metadata={
+                "height": height,
+                "width": width,
+                "num_masks": count,
+                "langsplat_level": self.level,
+                "langsplat_row_offset": offset,
+            },
             location=str(self._seg_path(stem)),
             rebuild_command=self.rebuild_command,
         )
@@ -153,29 +162,40 @@ class LangSplatCache:
             self._headers[path] = read_npy_header(path)
             return self._headers[path]
         except CacheNotFoundError:
-            raise CacheNotFoundError(f"{path}: missing LangSplat file of view '{stem}'; build it with "
-                                     f"{self.rebuild_command}") from None
+            raise CacheNotFoundError(
+                f"{path}: missing LangSplat file of view '{stem}'; build it with {self.rebuild_command}"
+            ) from None
         except CacheError as err:
             raise CacheError(f"{err}; view '{stem}'; regenerate with {self.rebuild_command}") from None
 
     def _seg_header(self, stem: str) -> NpyHeader:
         path = self._seg_path(stem)
         header = self._header(path, stem)
-        if (len(header.shape) != 3 or header.shape[0] != len(LANGSPLAT_LEVELS) or 0 in header.shape
-                or header.dtype.kind not in "fiu"):
-            raise CacheError(f"{path}: LangSplat seg maps must be numeric [4, H, W] (levels default, s, m, l), got "
-                             f"{header.dtype} {list(header.shape)}; regenerate with {self.rebuild_command}")
+        if (
+            len(header.shape) != 3
+            or header.shape[0] != len(LANGSPLAT_LEVELS)
+            or 0 in header.shape
+            or header.dtype.kind not in "fiu"
+        ):
+            raise CacheError(
+                f"{path}: LangSplat seg maps must be numeric [4, H, W] (levels default, s, m, l), got "
+                f"{header.dtype} {list(header.shape)}; regenerate with {self.rebuild_command}"
+            )
         return header
 
     def _feature_header(self, stem: str) -> NpyHeader:
         path = self._feature_path(stem)
         header = self._header(path, stem)
         if len(header.shape) != 2 or header.dtype.kind != "f" or header.shape[1] == 0:
-            raise CacheError(f"{path}: LangSplat features must be float [N, D], got {header.dtype} "
-                             f"{list(header.shape)}; regenerate with {self.rebuild_command}")
+            raise CacheError(
+                f"{path}: LangSplat features must be float [N, D], got {header.dtype} "
+                f"{list(header.shape)}; regenerate with {self.rebuild_command}"
+            )
         if self._clip_dim is not None and header.shape[1] != self._clip_dim:
-            raise CacheError(f"{path}: feature dim {header.shape[1]}, other views have {self._clip_dim}; regenerate "
-                             f"with {self.rebuild_command}")
+            raise CacheError(
+                f"{path}: feature dim {header.shape[1]}, other views have {self._clip_dim}; regenerate "
+                f"with {self.rebuild_command}"
+            )
         return header
 
     def _level_rows(self, stem: str, seg: np.ndarray, num_rows: int) -> Tuple[int, int]:
@@ -186,20 +206,25 @@ class LangSplatCache:
         offset (or the row count, for the last level) ends it.
         """
         if stem not in self._offsets:
+
             def level_end(j: int) -> int:
                 return 0 if j == 0 else int(np.max(seg[:j])) + 1
 
             offset = level_end(self.level_index)
             end = num_rows if self.level_index == len(LANGSPLAT_LEVELS) - 1 else level_end(self.level_index + 1)
             if not 0 <= offset <= end <= num_rows:
-                raise CacheError(f"{self._seg_path(stem)}: level '{self.level}' spans rows [{offset}, {end}) but "
-                                 f"{self._feature_path(stem).name} has {num_rows}; regenerate with "
-                                 f"{self.rebuild_command}")
+                raise CacheError(
+                    f"{self._seg_path(stem)}: level '{self.level}' spans rows [{offset}, {end}) but "
+                    f"{self._feature_path(stem).name} has {num_rows}; regenerate with "
+                    f"{self.rebuild_command}"
+                )
             masks = self._level_masks(seg, offset)
             if masks.size and (masks.min() < -1 or masks.max() >= end - offset):
-                raise CacheError(f"{self._seg_path(stem)}: level '{self.level}' has ids outside its rows "
-                                 f"[{offset}, {end}) of {self._feature_path(stem).name}; regenerate with "
-                                 f"{self.rebuild_command}")
+                raise CacheError(
+                    f"{self._seg_path(stem)}: level '{self.level}' has ids outside its rows "
+                    f"[{offset}, {end}) of {self._feature_path(stem).name}; regenerate with "
+                    f"{self.rebuild_command}"
+                )
             self._offsets[stem] = (offset, end - offset)
         return self._offsets[stem]
 

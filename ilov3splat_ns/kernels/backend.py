@@ -12,6 +12,7 @@ from typing import Dict, Optional, Tuple, Union
 import torch
 from torch import Tensor
 from typing_extensions import Literal
+
 from ilov3splat_ns.errors import Ilov3SplatError
 
 BackendName = Literal["auto", "gsplat", "reference"]
@@ -75,10 +76,27 @@ def rasterize(
         render_colors [C, height, width, X], render_alphas [C, height, width, 1], meta dict.
     """
     kwargs = dict(
-        means=means, quats=quats, scales=scales, opacities=opacities, colors=colors, viewmats=viewmats, Ks=Ks,
-        width=width, height=height, near_plane=near_plane, far_plane=far_plane, radius_clip=radius_clip,
-        eps2d=eps2d, sh_degree=sh_degree, packed=packed, tile_size=tile_size, backgrounds=backgrounds,
-        render_mode=render_mode, sparse_grad=sparse_grad, absgrad=absgrad, rasterize_mode=rasterize_mode,
+        means=means,
+        quats=quats,
+        scales=scales,
+        opacities=opacities,
+        colors=colors,
+        viewmats=viewmats,
+        Ks=Ks,
+        width=width,
+        height=height,
+        near_plane=near_plane,
+        far_plane=far_plane,
+        radius_clip=radius_clip,
+        eps2d=eps2d,
+        sh_degree=sh_degree,
+        packed=packed,
+        tile_size=tile_size,
+        backgrounds=backgrounds,
+        render_mode=render_mode,
+        sparse_grad=sparse_grad,
+        absgrad=absgrad,
+        rasterize_mode=rasterize_mode,
         channel_chunk=channel_chunk,
     )
     if resolve_backend(backend, means.device) == "gsplat":

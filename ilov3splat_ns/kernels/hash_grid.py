@@ -35,6 +35,7 @@ import torch
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
+
 from ilov3splat_ns.errors import Ilov3SplatError
 
 COHERENT_PRIMES = (1, 2654435761, 805459861)

@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 from typing_extensions import Literal
+
 from ilov3splat_ns.errors import Ilov3SplatError
 
 #: Side of the square pixel blocks that share one candidate list (divides `tile_size`; see module docstring).
@@ -62,9 +63,15 @@ def quat_scale_to_covar(quats: Tensor, scales: Tensor) -> Tensor:
     w, x, y, z = F.normalize(quats, p=2, dim=-1).unbind(-1)
     rotmats = torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
     ).reshape(quats.shape[:-1] + (3, 3))
@@ -284,9 +291,7 @@ def _build_tile_lists(
     tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
 
     # pixel coordinates of every sub-tile pixel (row-major inside the sub-tile)
-    iy, ix = torch.meshgrid(
-        torch.arange(subtile, device=device), torch.arange(subtile, device=device), indexing="ij"
-    )
+    iy, ix = torch.meshgrid(torch.arange(subtile, device=device), torch.arange(subtile, device=device), indexing="ij")
     t_all = torch.arange(n_tiles, device=device)
     t_x = (t_all % n_sub_x)[:, None] * subtile + ix.flatten()[None]
     t_y = ((t_all // n_sub_x) % n_sub_y)[:, None] * subtile + iy.flatten()[None]
@@ -359,9 +364,22 @@ def _eval_step(lists: Dict, tiles: Tensor, step: int, per_step: int, means2d_f, 
     T_end = torch.where(included, T_incl, T_start[:, :, None]).amin(dim=-1)
     done_end = done_start | (valid & ~included).any(dim=-1)
     return {
-        "ids": ids, "present": present, "dx": dx, "dy": dy, "ca": ca, "cb": cb, "cc": cc, "opac": opac,
-        "vis": vis, "alpha_raw": alpha_raw, "alpha": alpha, "included": included, "T_excl": T_excl,
-        "weights": weights, "T_end": T_end, "done_end": done_end,
+        "ids": ids,
+        "present": present,
+        "dx": dx,
+        "dy": dy,
+        "ca": ca,
+        "cb": cb,
+        "cc": cc,
+        "opac": opac,
+        "vis": vis,
+        "alpha_raw": alpha_raw,
+        "alpha": alpha,
+        "included": included,
+        "T_excl": T_excl,
+        "weights": weights,
+        "T_end": T_end,
+        "done_end": done_end,
     }
 
 
@@ -632,14 +650,34 @@ def reference_rasterization(
     color_dim = 3 if sh_degree is not None else colors.shape[-1]
     out_dim = {"RGB": color_dim, "D": 1, "ED": 1, "RGB+D": color_dim + 1, "RGB+ED": color_dim + 1}[render_mode]
     bg_dim = color_dim if render_mode in ("RGB", "RGB+D", "RGB+ED") else None
-    _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars, backgrounds,
-                  bg_dim if bg_dim is not None else (backgrounds.shape[-1] if backgrounds is not None else 1))
+    _check_inputs(
+        means,
+        quats,
+        scales,
+        opacities,
+        colors,
+        viewmats,
+        Ks,
+        sh_degree,
+        covars,
+        backgrounds,
+        bg_dim if bg_dim is not None else (backgrounds.shape[-1] if backgrounds is not None else 1),
+    )
 
     if covars is None:
         covars = quat_scale_to_covar(quats, scales)
     radii, means2d, depths, conics, compensations = project_gaussians(
-        means, covars, viewmats, Ks, width, height, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane,
-        radius_clip=radius_clip, calc_compensations=(rasterize_mode == "antialiased"),
+        means,
+        covars,
+        viewmats,
+        Ks,
+        width,
+        height,
+        eps2d=eps2d,
+        near_plane=near_plane,
+        far_plane=far_plane,
+        radius_clip=radius_clip,
+        calc_compensations=(rasterize_mode == "antialiased"),
     )
     opacities_cn = opacities.repeat(C, 1)  # [C, N]
     if compensations is not None:
@@ -663,8 +701,17 @@ def reference_rasterization(
         backgrounds = None
 
     render_colors, render_alphas, n_isects = reference_rasterize_to_pixels(
-        means2d, conics, colors_cn.contiguous(), opacities_cn, radii, depths, width, height,
-        tile_size=tile_size, backgrounds=backgrounds, absgrad=absgrad,
+        means2d,
+        conics,
+        colors_cn.contiguous(),
+        opacities_cn,
+        radii,
+        depths,
+        width,
+        height,
+        tile_size=tile_size,
+        backgrounds=backgrounds,
+        absgrad=absgrad,
     )
     if render_mode in ("ED", "RGB+ED"):
         render_colors = torch.cat(

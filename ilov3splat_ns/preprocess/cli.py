@@ -22,6 +22,7 @@ from typing import Any, Callable, Dict, List, Literal, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from ilov3splat_ns.encoders.clip import build_clip, clip_text_encoder_spec, clip_weights_name, resolve_clip_weights
 from ilov3splat_ns.formats.cache import (
     DEFAULT_CACHE_DIR_NAME,
     CacheError,
@@ -44,7 +45,6 @@ from ilov3splat_ns.preprocess.dino_features import (
     dino_grid,
     pca_fit_indices,
 )
-from ilov3splat_ns.encoders.clip import build_clip, clip_text_encoder_spec, clip_weights_name, resolve_clip_weights
 from ilov3splat_ns.preprocess.models import (
     DINO_PATCH_SIZE,
     PreprocessError,
@@ -56,13 +56,15 @@ from ilov3splat_ns.preprocess.models import (
     resolve_sam_checkpoint,
     sam_weights_name,
 )
-from ilov3splat_ns.utils.cli import one_line_errors
 from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, generate_id_map, make_mask_generator
+from ilov3splat_ns.utils.cli import one_line_errors
 
 PRODUCER = "preprocess"
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
-RANDOM_WEIGHTS_NOTE = ("RANDOM WEIGHTS (--random-weights): models randomly initialised, for tests/timing only; "
-                       "these semantics are meaningless")
+RANDOM_WEIGHTS_NOTE = (
+    "RANDOM WEIGHTS (--random-weights): models randomly initialised, for tests/timing only; "
+    "these semantics are meaningless"
+)
 
 
 class PreprocessWarning(UserWarning):
@@ -164,13 +166,18 @@ class PreprocessConfig:
 
     def mask_settings(self) -> MaskGeneratorSettings:
         return MaskGeneratorSettings(
-            points_per_side=self.sam_points_per_side, points_per_batch=self.sam_points_per_batch,
-            pred_iou_thresh=self.sam_pred_iou_thresh, stability_score_thresh=self.sam_stability_score_thresh,
-            box_nms_thresh=self.sam_box_nms_thresh, crop_n_layers=self.sam_crop_n_layers,
+            points_per_side=self.sam_points_per_side,
+            points_per_batch=self.sam_points_per_batch,
+            pred_iou_thresh=self.sam_pred_iou_thresh,
+            stability_score_thresh=self.sam_stability_score_thresh,
+            box_nms_thresh=self.sam_box_nms_thresh,
+            crop_n_layers=self.sam_crop_n_layers,
             crop_nms_thresh=self.sam_crop_nms_thresh,
             crop_n_points_downscale_factor=self.sam_crop_n_points_downscale_factor,
-            min_mask_region_area=self.sam_min_mask_region_area, nms_iou_thresh=self.mask_nms_iou_thresh,
-            nms_score_thresh=self.mask_nms_score_thresh, nms_inner_thresh=self.mask_nms_inner_thresh,
+            min_mask_region_area=self.sam_min_mask_region_area,
+            nms_iou_thresh=self.mask_nms_iou_thresh,
+            nms_score_thresh=self.mask_nms_score_thresh,
+            nms_inner_thresh=self.mask_nms_inner_thresh,
             min_visible_pixels=self.mask_min_visible_pixels,
         )
 
@@ -202,6 +209,7 @@ class PreprocessReport:
 
 def validate_config(config: PreprocessConfig) -> None:
     """Range checks; raise PreprocessError naming the flag."""
+
     def need(condition: bool, flag: str, rule: str) -> None:
         if not condition:
             raise PreprocessError(f"{flag} {getattr(config, flag[2:].replace('-', '_'))!r}: {rule}")
@@ -216,8 +224,11 @@ def validate_config(config: PreprocessConfig) -> None:
         need(config.pyramid_num_scales >= 1, "--pyramid-num-scales", "must be at least 1")
         need(0 < config.pyramid_min_scale <= 1, "--pyramid-min-scale", "must be in (0, 1]")
         need(0 < config.pyramid_max_scale <= 1, "--pyramid-max-scale", "must be in (0, 1]")
-        need(config.pyramid_num_scales == 1 or config.pyramid_min_scale < config.pyramid_max_scale,
-             "--pyramid-max-scale", "must exceed --pyramid-min-scale when there are several scales")
+        need(
+            config.pyramid_num_scales == 1 or config.pyramid_min_scale < config.pyramid_max_scale,
+            "--pyramid-max-scale",
+            "must exceed --pyramid-min-scale when there are several scales",
+        )
         need(config.pyramid_grid_long_side >= 1, "--pyramid-grid-long-side", "must be at least 1")
     if config.dino:
         need(config.dino_dim >= 1, "--dino-dim", "must be at least 1")
@@ -229,8 +240,9 @@ def scene_views(scene_dir: Path) -> List[Tuple[str, Path]]:
     """(stem, image path) of every view: transforms.json's frames in order, else images/* sorted by name."""
     scene_dir = Path(scene_dir)
     if not scene_dir.is_dir():
-        raise PreprocessError(f"--data {scene_dir}: no such folder; pass a scene folder with transforms.json or "
-                              f"images/")
+        raise PreprocessError(
+            f"--data {scene_dir}: no such folder; pass a scene folder with transforms.json or images/"
+        )
     try:
         frame_paths = transforms_frame_paths(scene_dir)
     except CacheError as err:
@@ -249,8 +261,10 @@ def scene_views(scene_dir: Path) -> List[Tuple[str, Path]]:
     for path in paths:
         stem = path.stem
         if stem in seen:
-            raise PreprocessError(f"{path}: same name (stem '{stem}') as {seen[stem]}; the cache keys views by file "
-                                  f"name without extension, rename one")
+            raise PreprocessError(
+                f"{path}: same name (stem '{stem}') as {seen[stem]}; the cache keys views by file "
+                f"name without extension, rename one"
+            )
         try:
             check_stem(stem)
         except CacheError as err:
@@ -291,8 +305,9 @@ def load_image(path: Path, max_height: int) -> np.ndarray:
     except FileNotFoundError:
         raise PreprocessError(f"{path}: image not found (listed by the scene); add it or remove the frame") from None
     except (UnidentifiedImageError, OSError, ValueError) as err:
-        raise PreprocessError(f"{path}: cannot read image ({type(err).__name__}: {err}); fix or replace the file") \
-            from None
+        raise PreprocessError(
+            f"{path}: cannot read image ({type(err).__name__}: {err}); fix or replace the file"
+        ) from None
 
 
 def stage_configs(config: PreprocessConfig) -> Dict[str, Dict[str, Any]]:
@@ -300,7 +315,8 @@ def stage_configs(config: PreprocessConfig) -> Dict[str, Dict[str, Any]]:
     seed = config.seed
     common = {"max_height": config.max_height, "random_weights": config.random_weights}
     masks = {
-        "model": "sam", "model_type": config.sam_model_type,
+        "model": "sam",
+        "model_type": config.sam_model_type,
         "weights": sam_weights_name(config.sam_model_type, config.sam_checkpoint, config.random_weights, seed),
         "level": "whole (multimask output 2, LangSplat 'l')",
         "painting": "larger masks first; ids by decreasing area",
@@ -310,23 +326,30 @@ def stage_configs(config: PreprocessConfig) -> Dict[str, Dict[str, Any]]:
     clip_identity = {
         "model": config.clip_model,
         "weights": clip_weights_name(config.clip_model, config.clip_pretrained, config.random_weights, seed),
-        "background": config.clip_background, **common,
+        "background": config.clip_background,
+        **common,
     }
     configs: Dict[str, Dict[str, Any]] = {
         "masks": masks,
         "clip": {**clip_identity, "crop": "visible id-map pixels, tight box, square pad, bilinear antialias"},
     }
     if config.pyramid:
-        configs["pyramid"] = {**clip_identity, "scales": list(config.scales()),
-                              "grid_long_side": config.pyramid_grid_long_side,
-                              "tile": "square, side scale x image height, centred on grid cells"}
+        configs["pyramid"] = {
+            **clip_identity,
+            "scales": list(config.scales()),
+            "grid_long_side": config.pyramid_grid_long_side,
+            "tile": "square, side scale x image height, centred on grid cells",
+        }
     if config.dino:
         configs["dino"] = {
-            "model": config.dino_model, "backend": "hub" if config.dino_hub_dir is not None else "timm",
+            "model": config.dino_model,
+            "backend": "hub" if config.dino_hub_dir is not None else "timm",
             "weights": dino_weights_name(config.dino_model, config.dino_weights, config.random_weights, seed),
-            "short_side": config.dino_short_side, "pca": config.dino_pca,
+            "short_side": config.dino_short_side,
+            "pca": config.dino_pca,
             "pca_views": config.dino_pca_views if config.dino_pca == "scene" else None,
-            "normalisation": "unit mean squared norm of the fit features", **common,
+            "normalisation": "unit mean squared norm of the fit features",
+            **common,
         }
     return configs
 
@@ -339,8 +362,9 @@ class _Models:
     """Resolves weights and builds the models of the stages with work left, before any view is processed (fail
     fast: a missing or corrupt checkpoint stops the run before hours of SAM, not after)."""
 
-    def __init__(self, config: PreprocessConfig, device: torch.device, stages: Sequence[str],
-                 seconds: Dict[str, float]):
+    def __init__(
+        self, config: PreprocessConfig, device: torch.device, stages: Sequence[str], seconds: Dict[str, float]
+    ):
         self.config = config
         self.device = device
         self.loaded: List[str] = []
@@ -353,8 +377,9 @@ class _Models:
         if "masks" in stages:
             self._paths["sam"] = resolve_sam_checkpoint(config.sam_model_type, config.sam_checkpoint, config.download)
         if "clip" in stages or "pyramid" in stages:
-            self._paths["clip"] = resolve_clip_weights(config.clip_model, config.clip_pretrained,
-                                                       config.clip_cache_dir, config.download)
+            self._paths["clip"] = resolve_clip_weights(
+                config.clip_model, config.clip_pretrained, config.clip_cache_dir, config.download
+            )
         if "dino" in stages:
             self._paths["dino"] = resolve_dino_weights(config.dino_model, config.dino_weights, config.download)
 
@@ -378,29 +403,47 @@ class _Models:
     def mask_generator(self):
         if self._sam is None:
             c = self.config
-            self._sam = self._timed("sam", lambda: make_mask_generator(
-                build_sam(c.sam_model_type, self._paths.get("sam"), c.random_weights, c.seed, self.device),
-                c.mask_settings()))
+            self._sam = self._timed(
+                "sam",
+                lambda: make_mask_generator(
+                    build_sam(c.sam_model_type, self._paths.get("sam"), c.random_weights, c.seed, self.device),
+                    c.mask_settings(),
+                ),
+            )
         return self._sam
 
     @property
     def clip(self):
         if self._clip is None:
             c = self.config
-            self._clip = self._timed("clip", lambda: build_clip(
-                c.clip_model, c.clip_pretrained, self._paths.get("clip"), c.random_weights, c.seed, self.device,
-                c.clip_half))
+            self._clip = self._timed(
+                "clip",
+                lambda: build_clip(
+                    c.clip_model,
+                    c.clip_pretrained,
+                    self._paths.get("clip"),
+                    c.random_weights,
+                    c.seed,
+                    self.device,
+                    c.clip_half,
+                ),
+            )
         return self._clip
 
     @property
     def dino(self):
         if self._dino is None:
             c = self.config
-            self._dino = self._timed("dino", lambda: build_dino(c.dino_model, self._paths.get("dino"), c.dino_hub_dir,
-                                                                c.random_weights, c.seed, self.device))
+            self._dino = self._timed(
+                "dino",
+                lambda: build_dino(
+                    c.dino_model, self._paths.get("dino"), c.dino_hub_dir, c.random_weights, c.seed, self.device
+                ),
+            )
             if self._dino.feature_dim < c.dino_dim:
-                raise PreprocessError(f"--dino-dim {c.dino_dim}: {c.dino_model} features have only "
-                                      f"{self._dino.feature_dim} dimensions")
+                raise PreprocessError(
+                    f"--dino-dim {c.dino_dim}: {c.dino_model} features have only {self._dino.feature_dim} dimensions"
+                )
         return self._dino
 
 
@@ -417,12 +460,25 @@ def _dino_features(models: _Models, image: torch.Tensor, config: PreprocessConfi
 
 def _progress(enabled: bool):
     from rich.console import Console
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    return Progress(TextColumn("[bold]{task.description:<22}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                    console=Console(stderr=True), disable=not enabled)
+    return Progress(
+        TextColumn("[bold]{task.description:<22}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        disable=not enabled,
+    )
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -452,16 +508,29 @@ def preprocess_scene(
     stems = [stem for stem, _ in views]
     device = resolve_device(config.device)
     configs = stage_configs(config)
-    extra: Dict[str, Any] = {"random_weights": config.random_weights, "device": str(device),
-                             "models": {"sam": config.sam_model_type, "clip": config.clip_model,
-                                        "dino": config.dino_model if config.dino else None}}
+    extra: Dict[str, Any] = {
+        "random_weights": config.random_weights,
+        "device": str(device),
+        "models": {
+            "sam": config.sam_model_type,
+            "clip": config.clip_model,
+            "dino": config.dino_model if config.dino else None,
+        },
+    }
     if config.random_weights:
         extra["note"] = RANDOM_WEIGHTS_NOTE
     # The text tower that matches these image embeddings, recorded for the model, queries and evaluation.
-    text_encoder = clip_text_encoder_spec(config.clip_model, config.clip_pretrained, config.random_weights,
-                                          config.seed)
-    writer = CacheWriter(scene_dir, PRODUCER, configs, text_encoder, synthetic=False, dino_dim=config.dino_dim,
-                         cache_dir_name=config.cache_dir_name, extra=extra)
+    text_encoder = clip_text_encoder_spec(config.clip_model, config.clip_pretrained, config.random_weights, config.seed)
+    writer = CacheWriter(
+        scene_dir,
+        PRODUCER,
+        configs,
+        text_encoder,
+        synthetic=False,
+        dino_dim=config.dino_dim,
+        cache_dir_name=config.cache_dir_name,
+        extra=extra,
+    )
     seconds: Dict[str, float] = {}
     warned: List[str] = []
 
@@ -493,10 +562,12 @@ def preprocess_scene(
             try:
                 scene_pca = accumulator.fit(config.dino_dim)
             except ValueError as err:
-                raise PreprocessError(f"--dino-pca scene: {err}; use more views or a larger --dino-short-side") \
-                    from None
-            scene_pca.save(writer.root / "dino" / PCA_FILE_NAME, writer.stage_hashes["dino"],
-                           [views[i][0] for i in indices])
+                raise PreprocessError(
+                    f"--dino-pca scene: {err}; use more views or a larger --dino-short-side"
+                ) from None
+            scene_pca.save(
+                writer.root / "dino" / PCA_FILE_NAME, writer.stage_hashes["dino"], [views[i][0] for i in indices]
+            )
             seconds["pca_fit"] = time.perf_counter() - start
 
         tasks = {stage: progress.add_task(f"{stage}", total=len(pending[stage])) for stage in configs}
@@ -511,8 +582,10 @@ def preprocess_scene(
                     if stage == "masks":
                         id_map, counts = generate_id_map(models.mask_generator, image, config.mask_settings())
                         if counts["painted"] == 0:
-                            message = (f"{path}: no SAM mask survived in view '{stem}' ({counts['proposals']} "
-                                       f"proposals); writing an all -1 id map with no embeddings (K = 0)")
+                            message = (
+                                f"{path}: no SAM mask survived in view '{stem}' ({counts['proposals']} "
+                                f"proposals); writing an all -1 id map with no embeddings (K = 0)"
+                            )
                             warnings.warn(message, PreprocessWarning, stacklevel=2)
                             warned.append(message)
                         writer.write_view("masks", stem, id_map)
@@ -520,14 +593,25 @@ def preprocess_scene(
                         if id_map is None:
                             id_map = _kept_masks(writer, stem, image.shape[:2])
                         num_masks = int(id_map.max()) + 1
-                        embeddings = embed_masks(models.clip, image_t,
-                                                 torch.from_numpy(id_map.astype(np.int64)), num_masks,
-                                                 config.clip_batch_size, BACKGROUNDS[config.clip_background])
+                        embeddings = embed_masks(
+                            models.clip,
+                            image_t,
+                            torch.from_numpy(id_map.astype(np.int64)),
+                            num_masks,
+                            config.clip_batch_size,
+                            BACKGROUNDS[config.clip_background],
+                        )
                         writer.write_view("clip", stem, embeddings.numpy())
                     elif stage == "pyramid":
                         grid = grid_shape(image.shape[0], image.shape[1], config.pyramid_grid_long_side)
-                        tiles = embed_pyramid(models.clip, image_t, config.scales(), grid,
-                                              config.clip_batch_size, BACKGROUNDS[config.clip_background])
+                        tiles = embed_pyramid(
+                            models.clip,
+                            image_t,
+                            config.scales(),
+                            grid,
+                            config.clip_batch_size,
+                            BACKGROUNDS[config.clip_background],
+                        )
                         writer.write_view("pyramid", stem, tiles.numpy())
                     elif stage == "dino":
                         features = _dino_features(models, image_t, config)
@@ -539,8 +623,10 @@ def preprocess_scene(
                             try:
                                 projected = accumulator.fit(config.dino_dim).project(features)
                             except ValueError as err:
-                                raise PreprocessError(f"{path}: --dino-pca view: {err}; use a larger "
-                                                      f"--dino-short-side or --dino-pca scene") from None
+                                raise PreprocessError(
+                                    f"{path}: --dino-pca view: {err}; use a larger "
+                                    f"--dino-short-side or --dino-pca scene"
+                                ) from None
                         writer.write_view("dino", stem, projected)
                     seconds[stage] = seconds.get(stage, 0.0) + time.perf_counter() - start
                     computed[stage] += 1
@@ -549,8 +635,14 @@ def preprocess_scene(
                 after_view(index, stem)
 
     cache = writer.finalize(expected_stems=stems)
-    return PreprocessReport(cache=cache, computed=computed, reused=reused, seconds=seconds,
-                            models_loaded=list(models.loaded), warnings=warned)
+    return PreprocessReport(
+        cache=cache,
+        computed=computed,
+        reused=reused,
+        seconds=seconds,
+        models_loaded=list(models.loaded),
+        warnings=warned,
+    )
 
 
 def _kept_masks(writer: CacheWriter, stem: str, image_hw: Tuple[int, int]) -> np.ndarray:
@@ -558,8 +650,10 @@ def _kept_masks(writer: CacheWriter, stem: str, image_hw: Tuple[int, int]) -> np
     path = writer.root / "masks" / f"{stem}.npy"
     id_map = np.load(path, allow_pickle=False).astype(np.int32)
     if id_map.shape != tuple(image_hw):
-        raise PreprocessError(f"{path}: masks are {id_map.shape[1]}x{id_map.shape[0]} but the image is now "
-                              f"{image_hw[1]}x{image_hw[0]} (image replaced?); delete {writer.root} and rerun")
+        raise PreprocessError(
+            f"{path}: masks are {id_map.shape[1]}x{id_map.shape[0]} but the image is now "
+            f"{image_hw[1]}x{image_hw[0]} (image replaced?); delete {writer.root} and rerun"
+        )
     return id_map
 
 

@@ -51,8 +51,9 @@ def mask_boxes(id_map: Tensor, num_masks: int) -> Tensor:
     return boxes
 
 
-def mask_crops(image: Tensor, id_map: Tensor, mask_ids: Sequence[int], boxes: Tensor, size: int,
-               background: float) -> Tensor:
+def mask_crops(
+    image: Tensor, id_map: Tensor, mask_ids: Sequence[int], boxes: Tensor, size: int, background: float
+) -> Tensor:
     """Background-suppressed, square-padded crops [B, 3, size, size] of masks `mask_ids`.
 
     Args:
@@ -73,15 +74,17 @@ def mask_crops(image: Tensor, id_map: Tensor, mask_ids: Sequence[int], boxes: Te
         canvas = torch.full((3, side, side), background, dtype=image.dtype, device=image.device)
         top, left = (side - height) // 2, (side - width) // 2
         canvas[:, top : top + height, left : left + width] = torch.where(inside, region, background)
-        crops.append(F.interpolate(canvas[None], size=(size, size), mode="bilinear", align_corners=False,
-                                   antialias=True)[0])
+        crops.append(
+            F.interpolate(canvas[None], size=(size, size), mode="bilinear", align_corners=False, antialias=True)[0]
+        )
     if not crops:
         return torch.zeros(0, 3, size, size, device=image.device)
     return torch.stack(crops)
 
 
-def embed_masks(encoder: ClipImageEncoder, image: Tensor, id_map: Tensor, num_masks: int, batch_size: int,
-                background: float) -> Tensor:
+def embed_masks(
+    encoder: ClipImageEncoder, image: Tensor, id_map: Tensor, num_masks: int, batch_size: int, background: float
+) -> Tensor:
     """Unit CLIP embeddings [K, D] float32 (CPU) of the K masks of id_map (row k <-> id k)."""
     image = image.to(encoder.device)
     id_map = id_map.to(encoder.device)
@@ -89,8 +92,9 @@ def embed_masks(encoder: ClipImageEncoder, image: Tensor, id_map: Tensor, num_ma
     out = torch.zeros(num_masks, encoder.embed_dim)
     for start in range(0, num_masks, batch_size):
         ids = list(range(start, min(num_masks, start + batch_size)))
-        out[start : start + len(ids)] = encoder.encode(mask_crops(image, id_map, ids, boxes, encoder.image_size,
-                                                                  background))
+        out[start : start + len(ids)] = encoder.encode(
+            mask_crops(image, id_map, ids, boxes, encoder.image_size, background)
+        )
     return out
 
 
@@ -110,8 +114,7 @@ def tile_boxes(height: int, width: int, scales: Sequence[float], grid: Tuple[int
     return torch.cat(boxes).float()
 
 
-def iter_tile_crops(image: Tensor, boxes: Tensor, size: int, background: float,
-                    batch_size: int) -> Iterator[Tensor]:
+def iter_tile_crops(image: Tensor, boxes: Tensor, size: int, background: float, batch_size: int) -> Iterator[Tensor]:
     """Batches [B, 3, size, size] of square tiles of image [3, H, W]; outside the image = background."""
     shifted = (image - background)[None]  # roi_align samples 0 outside the image: shift so that 0 = background
     for start in range(0, boxes.shape[0], batch_size):
@@ -121,11 +124,18 @@ def iter_tile_crops(image: Tensor, boxes: Tensor, size: int, background: float,
         yield (tiles + background).clamp_(0.0, 1.0)
 
 
-def embed_pyramid(encoder: ClipImageEncoder, image: Tensor, scales: Sequence[float], grid: Tuple[int, int],
-                  batch_size: int, background: float) -> Tensor:
+def embed_pyramid(
+    encoder: ClipImageEncoder,
+    image: Tensor,
+    scales: Sequence[float],
+    grid: Tuple[int, int],
+    batch_size: int,
+    background: float,
+) -> Tensor:
     """Unit CLIP embeddings [S, gh, gw, D] float32 (CPU) of the pyramid tiles of image [3, H, W] in [0, 1]."""
     image = image.to(encoder.device)
     boxes = tile_boxes(image.shape[1], image.shape[2], scales, grid)
-    chunks = [encoder.encode(tiles) for tiles in iter_tile_crops(image, boxes, encoder.image_size, background,
-                                                                batch_size)]
+    chunks = [
+        encoder.encode(tiles) for tiles in iter_tile_crops(image, boxes, encoder.image_size, background, batch_size)
+    ]
     return torch.cat(chunks).reshape(len(scales), grid[0], grid[1], encoder.embed_dim)

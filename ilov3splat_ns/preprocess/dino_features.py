@@ -55,9 +55,15 @@ class DinoPca:
 
     def save(self, path: Path, stage_hash: str, views: Sequence[str]) -> None:
         buffer = io.BytesIO()
-        np.savez(buffer, mean=self.mean, components=self.components, scale=np.float64(self.scale),
-                 num_samples=np.int64(self.num_samples), stage_hash=np.str_(stage_hash),
-                 views=np.asarray(list(views), dtype=np.str_))
+        np.savez(
+            buffer,
+            mean=self.mean,
+            components=self.components,
+            scale=np.float64(self.scale),
+            num_samples=np.int64(self.num_samples),
+            stage_hash=np.str_(stage_hash),
+            views=np.asarray(list(views), dtype=np.str_),
+        )
         atomic_write_bytes(path, buffer.getvalue())
 
     @classmethod

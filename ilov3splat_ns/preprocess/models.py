@@ -27,6 +27,7 @@ from typing import Callable, Dict, Optional, Tuple
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
 from ilov3splat_ns.encoders.weights import load_into, load_state_dict_file, one_line, resolve_weights_file, weights_name
 from ilov3splat_ns.errors import Ilov3SplatError
 
@@ -60,10 +61,8 @@ class PreprocessError(Ilov3SplatError):
     """Bad preprocessing input or setting; the message is one line naming the file/flag and the fix."""
 
 
-
-
 def resolve_device(device: str) -> torch.device:
-    """"auto" -> cuda when available, else cpu; "cuda" without a GPU is an error."""
+    """ "auto" -> cuda when available, else cpu; "cuda" without a GPU is an error."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device == "cuda" and not torch.cuda.is_available():
@@ -89,9 +88,11 @@ def _sam_registry(model_type: str):
         try:
             from mobile_sam import sam_model_registry  # type: ignore[import-not-found]
         except ImportError:
-            raise PreprocessError("--sam-model-type mobile_sam needs the mobile_sam package (pip install "
-                                  "git+https://github.com/ChaoningZhang/MobileSAM.git); it is not importable "
-                                  "here") from None
+            raise PreprocessError(
+                "--sam-model-type mobile_sam needs the mobile_sam package (pip install "
+                "git+https://github.com/ChaoningZhang/MobileSAM.git); it is not importable "
+                "here"
+            ) from None
         return sam_model_registry["vit_t"]
     from segment_anything import sam_model_registry
 
@@ -103,8 +104,9 @@ def _sam_registry(model_type: str):
 def resolve_sam_checkpoint(model_type: str, checkpoint: Optional[str], download: bool) -> Path:
     """Local SAM checkpoint for `model_type` (see resolve_weights_file)."""
     if model_type in EXTRA_SAM_ARCHITECTURES:
-        raise PreprocessError(f"--sam-model-type {model_type} is an architecture registered without weights; use "
-                              f"it with --random-weights")
+        raise PreprocessError(
+            f"--sam-model-type {model_type} is an architecture registered without weights; use it with --random-weights"
+        )
     _sam_registry(model_type)  # a clear error for unknown types / missing mobile_sam before any download
     name, url = SAM_CHECKPOINTS[model_type]
     return resolve_weights_file(f"SAM {model_type} checkpoint", "--sam-checkpoint", checkpoint, name, url, download)
@@ -160,8 +162,9 @@ class DinoFeatureExtractor:
         """
         h, w = grid
         x = image.to(self.device, torch.float32)[None]
-        x = F.interpolate(x, size=(h * self.patch_size, w * self.patch_size), mode="bilinear", align_corners=False,
-                          antialias=True)
+        x = F.interpolate(
+            x, size=(h * self.patch_size, w * self.patch_size), mode="bilinear", align_corners=False, antialias=True
+        )
         mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1)
         std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
         x = (x - mean) / std
@@ -184,8 +187,16 @@ def _timm_patch_tokens(model: nn.Module, x: Tensor) -> Tensor:
     cls_pos, patch_pos = pos[:, :1], pos[:, 1:]
     side = int(round(math.sqrt(patch_pos.shape[1])))
     if (side, side) != (h, w):
-        patch_pos = F.interpolate(patch_pos.reshape(1, side, side, dim).permute(0, 3, 1, 2), size=(h, w),
-                                  mode="bicubic", align_corners=False).permute(0, 2, 3, 1).reshape(1, h * w, dim)
+        patch_pos = (
+            F.interpolate(
+                patch_pos.reshape(1, side, side, dim).permute(0, 3, 1, 2),
+                size=(h, w),
+                mode="bicubic",
+                align_corners=False,
+            )
+            .permute(0, 2, 3, 1)
+            .reshape(1, h * w, dim)
+        )
     x = torch.cat([model.cls_token.expand(batch, -1, -1) + cls_pos, tokens + patch_pos], dim=1)
     x = model.norm(model.blocks(x))
     return x[:, 1:]
@@ -201,12 +212,19 @@ def dino_weights_name(model: str, weights: Optional[Path], random_weights: bool,
 def resolve_dino_weights(model: str, weights: Optional[Path], download: bool) -> Path:
     """Local official DINOv2 checkpoint (`{model}_pretrain.pth`)."""
     if model in EXTRA_DINO_ARCHITECTURES:
-        raise PreprocessError(f"--dino-model {model} is an architecture registered without weights; use it with "
-                              f"--random-weights")
+        raise PreprocessError(
+            f"--dino-model {model} is an architecture registered without weights; use it with --random-weights"
+        )
     if model not in DINO_ARCHS:
         raise PreprocessError(f"--dino-model {model!r}: use one of {', '.join(DINO_ARCHS)}")
-    return resolve_weights_file(f"DINOv2 {model} checkpoint", "--dino-weights", weights, f"{model}_pretrain.pth",
-                                DINO_URL.format(name=model), download)
+    return resolve_weights_file(
+        f"DINOv2 {model} checkpoint",
+        "--dino-weights",
+        weights,
+        f"{model}_pretrain.pth",
+        DINO_URL.format(name=model),
+        download,
+    )
 
 
 def build_dino(
@@ -229,19 +247,24 @@ def build_dino(
     if hub_dir is not None:
         hub_dir = Path(hub_dir).expanduser()
         if not (hub_dir / "hubconf.py").is_file():
-            raise PreprocessError(f"--dino-hub-dir {hub_dir}: no hubconf.py there; pass a clone of "
-                                  f"https://github.com/facebookresearch/dinov2")
+            raise PreprocessError(
+                f"--dino-hub-dir {hub_dir}: no hubconf.py there; pass a clone of "
+                f"https://github.com/facebookresearch/dinov2"
+            )
         try:
             vit = torch.hub.load(str(hub_dir), model, source="local", pretrained=False)
         except Exception as err:
-            raise PreprocessError(f"--dino-hub-dir {hub_dir}: torch.hub could not build {model} "
-                                  f"({type(err).__name__}: {one_line(err, 120)})") from None
+            raise PreprocessError(
+                f"--dino-hub-dir {hub_dir}: torch.hub could not build {model} "
+                f"({type(err).__name__}: {one_line(err, 120)})"
+            ) from None
         kind = "hub"
     else:
         from timm.models.vision_transformer import VisionTransformer
 
-        vit = VisionTransformer(img_size=518, patch_size=DINO_PATCH_SIZE, num_classes=0, init_values=1e-5,
-                                **DINO_ARCHS[model])
+        vit = VisionTransformer(
+            img_size=518, patch_size=DINO_PATCH_SIZE, num_classes=0, init_values=1e-5, **DINO_ARCHS[model]
+        )
         kind = "timm"
     if not random_weights:
         assert weights_path is not None

@@ -13,14 +13,11 @@ embedding, so text queries can be answered exactly; the cache is marked `"produc
 
 from __future__ import annotations
 
-import hashlib
-import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Mapping, Sequence, Tuple, Union
+from typing import Dict, List, Mapping, Sequence, Tuple
 
 import numpy as np
-import torch
 
 from ilov3splat_ns.encoders.base import TextEncoderSpec
 from ilov3splat_ns.encoders.oracle import ORACLE_SCHEME, category_embedding, hashed_gaussian, normalize_category
@@ -38,8 +35,10 @@ from ilov3splat_ns.utils.cli import run_cli
 ORACLE_PRODUCER = "oracle"
 BACKGROUND_CATEGORY = "background"
 """Category of the visible background's pseudo-instance (the table) in oracle caches."""
-SYNTHETIC_NOTE = ("SYNTHETIC oracle semantics from ground-truth instances: not SAM/CLIP/DINO outputs; results "
-                  "measure the 3D pipeline only")
+SYNTHETIC_NOTE = (
+    "SYNTHETIC oracle semantics from ground-truth instances: not SAM/CLIP/DINO outputs; results "
+    "measure the 3D pipeline only"
+)
 
 
 @dataclass
@@ -79,7 +78,6 @@ def instance_feature(instance_id: int, dim: int = 16, seed: int = 0) -> np.ndarr
     return (vector / np.linalg.norm(vector)).astype(np.float32)
 
 
-
 # --------------------------------------------------------------------------------------------------------------
 # Per-view arrays
 
@@ -94,8 +92,10 @@ def _box_counts(label_map: np.ndarray, labels: Sequence[int], box_sets: Sequence
         integral[1:, 1:] = np.cumsum(np.cumsum(label_map == label, axis=0), axis=1)
         for per_set, (y0, y1, x0, x1) in zip(counts, box_sets):
             per_set.append(integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0])
-    return [np.asarray(per_set, dtype=np.float64).reshape(len(labels), *np.broadcast(y0, x0).shape)
-            for per_set, (y0, _, x0, _) in zip(counts, box_sets)]
+    return [
+        np.asarray(per_set, dtype=np.float64).reshape(len(labels), *np.broadcast(y0, x0).shape)
+        for per_set, (y0, _, x0, _) in zip(counts, box_sets)
+    ]
 
 
 def _tile_bounds(centres: np.ndarray, side: float, size: int) -> Tuple[np.ndarray, np.ndarray]:
@@ -158,8 +158,9 @@ def oracle_view_arrays(
         y_edges = (np.arange(h + 1) * height) // h
         x_edges = (np.arange(w + 1) * width) // w
         all_ids = [0] + instance_ids
-        counts = _box_counts(instance_map, all_ids, [(y_edges[:-1, None], y_edges[1:, None], x_edges[None, :-1],
-                                                      x_edges[None, 1:])])[0]
+        counts = _box_counts(
+            instance_map, all_ids, [(y_edges[:-1, None], y_edges[1:, None], x_edges[None, :-1], x_edges[None, 1:])]
+        )[0]
         fractions = counts / counts.sum(axis=0, keepdims=True)
         vectors = np.stack([instance_feature(i, config.dino_dim, config.seed) for i in all_ids])  # [K+1, Dd]
         features = np.einsum("kij,kd->ijd", fractions, vectors.astype(np.float64))
@@ -184,13 +185,17 @@ def _scene_stems(scene_dir: Path, instance_map_paths: Mapping[str, Path]) -> Lis
     stems = [path.stem for path in frame_paths]
     duplicated = sorted({stem for stem in stems if stems.count(stem) > 1})
     if duplicated:
-        raise CacheError(f"{scene_dir / 'transforms.json'}: frames share the file name (stem '{duplicated[0]}'); "
-                         f"views are keyed by file name without extension, rename one")
+        raise CacheError(
+            f"{scene_dir / 'transforms.json'}: frames share the file name (stem '{duplicated[0]}'); "
+            f"views are keyed by file name without extension, rename one"
+        )
     missing = [s for s in stems if s not in instance_map_paths]
     if missing:
-        raise CacheError(f"{scene_dir / 'instances' / (missing[0] + '.png')}: no instance map for view "
-                         f"'{missing[0]}' ({len(missing)} of {len(stems)} views lack one); the oracle cache needs "
-                         f"ground truth for every image")
+        raise CacheError(
+            f"{scene_dir / 'instances' / (missing[0] + '.png')}: no instance map for view "
+            f"'{missing[0]}' ({len(missing)} of {len(stems)} views lack one); the oracle cache needs "
+            f"ground truth for every image"
+        )
     return stems
 
 
@@ -212,20 +217,33 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
         "clip": {"embedding": ORACLE_SCHEME, "seed": config.seed, "categories": categories},
     }
     if config.pyramid:
-        stage_configs["pyramid"] = {"scales": [float(s) for s in config.pyramid_scales],
-                                    "grid_long_side": config.pyramid_grid_long_side,
-                                    "tile": "normalised mean of the pixels' category embeddings"}
+        stage_configs["pyramid"] = {
+            "scales": [float(s) for s in config.pyramid_scales],
+            "grid_long_side": config.pyramid_grid_long_side,
+            "tile": "normalised mean of the pixels' category embeddings",
+        }
     if config.dino:
-        stage_configs["dino"] = {"long_side": config.dino_long_side, "seed": config.seed,
-                                 "position_weight": config.dino_position_weight,
-                                 "feature": "cell mean of per-instance unit vectors + linear position code"}
-    text_encoder = TextEncoderSpec("oracle", config.clip_dim, ORACLE_SCHEME, seed=config.seed,
-                                   categories=tuple(categories))
+        stage_configs["dino"] = {
+            "long_side": config.dino_long_side,
+            "seed": config.seed,
+            "position_weight": config.dino_position_weight,
+            "feature": "cell mean of per-instance unit vectors + linear position code",
+        }
+    text_encoder = TextEncoderSpec(
+        "oracle", config.clip_dim, ORACLE_SCHEME, seed=config.seed, categories=tuple(categories)
+    )
     writer = CacheWriter(
-        scene_dir, ORACLE_PRODUCER, stage_configs, text_encoder, synthetic=True,
-        dino_dim=config.dino_dim, cache_dir_name=config.cache_dir_name,
-        extra={"note": SYNTHETIC_NOTE, "instance_categories": {str(k): v for k, v in
-                                                               sorted(gt.instance_categories.items())}},
+        scene_dir,
+        ORACLE_PRODUCER,
+        stage_configs,
+        text_encoder,
+        synthetic=True,
+        dino_dim=config.dino_dim,
+        cache_dir_name=config.cache_dir_name,
+        extra={
+            "note": SYNTHETIC_NOTE,
+            "instance_categories": {str(k): v for k, v in sorted(gt.instance_categories.items())},
+        },
     )
     for stem in stems:
         instance_map = gt.instance_map(stem)
@@ -245,10 +263,13 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
 
 def entrypoint() -> None:
     """Console script `ilov3splat-oracle-cache`."""
+
     def build(config: OracleCacheConfig) -> None:
         cache = build_oracle_cache(config)
-        print(f"wrote a SYNTHETIC oracle semantic cache ({len(cache.views)} views, {len(cache.stages)} stages: "
-              f"{', '.join(cache.stages)}) to {cache.root}")
+        print(
+            f"wrote a SYNTHETIC oracle semantic cache ({len(cache.views)} views, {len(cache.stages)} stages: "
+            f"{', '.join(cache.stages)}) to {cache.root}"
+        )
 
     run_cli(build, OracleCacheConfig)
 

@@ -202,7 +202,13 @@ def generate_id_map(generator, image: np.ndarray, settings: MaskGeneratorSetting
     masks = np.stack([np.asarray(r["segmentation"], dtype=bool) for r in records])
     scores = np.asarray([r["stability_score"] * r["predicted_iou"] for r in records], dtype=np.float64)
     device = generator.predictor.device
-    keep = mask_nms(torch.from_numpy(masks).to(device), torch.from_numpy(scores), settings.nms_iou_thresh,
-                    settings.nms_score_thresh, settings.nms_inner_thresh, settings.nms_min_keep).numpy()
+    keep = mask_nms(
+        torch.from_numpy(masks).to(device),
+        torch.from_numpy(scores),
+        settings.nms_iou_thresh,
+        settings.nms_score_thresh,
+        settings.nms_inner_thresh,
+        settings.nms_min_keep,
+    ).numpy()
     id_map = paint_masks(masks[keep], scores[keep], settings.min_visible_pixels)
     return id_map, {"proposals": len(records), "after_nms": int(keep.size), "painted": int(id_map.max()) + 1}

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import importlib.util
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, Literal, Optional, Tuple, Union
 
 import numpy as np
 import torch
 from torch import Tensor
+
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.instances import InstanceLabels
 
@@ -76,10 +77,7 @@ def _to_numpy(name: str, array: ArrayLike, dtype) -> np.ndarray:
     if isinstance(array, Tensor):
         array = array.detach().cpu().numpy()
     elif not isinstance(array, np.ndarray):
-        raise ClusteringInputError(
-            f"`{name}` must be a torch.Tensor or numpy.ndarray, "
-            f"got {type(array).__name__}."
-        )
+        raise ClusteringInputError(f"`{name}` must be a torch.Tensor or numpy.ndarray, got {type(array).__name__}.")
     return np.ascontiguousarray(array, dtype=dtype)
 
 
@@ -128,9 +126,7 @@ def resolve_backend(backend: str, on_cuda: bool) -> str:
     if backend == "hdbscan" and not _importable("hdbscan"):
         raise ClusteringInputError(f"{where}: backend='hdbscan' needs `pip install hdbscan`; or use backend='auto'.")
     if backend not in ("cuml", "hdbscan", "sklearn"):
-        raise ClusteringInputError(
-            f"{where}: unknown backend {backend!r}; use 'auto', 'cuml', 'hdbscan' or 'sklearn'."
-        )
+        raise ClusteringInputError(f"{where}: unknown backend {backend!r}; use 'auto', 'cuml', 'hdbscan' or 'sklearn'.")
     return backend
 
 
@@ -183,9 +179,7 @@ def nearest_neighbors(
         chunk = max(1, chunk_elements // max(1, refs.shape[0]))
         index_parts, dist_parts = [], []
         for start in range(0, queries.shape[0], chunk):
-            dist = torch.cdist(
-                queries[start : start + chunk], refs, compute_mode="donot_use_mm_for_euclid_dist"
-            )
+            dist = torch.cdist(queries[start : start + chunk], refs, compute_mode="donot_use_mm_for_euclid_dist")
             best_dist, best_index = dist.min(dim=1)
             index_parts.append(best_index)
             dist_parts.append(best_dist)
@@ -225,9 +219,7 @@ def _run_hdbscan(features: np.ndarray, config: ClusteringConfig, backend: str) -
     if backend == "cuml":
         from cuml.cluster import HDBSCAN as CumlHDBSCAN  # type: ignore[import-not-found]
 
-        model = CumlHDBSCAN(
-            min_cluster_size=config.min_cluster_size, min_samples=min_samples, output_type="numpy"
-        )
+        model = CumlHDBSCAN(min_cluster_size=config.min_cluster_size, min_samples=min_samples, output_type="numpy")
         labels = model.fit_predict(features.astype(np.float32))
     elif backend == "hdbscan":
         import hdbscan
@@ -244,7 +236,9 @@ def _run_hdbscan(features: np.ndarray, config: ClusteringConfig, backend: str) -
 
         # scikit-learn counts the point itself in min_samples, the other two do not.
         model = SklearnHDBSCAN(
-            min_cluster_size=config.min_cluster_size, min_samples=min_samples + 1, n_jobs=config.num_jobs,
+            min_cluster_size=config.min_cluster_size,
+            min_samples=min_samples + 1,
+            n_jobs=config.num_jobs,
             copy=False,  # `features` is already a private copy
         )
         labels = model.fit_predict(features)
@@ -496,9 +490,7 @@ def cluster_instances(
             if sample.shape[0] > config.assign_references:
                 rng = np.random.default_rng(config.seed + 1)
                 references = np.sort(rng.choice(sample.shape[0], size=config.assign_references, replace=False))
-            nearest, _ = nearest_neighbors(
-                features_np[rest], features_np[sample[references]], num_jobs=config.num_jobs
-            )
+            nearest, _ = nearest_neighbors(features_np[rest], features_np[sample[references]], num_jobs=config.num_jobs)
             reference_labels = sample_semantic[references]
         semantic[rest] = reference_labels[nearest]
         lap("assign_features")

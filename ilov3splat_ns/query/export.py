@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ilov3splat_ns.utils.io import atomic_open
 from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.utils.io import atomic_open
 
 ArrayLike = Union[Tensor, np.ndarray]
 PathLike = Union[str, Path]
@@ -36,10 +36,7 @@ def _np(name: str, array: ArrayLike) -> np.ndarray:
     if isinstance(array, Tensor):
         array = array.detach().cpu().numpy()
     if not isinstance(array, np.ndarray):
-        raise ExportInputError(
-            f"`{name}` must be a torch.Tensor or numpy.ndarray, "
-            f"got {type(array).__name__}."
-        )
+        raise ExportInputError(f"`{name}` must be a torch.Tensor or numpy.ndarray, got {type(array).__name__}.")
     return np.asarray(array, dtype=np.float32)
 
 
@@ -89,9 +86,7 @@ def write_gaussians_ply(
     _check_shape("quats", quats_np, (n, 4))
     opacities_np = _np("opacities", opacities)
     if opacities_np.shape not in ((n,), (n, 1)):
-        raise ExportInputError(
-            f"`opacities` must be [N] or [N, 1] with N={n}, got {opacities_np.shape}."
-        )
+        raise ExportInputError(f"`opacities` must be [N] or [N, 1] with N={n}, got {opacities_np.shape}.")
     opacities_np = opacities_np.reshape(n)
     sh_dc_np = _np("sh_dc", sh_dc)
     if sh_dc_np.shape == (n, 1, 3):
@@ -103,9 +98,7 @@ def write_gaussians_ply(
     else:
         sh_rest_np = _np("sh_rest", sh_rest)
         if sh_rest_np.ndim != 3 or sh_rest_np.shape[0] != n or sh_rest_np.shape[2] != 3:
-            raise ExportInputError(
-                f"`sh_rest` must be [N, K, 3] with N={n}, got {sh_rest_np.shape}."
-            )
+            raise ExportInputError(f"`sh_rest` must be [N, K, 3] with N={n}, got {sh_rest_np.shape}.")
         num_rest = sh_rest_np.shape[1]
         rest_np = sh_rest_np.transpose(0, 2, 1).reshape(n, 3 * num_rest)  # channel-major, as ns-export
 
@@ -133,9 +126,22 @@ def write_gaussians_ply(
 
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
-    "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
-    "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 

@@ -16,10 +16,10 @@ from typing import Literal, Mapping, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 from torch import Tensor
+
 from ilov3splat_ns.errors import Ilov3SplatError
 
 ArrayLike = Union[Tensor, np.ndarray]
-
 
 
 class MetricsInputError(Ilov3SplatError):
@@ -87,7 +87,7 @@ def instance_segmentation_scores(
     pred, gt = pred[evaluated], gt[evaluated]
     gt_ids, gt_index = np.unique(gt[gt > 0], return_inverse=True)
     if gt_ids.shape[0] == 0:
-        raise MetricsInputError(f"no GT instance (every id ≤ 0); nothing to score.")
+        raise MetricsInputError("no GT instance (every id ≤ 0); nothing to score.")
     pred_ids, pred_index = np.unique(pred[pred >= 0], return_inverse=True)
     gt_size = np.bincount(gt_index.reshape(-1), minlength=gt_ids.shape[0])
     pred_size = np.bincount(pred_index.reshape(-1), minlength=pred_ids.shape[0])
@@ -137,8 +137,7 @@ def map_gt_points_to_gaussians(
     means = _np(gaussian_means, np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or means.ndim != 2 or means.shape[1] != 3 or means.shape[0] == 0:
         raise MetricsInputError(
-            f"`gt_points` must be [M, 3] and `gaussian_means` [N ≥ 1, 3], "
-            f"got {points.shape} and {means.shape}."
+            f"`gt_points` must be [M, 3] and `gaussian_means` [N ≥ 1, 3], got {points.shape} and {means.shape}."
         )
     return nearest_neighbors(points, means, max_distance, num_jobs)[0]
 
@@ -187,14 +186,14 @@ def selection_scores(ious: Union[Sequence[float], np.ndarray], iou_threshold: fl
     """mIoU and mAcc@0.25 of one scene from its per-(frame, category) IoUs (OpenGaussian's LERF-OVS protocol)."""
     values = np.asarray(ious, dtype=np.float64).reshape(-1)
     if values.shape[0] == 0:
-        raise MetricsInputError(f"no IoUs to score; the scene has no annotated (frame, category) pair.")
+        raise MetricsInputError("no IoUs to score; the scene has no annotated (frame, category) pair.")
     return SelectionScores(float(values.mean()), float((values > iou_threshold).mean()), int(values.shape[0]))
 
 
 def mean_over_scenes(per_scene: Mapping[str, SelectionScores]) -> SelectionScores:
     """Unweighted mean of the scene scores (the paper's "mean" column); count = all pairs."""
     if not per_scene:
-        raise MetricsInputError(f"no scenes to average.")
+        raise MetricsInputError("no scenes to average.")
     scores = list(per_scene.values())
     return SelectionScores(
         float(np.mean([s.miou for s in scores])),

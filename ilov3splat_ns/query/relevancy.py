@@ -13,6 +13,7 @@ from typing import Callable, List, Literal, NamedTuple, Optional, Sequence, Tupl
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
 from ilov3splat_ns.errors import Ilov3SplatError
 
 CANONICAL_NEGATIVES = ("object", "things", "stuff", "texture")
@@ -24,8 +25,6 @@ DEFAULT_TEMPERATURE = 0.1
 
 class RelevancyInputError(Ilov3SplatError):
     """The relevancy / selection functions received tensors of the wrong shape."""
-
-
 
 
 def default_scales() -> Tensor:
@@ -130,8 +129,7 @@ def cluster_mean_relevancy(relevancy: Tensor, labels: Union[Tensor, ClusterIndex
     index = labels if isinstance(labels, ClusterIndex) else cluster_index(labels)
     if relevancy.shape[-1] != index.num_points:
         raise RelevancyInputError(
-            f"`labels` must be [N] with N = relevancy.shape[-1] = {relevancy.shape[-1]}, "
-            f"got N={index.num_points}."
+            f"`labels` must be [N] with N = relevancy.shape[-1] = {relevancy.shape[-1]}, got N={index.num_points}."
         )
     device = relevancy.device
     lead = relevancy.shape[:-1]
@@ -225,7 +223,7 @@ def best_scale_relevancy(
     """
     scales_t = default_scales() if scales is None else torch.as_tensor(scales, dtype=torch.float32).reshape(-1)
     if scales_t.numel() == 0:
-        raise RelevancyInputError(f"`scales` is empty; pass None for the default 20 scales.")
+        raise RelevancyInputError("`scales` is empty; pass None for the default 20 scales.")
     if top_k < 1:
         raise RelevancyInputError(f"`top_k` must be ≥ 1, got {top_k}.")
     single = positive.ndim == 1
@@ -318,8 +316,12 @@ class Selection:
 
 
 def _check_selection_inputs(
-    relevancy: Tensor, labels: Tensor, negative_relevancy: Optional[Tensor], positions: Optional[Tensor],
-    semantic_labels: Optional[Tensor], mode: str,
+    relevancy: Tensor,
+    labels: Tensor,
+    negative_relevancy: Optional[Tensor],
+    positions: Optional[Tensor],
+    semantic_labels: Optional[Tensor],
+    mode: str,
 ) -> None:
     if relevancy.ndim not in (1, 2):
         raise RelevancyInputError(f"`relevancy` must be [N] or [Q, N], got {tuple(relevancy.shape)}.")
@@ -327,9 +329,7 @@ def _check_selection_inputs(
     if labels.ndim != 1 or labels.shape[0] != n:
         raise RelevancyInputError(f"`labels` must be [N] with N={n}, got {tuple(labels.shape)}.")
     if semantic_labels is not None and tuple(semantic_labels.shape) != (n,):
-        raise RelevancyInputError(
-            f"`semantic_labels` must be [N] with N={n}, got {tuple(semantic_labels.shape)}."
-        )
+        raise RelevancyInputError(f"`semantic_labels` must be [N] with N={n}, got {tuple(semantic_labels.shape)}.")
     if positions is not None and tuple(positions.shape) != (n, 3):
         raise RelevancyInputError(f"`positions` must be [N, 3] with N={n}, got {tuple(positions.shape)}.")
     if negative_relevancy is not None:

@@ -103,7 +103,7 @@ def answer_queries(
     """
     texts = [t.strip() for t in texts]
     if not texts or any(not t for t in texts):
-        raise QueryError("empty query text: pass one or more non-empty strings, e.g. \"red toy chair\"")
+        raise QueryError('empty query text: pass one or more non-empty strings, e.g. "red toy chair"')
     encoder = text_encoder if text_encoder is not None else run.text_encoder()
     device = run.device
     instances = run.clustering(clustering)

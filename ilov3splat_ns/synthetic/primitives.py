@@ -360,9 +360,7 @@ class Cone(_SurfaceOfParts):
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
         m = _meridian(points, self.base_center)
         r, h = self.radius, self.height
-        return np.minimum(
-            _segment_distance_2d(m, (0.0, 0.0), (r, 0.0)), _segment_distance_2d(m, (r, 0.0), (0.0, h))
-        )
+        return np.minimum(_segment_distance_2d(m, (0.0, 0.0), (r, 0.0)), _segment_distance_2d(m, (r, 0.0), (0.0, h)))
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         m = _meridian(points, self.base_center)

@@ -25,7 +25,6 @@ import json
 import math
 import os
 import shutil
-import sys
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,7 +34,7 @@ import numpy as np
 import tyro
 from PIL import Image
 
-from ilov3splat_ns.utils.cli import run_cli
+from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.ground_truth import (
     DEPTH_DIR,
     GT_POINTS_FILE,
@@ -55,7 +54,7 @@ from ilov3splat_ns.synthetic.primitives import (
     allocate_counts,
     cast_rays,
 )
-from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.utils.cli import run_cli
 
 SCENE_MARKER = "synthetic_scene.json"
 """File that marks a folder as written by this generator (only such folders are replaced by --overwrite)."""
@@ -200,8 +199,10 @@ def validate_config(config: SyntheticSceneConfig) -> None:
         fail("camera_radius_range", f"need 0 < min <= max, got {config.camera_radius_range}")
     e_lo, e_hi = config.elevation_range_deg
     if not 0.0 < e_lo <= e_hi < 90.0:
-        fail("elevation_range_deg", f"need 0 < min <= max < 90 (cameras above the table), got "
-             f"{config.elevation_range_deg}")
+        fail(
+            "elevation_range_deg",
+            f"need 0 < min <= max < 90 (cameras above the table), got {config.elevation_range_deg}",
+        )
     if not config.categories:
         fail("categories", "need at least one category")
     unknown = [c for c in config.categories if c not in CATALOG]
@@ -473,8 +474,9 @@ def ply_bytes(points: np.ndarray, colors: np.ndarray) -> bytes:
     Args:
         points: [N, 3]. colors: [N, 3] uint8.
     """
-    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    vertex = np.empty(
+        len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    )
     for k, name in enumerate(("x", "y", "z")):
         vertex[name] = points[:, k]
     for k, name in enumerate(("red", "green", "blue")):
@@ -529,14 +531,16 @@ def _write_scene(config: SyntheticSceneConfig, folder: Path) -> None:
     (folder / "transforms.json").write_text(json.dumps(transforms, indent=2) + "\n", encoding="utf-8")
 
     # Sparse points carry the colour the cameras see there (shading and shadows included), like SfM points.
-    points, normals, index = sample_scene_points(objects, config.num_sparse_points, config.table_point_fraction,
-                                                 _rng(config.seed, 2))
+    points, normals, index = sample_scene_points(
+        objects, config.num_sparse_points, config.table_point_fraction, _rng(config.seed, 2)
+    )
     colors = np.round(shade(config, objects, points, normals, index) * 255.0).astype(np.uint8)
     noisy = points + config.sparse_point_noise * _rng(config.seed, 3).normal(size=points.shape)
     (folder / SPARSE_PC_FILE).write_bytes(ply_bytes(noisy, colors))
 
-    gt_points, _, gt_index = sample_scene_points(objects, config.num_gt_points, config.table_point_fraction,
-                                                 _rng(config.seed, 4))
+    gt_points, _, gt_index = sample_scene_points(
+        objects, config.num_gt_points, config.table_point_fraction, _rng(config.seed, 4)
+    )
     instance_of_object = np.asarray([o.instance_id for o in objects], dtype=np.int32)
     save_gt_points(folder / GT_POINTS_FILE, gt_points, instance_of_object[gt_index])
 
@@ -553,8 +557,12 @@ def _write_scene(config: SyntheticSceneConfig, folder: Path) -> None:
         "version": 1,
         "config": asdict(config),
         "objects": [
-            {"instance_id": o.instance_id, "category": o.category, "albedo": list(o.albedo),
-             "primitive": _primitive_record(o.primitive)}
+            {
+                "instance_id": o.instance_id,
+                "category": o.category,
+                "albedo": list(o.albedo),
+                "primitive": _primitive_record(o.primitive),
+            }
             for o in objects
         ],
     }
@@ -579,11 +587,15 @@ def generate_scene(config: SyntheticSceneConfig, output_dir: Path, overwrite: bo
         raise SceneExistsError(f"--output-dir {output_dir}: exists and is not a folder; choose another path")
     existing = output_dir.is_dir() and any(output_dir.iterdir())
     if existing and not overwrite:
-        raise SceneExistsError(f"--output-dir {output_dir}: exists and is not empty; pass --overwrite to replace "
-                               f"it or choose another folder")
+        raise SceneExistsError(
+            f"--output-dir {output_dir}: exists and is not empty; pass --overwrite to replace "
+            f"it or choose another folder"
+        )
     if existing and not (output_dir / SCENE_MARKER).is_file():
-        raise SceneExistsError(f"--output-dir {output_dir}: not a generated scene (no {SCENE_MARKER}); refusing to "
-                               f"replace it even with --overwrite")
+        raise SceneExistsError(
+            f"--output-dir {output_dir}: not a generated scene (no {SCENE_MARKER}); refusing to "
+            f"replace it even with --overwrite"
+        )
     output_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=output_dir.parent))
     try:
@@ -628,6 +640,7 @@ class SyntheticSceneCLI:
 
 def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
     """Console script ilov3splat-synthetic."""
+
     def generate(args: SyntheticSceneCLI) -> None:
         path = generate_scene(args.scene, args.output_dir, overwrite=args.overwrite)
         print(f"Wrote synthetic scene: {summarize_scene(path)}")
