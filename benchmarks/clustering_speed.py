@@ -1,4 +1,4 @@
-"""Instance decoding + text query time vs number of Gaussians (METHOD.md §6).
+"""Instance decoding + text query time vs number of Gaussians (docs/method.md §6).
 
 Synthetic but scene-shaped input: the positions of gsplat's "garden" fixture (138,766 SfM points) tiled with jitter
 up to N; the scene is cut into spatial regions (nearest of R random seed points), every region is an object whose

@@ -1,6 +1,6 @@
 """Hash-grid encoding forward+backward time: per-level reference vs the all-levels torch path (vs tcnn if present).
 
-Uses the language field's grids (the authors' two 12-level grids, METHOD.md §3) at the Gaussian counts of a
+Uses the language field's grids (the authors' two 12-level grids, docs/method.md §3) at the Gaussian counts of a
 trained scene. Prints a table; numbers in docs/performance.md.
 
     python benchmarks/hash_grid_speed.py --device cuda --points 100000 300000 1000000

@@ -1,4 +1,4 @@
-"""Seconds per image of each preprocessing stage (METHOD.md §1) at 1000×750, with RANDOM weights.
+"""Seconds per image of each preprocessing stage (docs/method.md §1) at 1000×750, with RANDOM weights.
 
 Random weights have the real architectures' cost but not their outputs, so:
 

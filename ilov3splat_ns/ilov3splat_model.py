@@ -74,7 +74,7 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     clip_dim: Optional[int] = None
     """D_CLIP of the language head; default: the semantic cache's (set it only to insist on a width)."""
     instance_dim: int = 8
-    """Width of the per-Gaussian instance feature (METHOD.md: 8)."""
+    """Width of the per-Gaussian instance feature (docs/method.md: 8)."""
     dino_code_dim: int = 8
     """Width of the per-Gaussian feature decoded to the DINO map."""
     dino_dim: Optional[int] = None

@@ -1,4 +1,4 @@
-"""Semantic losses of Ilov3Splat (METHOD.md §3-5) and the schedule that switches them on.
+"""Semantic losses of Ilov3Splat (docs/method.md §3-5) and the schedule that switches them on.
 
 All losses are pure functions of per-pixel tensors. ``P`` is the number of pixels the caller kept (a whole view
 flattened, or a random subsample of it); every function works the same on either.
@@ -49,7 +49,7 @@ def _zero_like_graph(tensor: Tensor) -> Tensor:
 
 
 def language_huber_loss(pred: Tensor, target: Tensor, valid: Tensor, delta: float = 1.25) -> Tensor:
-    """Huber loss between the decoded language map and the hybrid CLIP target (METHOD.md §3).
+    """Huber loss between the decoded language map and the hybrid CLIP target (docs/method.md §3).
 
     Huber per channel with threshold ``delta`` (0.5 x² below, delta·(|x| − delta/2) above), summed over the
     channels, averaged over the valid pixels. Authors' settings: delta = 1.25, channel sum; the loss weight
@@ -94,7 +94,7 @@ def instance_contrastive_loss(
     neg_weight: float = 0.1,
     reduction: Literal["paper", "mean"] = "paper",
 ) -> InstanceLossTerms:
-    """Prototype contrastive loss on the rendered instance map (METHOD.md §4).
+    """Prototype contrastive loss on the rendered instance map (docs/method.md §4).
 
     For every mask k present among the given pixels, the prototype r_k is the mean of the rendered features over
     the mask's pixels (differentiable, from the same map). Then
@@ -163,7 +163,7 @@ def instance_contrastive_loss(
 
 
 def dino_loss(pred: Tensor, target: Tensor, valid: Optional[Tensor] = None) -> Tensor:
-    """MSE between decoded and cached DINO features (METHOD.md §5), mean over valid pixels and channels.
+    """MSE between decoded and cached DINO features (docs/method.md §5), mean over valid pixels and channels.
 
     Args:
         pred: [P, Dd] decoded DINO features.

@@ -1,4 +1,4 @@
-"""Instance decoding (METHOD.md §6): stage-1 HDBSCAN, stage-2 DBSCAN, the large-scene reduction."""
+"""Instance decoding (docs/method.md §6): stage-1 HDBSCAN, stage-2 DBSCAN, the large-scene reduction."""
 
 from __future__ import annotations
 

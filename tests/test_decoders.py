@@ -1,4 +1,4 @@
-"""Per-pixel language and DINO decoders (METHOD.md §3, §5)."""
+"""Per-pixel language and DINO decoders (docs/method.md §3, §5)."""
 
 from __future__ import annotations
 

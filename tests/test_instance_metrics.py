@@ -1,4 +1,4 @@
-"""Evaluation metrics (METHOD.md §7): 3D class-agnostic instance segmentation, 2D selection masks."""
+"""Evaluation metrics (docs/method.md §7): 3D class-agnostic instance segmentation, 2D selection masks."""
 
 from __future__ import annotations
 

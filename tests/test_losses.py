@@ -1,4 +1,4 @@
-"""Semantic losses against hand-computed values (METHOD.md §3-5)."""
+"""Semantic losses against hand-computed values (docs/method.md §3-5)."""
 
 from __future__ import annotations
 

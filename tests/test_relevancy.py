@@ -1,4 +1,4 @@
-"""Text queries over decoded instances (METHOD.md §6) and the export of their results."""
+"""Text queries over decoded instances (docs/method.md §6) and the export of their results."""
 
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ Coordinates are normalised image coordinates (u, v) in [0, 1]², u along the wid
 any downscale of the image: pixel (row i, col j) of an H×W render has its centre at ((j+.5)/W, (i+.5)/H) (see
 `pixel_centers_uv`). A cache array of size h×w has its cells centred at ((j+.5)/w, (i+.5)/h) too.
 
-Hybrid CLIP target (METHOD.md §1): with m the embedding of the "whole" mask under the pixel and t the pyramid
+Hybrid CLIP target (docs/method.md §1): with m the embedding of the "whole" mask under the pixel and t the pyramid
 tile embedding at the requested scale (linear between the two nearest cached scales, bilinear between the four
 nearest tile centres, then unit-normalised),
 

@@ -1,4 +1,4 @@
-"""Small per-pixel decoders of the semantic channels (METHOD.md §3, §5).
+"""Small per-pixel decoders of the semantic channels (docs/method.md §3, §5).
 
 Both take any leading shape ``[..., in_dim]``: rendered pixels ``[P, C]`` during training, an image
 ``[H, W, C]``, or per-Gaussian codes ``[N, C]`` at query time.
@@ -40,7 +40,7 @@ class LanguageOutput(NamedTuple):
 class LanguageDecoder(nn.Module):
     """Projection MLP from the rendered compact language code to CLIP space.
 
-    Two variants (METHOD.md §3):
+    Two variants (docs/method.md §3):
     - ``scale_conditioned=True`` (authors' settings, LERF-style): input = code ⊕ scale, the scale being the tile
       fraction of the image (in [0.05, 0.5] during training); 256 wide, 3 hidden layers.
     - ``scale_conditioned=False`` (paper: f_CLIP, scale = MLP(f_lang)): input = code; the MLP also predicts the
@@ -108,7 +108,7 @@ class LanguageDecoder(nn.Module):
 
 
 class DinoDecoder(nn.Module):
-    """Small MLP from the rendered auxiliary feature to the cached DINO dimension (METHOD.md §5).
+    """Small MLP from the rendered auxiliary feature to the cached DINO dimension (docs/method.md §5).
 
     Args:
         in_dim: channels of the rendered auxiliary feature.

@@ -15,7 +15,7 @@ from ilov3splat_ns.kernels.hash_grid import HashGridConfig, HashGridConfigError,
 
 
 def ilov3splat_language_grids() -> Tuple[HashGridConfig, HashGridConfig]:
-    """The authors' two grids (METHOD.md §3): 12 levels each, 2^19 entries, 16→128 and 128→512, 4 features."""
+    """The authors' two grids (docs/method.md §3): 12 levels each, 2^19 entries, 16→128 and 128→512, 4 features."""
     common = dict(num_levels=12, features_per_level=4, log2_hashmap_size=19)
     return (
         HashGridConfig(base_resolution=16, max_resolution=128, **common),

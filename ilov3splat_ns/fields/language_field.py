@@ -1,6 +1,6 @@
 """Language field: a hash-grid encoding at each Gaussian's mean, squeezed to a compact per-Gaussian code.
 
-The code, not the 96-d encoding, is what gets rasterised: rendering cost grows with the channel count (METHOD.md
+The code, not the 96-d encoding, is what gets rasterised: rendering cost grows with the channel count (docs/method.md
 §9), so the per-pixel `LanguageDecoder` sees a low-dimensional code and lifts it to CLIP space.
 """
 

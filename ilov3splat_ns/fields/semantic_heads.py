@@ -1,4 +1,4 @@
-"""The semantic heads of Ilov3Splat and their losses at sampled pixels (METHOD.md §3–5).
+"""The semantic heads of Ilov3Splat and their losses at sampled pixels (docs/method.md §3–5).
 
 Per Gaussian: a language code (hash grid at the mean, `LanguageField`), a learnable instance feature and a
 learnable DINO feature (both stored with the Gaussians so densification splits, duplicates and prunes them). The

@@ -1,4 +1,4 @@
-"""Multi-resolution hash-grid encoding (Instant-NGP) with tiny-cuda-nn's exact conventions (METHOD.md §3).
+"""Multi-resolution hash-grid encoding (Instant-NGP) with tiny-cuda-nn's exact conventions (docs/method.md §3).
 
 The language field evaluates the encoding at each Gaussian's mean, contracted and normalised to [0, 1]^3
 (:func:`contract_to_unit_cube`). Two implementations share one parameter tensor:

@@ -1,4 +1,4 @@
-"""`ilov3splat-preprocess`: a scene's semantic cache from SAM, CLIP and DINOv2 (METHOD.md §1).
+"""`ilov3splat-preprocess`: a scene's semantic cache from SAM, CLIP and DINOv2 (docs/method.md §1).
 
     ilov3splat-preprocess --data SCENE [--device auto|cuda|cpu] [--sam-model-type vit_h ...]
 

@@ -1,4 +1,4 @@
-"""CLIP embeddings of a view's mask crops and of its multi-scale tile pyramid (METHOD.md §1).
+"""CLIP embeddings of a view's mask crops and of its multi-scale tile pyramid (docs/method.md §1).
 
 Mask crop (LangSplat's rule, on the painted id map): the tight box of mask k's *visible* pixels in the id map,
 pixels outside the mask set to the background colour, padded to a square with the background (centred), resized

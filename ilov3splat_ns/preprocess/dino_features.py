@@ -1,4 +1,4 @@
-"""Low-resolution DINOv2 features of a view, reduced by PCA to the cache's dino_dim (METHOD.md §1, §5).
+"""Low-resolution DINOv2 features of a view, reduced by PCA to the cache's dino_dim (docs/method.md §1, §5).
 
 PCA (`--dino-pca scene`, the default) is fitted once per scene, in a first pass over an evenly spaced subsample of
 at most `--dino-pca-views` views: their features are streamed into a float64 mean / covariance accumulator (C × C,

@@ -1,4 +1,4 @@
-"""SAM "whole" masks of a view, painted into an id map (METHOD.md §1, LangSplat's `l` level).
+"""SAM "whole" masks of a view, painted into an id map (docs/method.md §1, LangSplat's `l` level).
 
 SAM answers each point prompt of a dense grid with three masks (multimask output); LangSplat's modified
 generator files output k of every prompt under level k (0 = s, 1 = m, 2 = l) and keeps level `l` as the

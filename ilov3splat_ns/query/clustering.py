@@ -1,4 +1,4 @@
-"""Decoding instances from the per-Gaussian instance features (METHOD.md §6, stages 1 and 2).
+"""Decoding instances from the per-Gaussian instance features (docs/method.md §6, stages 1 and 2).
 
 Stage 1 clusters the instance features ``f_inst`` with HDBSCAN (the "semantic" clusters). Stage 2 runs DBSCAN over
 the 3D means of each stage-1 cluster, so that two objects with the same features but apart in space (several chairs)
@@ -35,7 +35,7 @@ class ClusteringInputError(Ilov3SplatError):
 
 @dataclass
 class ClusteringConfig:
-    """Stage-1 HDBSCAN, the large-scene reduction and stage-2 DBSCAN (METHOD.md §6)."""
+    """Stage-1 HDBSCAN, the large-scene reduction and stage-2 DBSCAN (docs/method.md §6)."""
 
     min_cluster_size: int = 50
     """HDBSCAN: fewest Gaussians that form a stage-1 cluster (authors' settings 50; paper: 20-100 by scene)."""
@@ -428,7 +428,7 @@ def cluster_instances(
     opacities: Optional[ArrayLike] = None,
     config: Optional[ClusteringConfig] = None,
 ) -> InstanceLabels:
-    """Per-Gaussian instance labels from the instance features and the Gaussian means (METHOD.md §6).
+    """Per-Gaussian instance labels from the instance features and the Gaussian means (docs/method.md §6).
 
     Stage 1: HDBSCAN over the features. Stage 2 (``config.spatial_refine``): DBSCAN over the 3D means inside each
     stage-1 cluster; every spatial component is its own instance, DBSCAN noise becomes -1.

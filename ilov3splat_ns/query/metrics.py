@@ -1,4 +1,4 @@
-"""Evaluation metrics of METHOD.md §7 (protocols written out in docs/instances.md).
+"""Evaluation metrics of docs/method.md §7 (protocols written out in docs/instances.md).
 
 3D, class-agnostic instance segmentation on points (ScanNet): GT points take the label of their nearest Gaussian;
 each GT instance is matched to one predicted instance; mIoU = mean best IoU over GT instances, mAcc@0.25 = fraction
@@ -65,7 +65,7 @@ def instance_segmentation_scores(
     id are ignored entirely. IoU = |P ∩ G| / |P ∪ G| counted in evaluated points.
 
     Matching: each GT instance takes the predicted instance with the highest IoU (``match="iou"``, the default, the
-    "best IoU" of METHOD.md), or the one with the most common points (``match="overlap"``; ties by IoU). Several
+    "best IoU" of docs/method.md), or the one with the most common points (``match="overlap"``; ties by IoU). Several
     GT instances may match the same prediction (a merged prediction scores low on each).
 
     Args:

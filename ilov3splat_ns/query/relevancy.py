@@ -1,4 +1,4 @@
-"""Answering a text query over decoded instances: LERF relevancy, the scale sweep, cluster selection (METHOD.md §6).
+"""Answering a text query over decoded instances: LERF relevancy, the scale sweep, cluster selection (docs/method.md §6).
 
 The text side (CLIP text encoder) and the per-Gaussian language embeddings come from elsewhere; everything here
 takes unit-norm embeddings as tensors. ``N`` Gaussians, ``D`` CLIP dimension, ``Q`` queries, ``M`` canonical
@@ -357,7 +357,7 @@ def select_instances(
     min_score: float = 0.0,
     instance_boxes: Optional[Tuple[Tensor, Tensor, Tensor]] = None,
 ) -> Union[Selection, List[Selection]]:
-    """Keep the clusters whose mean relevancy passes the threshold (METHOD.md §6).
+    """Keep the clusters whose mean relevancy passes the threshold (docs/method.md §6).
 
     Per query:
     1. mean relevancy per cluster (noise -1 ignored);
