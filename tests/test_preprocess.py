@@ -19,7 +19,8 @@ import torch
 from PIL import Image
 from tiny_models import tiny_test_dino
 
-from ilov3splat_ns.encoders.clip import ClipError, build_clip, resolve_clip_weights
+from ilov3splat_ns.encoders.base import build_text_encoder
+from ilov3splat_ns.encoders.clip import ClipError, build_clip, clip_text_encoder_spec, resolve_clip_weights
 from ilov3splat_ns.encoders.weights import MissingWeightsError, WeightsError
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import CacheNotFoundError, SemanticCache, grid_shape
@@ -140,6 +141,25 @@ def test_cache_layout_and_read_back(built):
         np.testing.assert_allclose(np.linalg.norm(np.asarray(view.pyramid, np.float32), axis=-1), 1, atol=2e-3)
         # DINO: short side 48 -> 56 px = 4 patches, long side 64 * 56/48 = 74.7 px -> 5 patches
         assert view.dino.shape == (4, 5, 16) and view.dino.dtype == np.float16
+
+
+def test_cache_records_the_matching_text_encoder(built):
+    """The manifest names the text tower of the CLIP that embedded the crops; built from that record alone, it is
+    the same open_clip model (same random weights here) as the image encoder's."""
+    scene, _ = built
+    spec = SemanticCache.open(scene).text_encoder
+    assert (spec.kind, spec.dim, spec.model, spec.random_weights_seed) == ("clip", 64, "tiny-test", 0)
+    encoder = build_text_encoder(spec)
+    image_tower = build_clip("tiny-test", "", None, True, 0, torch.device("cpu")).model
+    for name, value in image_tower.state_dict().items():
+        torch.testing.assert_close(encoder.model.state_dict()[name], value, rtol=0, atol=0)
+    embeddings = encoder.encode_text(["red ball", "a mug"])
+    assert embeddings.shape == (2, 64)
+    torch.testing.assert_close(embeddings.norm(dim=-1), torch.ones(2))
+    # real weights record the tag (portable) or the checkpoint's absolute path
+    assert clip_text_encoder_spec("ViT-B-16", "laion2b_s34b_b88k", False, 0).to_json() == {
+        "kind": "clip", "dim": 512, "model": "ViT-B-16", "pretrained": "laion2b_s34b_b88k", "random_weights_seed": None
+    }  # fmt: skip
 
 
 def test_cached_rows_match_direct_recomputation(built):
