@@ -1,9 +1,10 @@
 """Multi-resolution hash-grid encoding (Instant-NGP) with tiny-cuda-nn's exact conventions (METHOD.md §3).
 
 The language field evaluates the encoding at each Gaussian's mean, contracted and normalised to [0, 1]^3
-(:func:`contract_to_unit_cube`). Two implementations share one parameter tensor:
+(:func:`contract_to_unit_cube`). Three implementations share one parameter tensor:
 
-- the pure-PyTorch reference (always available, CPU or GPU), and
+- the pure-PyTorch reference (always available, CPU or GPU),
+- Triton kernels (``hash_grid_triton.py``; CUDA, or CPU through Triton's interpreter for tests), and
 - ``tinycudann.Encoding`` (only when importable and the input is on CUDA).
 
 Both store one flat ``params`` tensor laid out exactly as tcnn's ``GridEncodingTemplated`` stores it, so a
@@ -35,6 +36,8 @@ import torch
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
+
+from ilov3splat_ns.kernels import hash_grid_triton
 
 COHERENT_PRIMES = (1, 2654435761, 805459861)
 """tcnn's default ``CoherentPrime`` hash factors for x, y, z (1 keeps neighbouring x in one cache line)."""
@@ -75,8 +78,9 @@ class HashGridConfig(InstantiateConfig):
     """Growth factor between levels; None derives exp(log(max/base)/(L-1)) like nerfstudio's HashEncoding."""
     interpolation: Literal["Linear"] = "Linear"
     """Interpolation between the 8 vertices of a cell (only tcnn's "Linear" is implemented)."""
-    implementation: Literal["auto", "tcnn", "torch", "reference"] = "auto"
-    """auto: tcnn on CUDA if importable, else torch on CUDA, reference on CPU; torch: all levels batched."""
+    implementation: Literal["auto", "tcnn", "triton", "torch", "reference"] = "auto"
+    """auto: on CUDA tcnn if importable, else Triton, else torch; reference on CPU. torch: all levels batched;
+    triton: the Triton kernels (CPU tensors run them in Triton's interpreter: exact but slow, for tests)."""
     tcnn_dtype: Literal["auto", "float16", "float32"] = "auto"
     """Precision tcnn evaluates in; auto is tcnn's preferred one (float16 on most GPUs, see docs/hash_grid.md)."""
     init_scale: float = TCNN_INIT_SCALE
@@ -117,8 +121,8 @@ class HashGridConfig(InstantiateConfig):
             raise bad("per_level_scale", "must be >= 1 (levels go from coarse to fine)")
         if self.interpolation != "Linear":
             raise bad("interpolation", 'is not implemented; use "Linear"')
-        if self.implementation not in ("auto", "tcnn", "torch", "reference"):
-            raise bad("implementation", 'must be "auto", "tcnn", "torch" or "reference"')
+        if self.implementation not in ("auto", "tcnn", "triton", "torch", "reference"):
+            raise bad("implementation", 'must be "auto", "tcnn", "triton", "torch" or "reference"')
         if self.tcnn_dtype not in ("auto", "float16", "float32"):
             raise bad("tcnn_dtype", 'must be "auto", "float16" or "float32"')
         if not self.init_scale >= 0.0:
@@ -437,7 +441,8 @@ def hash_grid_fused(
     chunk_size: int = 1 << 16,
 ) -> Tensor:
     """:func:`hash_grid_reference` with all levels evaluated together (same arguments and result, up to float
-    summation order); the default on CUDA. Memory per chunk is O(chunk_size * L * 8 * F)."""
+    summation order); the default on CUDA when neither tcnn nor Triton is usable. Memory per chunk is
+    O(chunk_size * L * 8 * F)."""
     key = (tuple(levels), str(x.device))
     lt = _LEVEL_TENSOR_CACHE.get(key)
     if lt is None:
@@ -451,6 +456,8 @@ def hash_grid_fused(
 
 _TCNN_MODULE: Any = None
 _TCNN_IMPORT_ERROR: Optional[str] = None
+_TRITON_RUNTIME_ERROR: str | None = None
+"""Set when the Triton kernels failed under implementation='auto' (that process then uses the torch path)."""
 
 
 def _import_tcnn() -> Any:
@@ -486,7 +493,8 @@ class HashGridEncoding(nn.Module):
     The only parameter, ``params`` ([n_params], float32), has tcnn's name, shape and layout, so state_dicts move
     between the torch reference and ``tinycudann.Encoding`` unchanged. tcnn is used for CUDA inputs when allowed
     and importable; any other input (CPU tensors, or no tinycudann) goes through the reference with the same
-    parameters.
+    parameters. Without tcnn, CUDA inputs go through the Triton kernels (``implementation="auto"`` or
+    ``"triton"``), which use the same parameters and arithmetic.
 
     Args:
         config: the grid's configuration.
@@ -508,6 +516,12 @@ class HashGridEncoding(nn.Module):
             warnings.warn(
                 f"{_THIS_FILE}: implementation='tcnn' but tinycudann is unusable ({reason}); "
                 f"using the pure-PyTorch reference (same parameters, slower).",
+                stacklevel=2,
+            )
+        if config.implementation == "triton" and hash_grid_triton.triton_import_error() is not None:
+            warnings.warn(
+                f"{_THIS_FILE}: implementation='triton' but Triton does not import "
+                f"({hash_grid_triton.triton_import_error()}); using the pure-PyTorch paths (same parameters).",
                 stacklevel=2,
             )
 
@@ -542,6 +556,29 @@ class HashGridEncoding(nn.Module):
 
     def _uses_tcnn(self, x: Tensor) -> bool:
         return self._tcnn_allowed and x.is_cuda and tcnn_available()
+
+    def _uses_triton(self, x: Tensor) -> bool:
+        impl = self.config.implementation
+        if impl == "triton":
+            return hash_grid_triton.triton_available(x.device)
+        # auto on CUDA without tcnn: Triton, unless its first compile failed (then the batched torch path)
+        return impl == "auto" and x.is_cuda and _TRITON_RUNTIME_ERROR is None and hash_grid_triton.triton_available()
+
+    def _triton_forward(self, x: Tensor) -> Tensor:
+        global _TRITON_RUNTIME_ERROR
+        args = (x, self.params, self.levels, self.features_per_level)
+        if self.config.implementation == "triton":
+            return hash_grid_triton.hash_grid_triton(*args)
+        try:
+            return hash_grid_triton.hash_grid_triton(*args)
+        except hash_grid_triton.TRITON_ERRORS as error:  # a GPU/driver Triton cannot compile for
+            _TRITON_RUNTIME_ERROR = f"{type(error).__name__}: {error}"
+            warnings.warn(
+                f"{_THIS_FILE}: the Triton hash-grid kernels failed ({_TRITON_RUNTIME_ERROR}); using the batched "
+                f"torch path from now on (pass implementation='triton' to see the error).",
+                stacklevel=3,
+            )
+            return hash_grid_fused(*args, self.config.chunk_size)
 
     def _tcnn_forward(self, x: Tensor) -> Tensor:
         if self._tcnn_encoding is None:
@@ -582,10 +619,12 @@ class HashGridEncoding(nn.Module):
         flat = x.reshape(-1, 3)
         if self._uses_tcnn(flat):
             out = self._tcnn_forward(flat)
+        elif self._uses_triton(flat):
+            out = self._triton_forward(flat)
         else:
             # batching the levels pays on CUDA (launch-bound); on CPU the per-level loop is faster (cache-bound)
             impl = self.config.implementation
-            batched = impl == "torch" or (impl in ("auto", "tcnn") and flat.is_cuda)
+            batched = impl == "torch" or (impl in ("auto", "tcnn", "triton") and flat.is_cuda)
             torch_impl = hash_grid_fused if batched else hash_grid_reference
             out = torch_impl(flat, self.params, self.levels, self.features_per_level, self.config.chunk_size)
         return out.reshape(*lead, self.out_dim)
