@@ -19,7 +19,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from ilov3splat_ns.data.targets import pixel_centers_uv
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
-from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics
+from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics, visible_gaussians
 from ilov3splat_ns.losses import SemanticLossSchedule
 
 # torchvision's AlexNet checkpoint that torchmetrics' LPIPS downloads when it is constructed.
@@ -102,6 +102,9 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     """Pixels sampled per iteration for the per-pixel decoders and semantic losses."""
     train_scale_range: Tuple[float, float] = (0.05, 0.5)
     """Range of the tile fraction drawn per pixel to condition the language decoder (authors' settings)."""
+    visible_only_language: bool = True
+    """Evaluate the language field only at Gaussians the view's projection keeps (radii > 0), zeros elsewhere: the
+    same render, losses and gradients, at a cost that scales with the visible Gaussians instead of all."""
 
 
 class Ilov3SplatModel(SplatfactoModel):
@@ -304,8 +307,15 @@ class Ilov3SplatModel(SplatfactoModel):
                 colors = torch.clamp_min(colors + 0.5, 0.0)
                 sh_degree = None
             assert self.semantic_heads is not None
+            visible = None
+            if self.config.visible_only_language:
+                # the render's own projection (same arguments), without tiles or pixels
+                visible = visible_gaussians(
+                    params["means"], params["quats"], torch.exp(params["scales"]), viewmat, K, W, H,
+                    near_plane=0.01, far_plane=1e10, rasterize_mode=self.config.rasterize_mode, backend=backend,
+                )  # fmt: skip
             features = self.semantic_heads.gaussian_features(
-                params["means"], params["instance_features"], params["dino_features"], self.scene_box.aabb
+                params["means"], params["instance_features"], params["dino_features"], self.scene_box.aabb, visible
             )
             colors = torch.cat([colors, features], dim=-1)
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Type
 
+import torch
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from ilov3splat_ns.kernels.hash_grid import MultiGridConfig, MultiGridEncoding, contract_to_unit_cube, make_mlp
 
@@ -30,6 +32,9 @@ class LanguageFieldConfig(InstantiateConfig):
     """Hidden layers of the encoding-to-code MLP."""
     contract: bool = False
     """Fold space outside the scene box with the L-inf scene contraction instead of clamping to the box."""
+    recompute: bool = True
+    """Recompute the encoding and code MLP in the backward instead of keeping their activations ([N, 96] float32
+    encoding plus hidden layers, ~0.6 KB a Gaussian with the defaults); costs one more forward of both."""
 
 
 class LanguageField(nn.Module):
@@ -54,4 +59,10 @@ class LanguageField(nn.Module):
     def forward(self, means: Tensor, aabb: Tensor) -> Tensor:
         """[N, 3] world-space means, [2, 3] scene box → [N, code_dim] codes."""
         unit = contract_to_unit_cube(means, aabb, contract=self.config.contract)
+        if self.config.recompute and torch.is_grad_enabled():
+            # only `unit` [N, 3] is kept; the hash-grid kernels recompute their corners in the backward anyway
+            return checkpoint(self._codes, unit, use_reentrant=False, preserve_rng_state=False)
+        return self._codes(unit)
+
+    def _codes(self, unit: Tensor) -> Tensor:
         return self.to_code(self.encoding(unit))

@@ -81,9 +81,21 @@ class SemanticHeads(nn.Module):
         """Channels rasterised for the semantic heads."""
         return sum(self.widths)
 
-    def gaussian_features(self, means: Tensor, instance: Tensor, dino: Tensor, aabb: Tensor) -> Tensor:
-        """[N, feature_dim] per-Gaussian feature vector: language code | instance feature | DINO feature."""
-        return torch.cat([self.language_field(means, aabb), instance, dino], dim=-1)
+    def gaussian_features(
+        self, means: Tensor, instance: Tensor, dino: Tensor, aabb: Tensor, visible: Optional[Tensor] = None
+    ) -> Tensor:
+        """[N, feature_dim] per-Gaussian feature vector: language code | instance feature | DINO feature.
+
+        With ``visible`` ([N] bool), the language code is computed only for those Gaussians and the others get
+        zeros: a render that never touches them (culled by projection) is unchanged, and so are all gradients.
+        """
+        if visible is None:
+            codes = self.language_field(means, aabb)
+        else:
+            ids = visible.nonzero().squeeze(1)
+            codes = means.new_zeros(means.shape[0], self.widths[0])
+            codes = codes.index_copy(0, ids, self.language_field(means[ids], aabb))
+        return torch.cat([codes, instance, dino], dim=-1)
 
     def split(self, features: Tensor) -> FeatureSlices:
         """Split [..., feature_dim] into its three parts."""

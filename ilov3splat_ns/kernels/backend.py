@@ -108,3 +108,47 @@ def spherical_harmonics(degree: int, dirs: Tensor, coeffs: Tensor, backend: Back
     from ilov3splat_ns.kernels.reference_rasterizer import spherical_harmonics as reference_spherical_harmonics
 
     return reference_spherical_harmonics(degree, dirs, coeffs)
+
+
+@torch.no_grad()
+def visible_gaussians(
+    means: Tensor,  # [N, 3]
+    quats: Tensor,  # [N, 4]
+    scales: Tensor,  # [N, 3]
+    viewmats: Tensor,  # [C, 4, 4]
+    Ks: Tensor,  # [C, 3, 3]
+    width: int,
+    height: int,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    radius_clip: float = 0.0,
+    eps2d: float = 0.3,
+    rasterize_mode: Literal["classic", "antialiased"] = "classic",
+    backend: BackendName = "auto",
+) -> Tensor:
+    """[N] bool: Gaussians whose projection survives culling (radii > 0) in at least one of the C cameras.
+
+    Runs the projection `rasterize` runs (gsplat's `fully_fused_projection`, or the reference's
+    `project_gaussians`) with the same arguments, so with the same inputs it keeps exactly the Gaussians the
+    render can touch; culled ones get no gradient from the render. A cheap pass (no tiles, no pixels), used to
+    evaluate per-Gaussian features only where the render needs them.
+    """
+    if resolve_backend(backend, means.device) == "gsplat":
+        from gsplat import fully_fused_projection
+
+        radii = fully_fused_projection(
+            means, None, quats, scales, viewmats, Ks, width, height, eps2d=eps2d, near_plane=near_plane,
+            far_plane=far_plane, radius_clip=radius_clip, packed=False,
+            calc_compensations=(rasterize_mode == "antialiased"),
+        )[0]  # fmt: skip
+    else:
+        from ilov3splat_ns.kernels.reference_rasterizer import project_gaussians, quat_scale_to_covar
+
+        radii = project_gaussians(
+            means, quat_scale_to_covar(quats, scales), viewmats, Ks, width, height, eps2d=eps2d,
+            near_plane=near_plane, far_plane=far_plane, radius_clip=radius_clip,
+            calc_compensations=(rasterize_mode == "antialiased"),
+        )[0]  # fmt: skip
+    # gsplat 1.4 returns [C, N]; later versions [C, N, 2] (culled: both zero)
+    radii = radii.reshape(viewmats.shape[0], means.shape[0], -1)
+    return (radii > 0).all(dim=-1).any(dim=0)
