@@ -6,7 +6,9 @@
 #   QUICK=1: garden + the RGB comparison only (no CUDA tests, no joint model)
 #   PART=1: hash grid, garden and the RGB comparison; PART=2: joint model, clustering, preprocessing, CUDA tests
 #     (default both; two calls keep each under the device tool's 10-minute limit when iterations are high)
-#   MINIMAL=1: hash grid, garden, then splatfacto / ilov3splat RGB / ilov3splat joint at ITERS in one lego run
+#   MINIMAL=1: CUDA tests of the Triton hash grid and the visible-only language field, hash grid speed
+#     (reference / batched / Triton at 300k and 1M points), one joint step's time and peak memory at the authors'
+#     capacity, garden, then splatfacto / ilov3splat RGB / ilov3splat joint at ITERS in one lego run
 #     (for a short device budget)
 #   JOINT_TIMEOUT (default 420): seconds before the joint run is stopped; its logs and events still come back
 set -uo pipefail
@@ -24,9 +26,15 @@ lego=/tmp/lego-400; rm -rf $lego; cp -r .gpu/data/lego-400 $lego
 # Most decisive measurements first; every step writes its log under $OUT, so a stopped call still reports.
 
 if [ -n "${MINIMAL:-}" ]; then
+    echo "== CUDA tests: Triton hash grid, visible-only language field"
+    timeout 180 python -m pytest -q -m gpu tests/test_hash_grid_triton.py tests/test_visible_language.py \
+        -p no:cacheprovider > "$OUT/pytest_gpu_triton.log" 2>&1; tail -3 "$OUT/pytest_gpu_triton.log"
     echo "== hash grid"
-    timeout 40 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-300000} \
-        > "$OUT/hash_grid.log" 2>&1; tail -4 "$OUT/hash_grid.log"
+    timeout 150 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-300000 1000000} \
+        > "$OUT/hash_grid.log" 2>&1; tail -5 "$OUT/hash_grid.log"
+    echo "== one joint step at the authors' capacity (300k Gaussians, 1000x750)"
+    timeout 150 python benchmarks/joint_step_memory.py --gaussians 300000 > "$OUT/joint_step.log" 2>&1
+    tail -9 "$OUT/joint_step.log"
     echo "== garden: reference vs gsplat"
     python benchmarks/reference_vs_gsplat_garden.py --fixture .gpu/data/gsplat_test_garden.npz --out "$OUT/garden.json" \
         > "$OUT/garden.log" 2>&1; tail -12 "$OUT/garden.log"
@@ -41,9 +49,12 @@ if [ -n "${MINIMAL:-}" ]; then
 fi
 
 if [ "$PART" != 2 ]; then
-    echo "== hash grid: per-level reference vs all-levels torch path"
-    timeout 60 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-100000 300000 1000000} \
-        > "$OUT/hash_grid.log" 2>&1; tail -5 "$OUT/hash_grid.log"
+    echo "== hash grid: per-level reference vs all-levels torch path vs Triton"
+    timeout 150 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-100000 300000 1000000} \
+        > "$OUT/hash_grid.log" 2>&1; tail -6 "$OUT/hash_grid.log"
+    echo "== one joint step at the authors' capacity (300k Gaussians, 1000x750)"
+    timeout 150 python benchmarks/joint_step_memory.py --gaussians 300000 > "$OUT/joint_step.log" 2>&1
+    tail -9 "$OUT/joint_step.log"
 
     echo "== garden: reference vs gsplat"
     python benchmarks/reference_vs_gsplat_garden.py --fixture .gpu/data/gsplat_test_garden.npz --out "$OUT/garden.json" \

@@ -24,7 +24,7 @@ def small_language_field(recompute: bool = True) -> LanguageFieldConfig:
     return LanguageFieldConfig(grids=MultiGridConfig(grids=(grid,)), code_dim=6, hidden_dim=16, recompute=recompute)
 
 
-def make_model(visible_only: bool, recompute: bool = True):
+def make_model(visible_only: bool, recompute: bool = True, device: str = "cpu"):
     """120 Gaussians around the origin in view, 40 beside the view and 40 behind the camera (culled)."""
     generator = torch.Generator().manual_seed(0)
     inside = (torch.rand(120, 3, generator=generator) - 0.5) * 0.6
@@ -40,6 +40,7 @@ def make_model(visible_only: bool, recompute: bool = True):
     torch.manual_seed(1)  # the same heads for every variant
     model = config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4,
                          seed_points=(points, colors))  # fmt: skip
+    model = model.to(device)
     model.semantic_supervision = True
     model.train()
     model.step = 6000  # full resolution
@@ -60,29 +61,37 @@ class FixedTargets:
     """Stands in for the data manager's ViewSemantics: random targets drawn from a fixed seed at every call."""
 
     seed: int = 3
+    device: str = "cpu"
 
     def sample(self, pixel_uv, scale=None):
         generator = torch.Generator().manual_seed(self.seed)
         p = pixel_uv.shape[0]
         clip = torch.nn.functional.normalize(torch.randn(p, CLIP_DIM, generator=generator), dim=-1)
         masks = torch.randint(-1, 4, (p,), generator=generator)
-        return SampledTargets(clip, torch.rand(p, generator=generator) > 0.2, masks,
-                              torch.randn(p, DINO_DIM, generator=generator))  # fmt: skip
+        targets = (clip, torch.rand(p, generator=generator) > 0.2, masks, torch.randn(p, DINO_DIM, generator=generator))
+        return SampledTargets(*(t.to(self.device) for t in targets))
 
 
 def step(model):
     """Semantic losses of one render and the gradients of their sum w.r.t. every parameter."""
     torch.manual_seed(4)  # the sampled pixels and scales
-    outputs = model.get_outputs(camera())
-    losses = model._semantic_losses(outputs["semantic_features"], FixedTargets())
+    outputs = model.get_outputs(camera().to(model.device))
+    losses = model._semantic_losses(outputs["semantic_features"], FixedTargets(device=str(model.device)))
     total = sum(losses.values())
     params = dict(model.named_parameters())
     grads = torch.autograd.grad(total, list(params.values()), allow_unused=True)
     return {k: v.detach() for k, v in losses.items()}, dict(zip(params, grads))
 
 
-def test_visible_only_language_field_gives_the_same_losses_and_gradients():
-    full_model, visible_model = make_model(visible_only=False), make_model(visible_only=True)
+@pytest.mark.parametrize(
+    "device",
+    ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(),
+                                                                            reason="needs a CUDA device")])],
+)  # fmt: skip
+def test_visible_only_language_field_gives_the_same_losses_and_gradients(device):
+    # CPU: reference rasterizer and hash grid; CUDA: gsplat's projection and render, the Triton hash grid
+    full_model = make_model(visible_only=False, device=device)
+    visible_model = make_model(visible_only=True, device=device)
     calls = []
     field = visible_model.semantic_heads.language_field
     field.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
@@ -92,14 +101,16 @@ def test_visible_only_language_field_gives_the_same_losses_and_gradients():
     n = full_model.means.shape[0]
     assert len(calls) == 1 and 100 <= calls[0] <= 120 < n
     assert set(full_losses) == {"language_loss", "instance_loss", "dino_loss"}
+    # gsplat's backward accumulates with atomics in no fixed order: last-bit differences on CUDA
+    rtol, atol = (1e-5, 1e-7) if device == "cpu" else (1e-4, 1e-6)
     for name, value in full_losses.items():
-        torch.testing.assert_close(visible_losses[name], value, rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(visible_losses[name], value, rtol=rtol, atol=atol)
         assert value > 0
     for name, grad in full_grads.items():
         if grad is None:
             assert visible_grads[name] is None, name
             continue
-        torch.testing.assert_close(visible_grads[name], grad, rtol=1e-5, atol=1e-7, msg=name)
+        torch.testing.assert_close(visible_grads[name], grad, rtol=rtol, atol=atol, msg=name)
     grid_grad = full_grads["semantic_heads.language_field.encoding.grids.0.params"]
     assert grid_grad.count_nonzero() > 0
 

@@ -1,0 +1,147 @@
+"""Time and peak GPU memory of one joint training step at the authors' capacity, by language-field variant.
+
+One step = per-Gaussian features (language code from the authors' two 12-level 2^19 grids, 8-d instance, 8-d
+DINO), one fused rasterisation with RGB (gsplat), the semantic losses at 4096 pixels against random targets, and
+the backward through everything. The RGB-only step (what splatfacto rasterises) is the baseline. Gaussians are
+random, some outside the view (the visible fraction is printed), 1000x750 pixels.
+
+    python benchmarks/joint_step_memory.py --gaussians 300000
+
+Prints a table (ms per step, peak MB of the whole step including tables, gradients and Gaussians).
+"""
+
+import argparse
+import math
+import time
+
+import torch
+
+from ilov3splat_ns.fields.language_field import LanguageFieldConfig
+from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
+from ilov3splat_ns.kernels.backend import rasterize, visible_gaussians
+
+WIDTH, HEIGHT, PIXELS = 1000, 750, 4096
+WEIGHTS = SemanticLossWeights(language=0.1, instance=1.0, dino=0.1, huber_delta=1.25, margin=1.0, neg_weight=1.0,
+                              reduction="mean")  # fmt: skip
+
+
+def scene(n: int, device: torch.device) -> dict:
+    """Random Gaussians in [-1.5, 1.5]^3 seen from z = 2.5 (the box's near corners lie outside the view)."""
+    g = torch.Generator(device="cpu").manual_seed(0)
+    params = {
+        "means": (torch.rand(n, 3, generator=g) * 3 - 1.5),
+        "quats": torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
+        "log_scales": torch.full((n, 3), math.log(0.01)) + 0.3 * torch.randn(n, 3, generator=g),
+        "opacity_logits": torch.randn(n, generator=g),
+        "rgb": torch.rand(n, 3, generator=g),
+        "instance": 0.01 * torch.randn(n, 8, generator=g),
+        "dino": torch.zeros(n, 8),
+    }
+    return {k: v.to(device).requires_grad_(True) for k, v in params.items()}
+
+
+def camera(device: torch.device):
+    viewmat = torch.eye(4, device=device)
+    viewmat[2, 3] = 2.5  # world origin 2.5 in front of the camera (OpenCV convention: +z forward)
+    f = 0.8 * WIDTH  # 64° horizontal field of view
+    K = torch.tensor([[f, 0, WIDTH / 2], [0, f, HEIGHT / 2], [0, 0, 1]], device=device)
+    return viewmat[None], K[None]
+
+
+def step(p: dict, heads, aabb, variant: str, viewmat, K) -> None:
+    scales, opacities = torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"])
+    colors = p["rgb"]
+    if heads is not None:
+        visible = None
+        if variant.startswith("visible"):
+            visible = visible_gaussians(p["means"], p["quats"], scales, viewmat, K, WIDTH, HEIGHT)
+        colors = torch.cat([colors, heads.gaussian_features(p["means"], p["instance"], p["dino"], aabb, visible)], -1)
+    render, _, _ = rasterize(p["means"], p["quats"], scales, opacities, colors, viewmat, K, WIDTH, HEIGHT,
+                             packed=False, backend="auto")  # fmt: skip
+    loss = render[..., :3].square().mean()
+    if heads is not None:
+        g = torch.Generator(device="cpu").manual_seed(1)
+        pixels = torch.randperm(WIDTH * HEIGHT, generator=g)[:PIXELS].to(render.device)
+        features = render[0].reshape(-1, render.shape[-1])[pixels, 3:]
+        clip = torch.nn.functional.normalize(torch.randn(PIXELS, 512, generator=g), dim=-1).to(render.device)
+        masks = torch.randint(-1, 30, (PIXELS,), generator=g).to(render.device)
+        dino_target = torch.randn(PIXELS, 16, generator=g).to(render.device)
+        scale = (0.05 + 0.45 * torch.rand(PIXELS, generator=g)).to(render.device)
+        valid = torch.ones(PIXELS, dtype=torch.bool, device=render.device)
+        losses = heads.losses(features, clip, valid, masks, dino_target, scale, WEIGHTS, instance_factor=1.0)
+        loss = loss + sum(losses.values())
+    loss.backward()
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def measure(n: int, variant: str, implementation: str, repeats: int, device: torch.device) -> tuple[float, float]:
+    """(median ms per step, peak MB or nan off CUDA) of one variant."""
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    p = scene(n, device)
+    heads = None
+    if variant != "rgb":
+        field = LanguageFieldConfig(recompute=variant.endswith("recompute"))
+        for grid in field.grids.grids:
+            grid.implementation = implementation
+        heads = SemanticHeads(field, clip_dim=512, instance_dim=8, dino_code_dim=8, dino_dim=16,
+                              decoder_hidden_dim=256, decoder_hidden_layers=3).to(device)  # fmt: skip
+    aabb = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
+    viewmat, K = camera(device)
+    times = []
+    for i in range(repeats + 2):
+        for t in p.values():
+            t.grad = None
+        if heads is not None:
+            heads.zero_grad(set_to_none=True)
+        _sync(device)
+        if i == 2 and device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        start = time.perf_counter()
+        step(p, heads, aabb, variant, viewmat, K)
+        _sync(device)
+        if i >= 2:  # two warm-up steps: Triton compiles, gradients get allocated
+            times.append(time.perf_counter() - start)
+    peak = torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else float("nan")
+    if variant == "rgb" and n > 0:
+        vis = visible_gaussians(p["means"], p["quats"], torch.exp(p["log_scales"]), viewmat, K, WIDTH, HEIGHT)
+        print(f"visible Gaussians: {int(vis.sum())} of {n} ({vis.float().mean():.0%})")
+    del p, heads
+    return 1000 * sorted(times)[len(times) // 2], peak
+
+
+def main() -> None:
+    global WIDTH, HEIGHT
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--gaussians", type=int, nargs="+", default=[300_000], help="numbers of Gaussians")
+    parser.add_argument("--repeats", type=int, default=5, help="timed steps (median reported)")
+    parser.add_argument("--device", default="cuda", help="cuda (gsplat), or cpu for a smoke test (reference)")
+    parser.add_argument("--size", type=int, nargs=2, default=[WIDTH, HEIGHT], help="image width and height")
+    args = parser.parse_args()
+    WIDTH, HEIGHT = args.size
+    device = torch.device(args.device)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu (reference rasterizer)"
+    print(f"device: {name}; {WIDTH}x{HEIGHT}, {PIXELS} semantic pixels, authors' grids")
+    # (label, variant, hash-grid implementation)
+    rows = [
+        ("RGB only (splatfacto's render)", "rgb", "auto"),
+        ("joint, torch grid, all Gaussians, activations kept", "all", "torch"),
+        ("joint, Triton grid, all Gaussians, activations kept", "all", "triton"),
+        ("joint, Triton grid, visible only, activations kept", "visible", "triton"),
+        ("joint, Triton grid, visible only, recompute (default)", "visible+recompute", "triton"),
+    ]
+    if device.type != "cuda":  # the interpreter is far too slow for a smoke test; the reference takes its place
+        rows = [(label.replace("Triton", "reference"), v, "reference" if i == "triton" else i) for label, v, i in rows]
+    for n in args.gaussians:
+        print(f"\n| {n} Gaussians | ms / step | peak MB |\n| --- | --- | --- |")
+        for label, variant, impl in rows:
+            ms, peak = measure(n, variant, impl, args.repeats, device)
+            print(f"| {label} | {ms:.2f} | {peak:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
