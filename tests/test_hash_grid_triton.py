@@ -103,7 +103,8 @@ def assert_equal_to_reference(cfg, x, grad_out, need=(True, True), device="cpu")
         torch.testing.assert_close(got[1], expected[1], rtol=1e-5, atol=1e-4)
         assert got[1].abs().max() > 1.0  # O(1) tables: the position gradient is not trivially zero
     if need[1]:
-        torch.testing.assert_close(got[2], expected[2], rtol=1e-5, atol=1e-5)
+        # both sides accumulate with atomics on CUDA (up to ~1000 contributions an entry in the small tables)
+        torch.testing.assert_close(got[2], expected[2], rtol=1e-5, atol=1e-5 if device == "cpu" else 5e-4)
         assert got[2].count_nonzero() > 0
     return got, expected
 
