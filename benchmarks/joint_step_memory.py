@@ -120,6 +120,7 @@ def main() -> None:
     parser.add_argument("--gaussians", type=int, nargs="+", default=[300_000], help="numbers of Gaussians")
     parser.add_argument("--repeats", type=int, default=5, help="timed steps (median reported)")
     parser.add_argument("--device", default="cuda", help="cuda (gsplat), or cpu for a smoke test (reference)")
+    parser.add_argument("--profile", action="store_true", help="profile the default joint step (CUDA)")
     parser.add_argument("--size", type=int, nargs=2, default=[WIDTH, HEIGHT], help="image width and height")
     args = parser.parse_args()
     WIDTH, HEIGHT = args.size
@@ -131,8 +132,8 @@ def main() -> None:
         ("RGB only (splatfacto's render)", "rgb", "auto"),
         ("joint, torch grid, all Gaussians, activations kept", "all", "torch"),
         ("joint, Triton grid, all Gaussians, activations kept", "all", "triton"),
-        ("joint, Triton grid, visible only, activations kept", "visible", "triton"),
-        ("joint, Triton grid, visible only, recompute (default)", "visible+recompute", "triton"),
+        ("joint, Triton grid, visible only, activations kept (default)", "visible", "triton"),
+        ("joint, Triton grid, visible only, recompute", "visible+recompute", "triton"),
     ]
     if device.type != "cuda":  # the interpreter is far too slow for a smoke test; the reference takes its place
         rows = [(label.replace("Triton", "reference"), v, "reference" if i == "triton" else i) for label, v, i in rows]
@@ -141,6 +142,13 @@ def main() -> None:
         for label, variant, impl in rows:
             ms, peak = measure(n, variant, impl, args.repeats, device)
             print(f"| {label} | {ms:.2f} | {peak:.0f} |", flush=True)
+    if args.profile and device.type == "cuda":
+        # where the default joint step's GPU time goes
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+            measure(args.gaussians[0], "visible", "triton", 2, device)
+        print(prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=60))
 
 
 if __name__ == "__main__":

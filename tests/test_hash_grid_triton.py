@@ -99,8 +99,10 @@ def assert_equal_to_reference(cfg, x, grad_out, need=(True, True), device="cpu")
     # Values: the same float32 positions, rows and weights; only the order of the 8-corner sum may differ.
     torch.testing.assert_close(got[0], expected[0], rtol=0, atol=1e-6)
     if need[0]:
-        # dL/dx = s * sum_c dw_c/dt <v_c, g>: magnitudes ~ s * |g| * F, summed in another order over levels
-        torch.testing.assert_close(got[1], expected[1], rtol=1e-5, atol=1e-4)
+        # dL/dx = sum_l s_l * (...): terms of size ~s_l summed over levels in another order (and with FMAs on
+        # CUDA), so the absolute error grows with the scales (1.2e-4 seen on an H200 for the authors' grids)
+        atol = max(1e-4, 1e-6 * sum(level.scale for level in levels))
+        torch.testing.assert_close(got[1], expected[1], rtol=1e-5, atol=atol)
         assert got[1].abs().max() > 1.0  # O(1) tables: the position gradient is not trivially zero
     if need[1]:
         # both sides accumulate with atomics on CUDA (up to ~1000 contributions an entry in the small tables)

@@ -19,7 +19,7 @@ from ilov3splat_ns.kernels.hash_grid import HashGridConfig, MultiGridConfig
 CLIP_DIM, DINO_DIM = 12, 5
 
 
-def small_language_field(recompute: bool = True) -> LanguageFieldConfig:
+def small_language_field(recompute: bool = False) -> LanguageFieldConfig:
     grid = HashGridConfig(num_levels=4, features_per_level=2, log2_hashmap_size=12, base_resolution=4, max_resolution=32)
     return LanguageFieldConfig(grids=MultiGridConfig(grids=(grid,)), code_dim=6, hidden_dim=16, recompute=recompute)
 
@@ -78,7 +78,7 @@ def step(model):
     outputs = model.get_outputs(camera().to(model.device))
     losses = model._semantic_losses(outputs["semantic_features"], FixedTargets(device=str(model.device)))
     total = sum(losses.values())
-    params = dict(model.named_parameters())
+    params = {name: p for name, p in model.named_parameters() if p.requires_grad}  # not LPIPS's frozen AlexNet
     grads = torch.autograd.grad(total, list(params.values()), allow_unused=True)
     return {k: v.detach() for k, v in losses.items()}, dict(zip(params, grads))
 
