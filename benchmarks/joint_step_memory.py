@@ -48,6 +48,24 @@ def camera(device: torch.device):
     return viewmat[None], K[None]
 
 
+_TARGETS: dict = {}
+
+
+def targets(device: torch.device) -> tuple:
+    """Random pixels and targets, made once on the device (the trainer's cache sampling is not measured here)."""
+    if device not in _TARGETS:
+        g = torch.Generator(device="cpu").manual_seed(1)
+        _TARGETS[device] = tuple(t.to(device) for t in (
+            torch.randperm(WIDTH * HEIGHT, generator=g)[:PIXELS],
+            torch.nn.functional.normalize(torch.randn(PIXELS, 512, generator=g), dim=-1),
+            torch.ones(PIXELS, dtype=torch.bool),
+            torch.randint(-1, 30, (PIXELS,), generator=g),
+            torch.randn(PIXELS, 16, generator=g),
+            0.05 + 0.45 * torch.rand(PIXELS, generator=g),
+        ))  # fmt: skip
+    return _TARGETS[device]
+
+
 def step(p: dict, heads, aabb, variant: str, viewmat, K) -> None:
     scales, opacities = torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"])
     colors = p["rgb"]
@@ -60,14 +78,8 @@ def step(p: dict, heads, aabb, variant: str, viewmat, K) -> None:
                              packed=False, backend="auto")  # fmt: skip
     loss = render[..., :3].square().mean()
     if heads is not None:
-        g = torch.Generator(device="cpu").manual_seed(1)
-        pixels = torch.randperm(WIDTH * HEIGHT, generator=g)[:PIXELS].to(render.device)
+        pixels, clip, valid, masks, dino_target, scale = targets(render.device)
         features = render[0].reshape(-1, render.shape[-1])[pixels, 3:]
-        clip = torch.nn.functional.normalize(torch.randn(PIXELS, 512, generator=g), dim=-1).to(render.device)
-        masks = torch.randint(-1, 30, (PIXELS,), generator=g).to(render.device)
-        dino_target = torch.randn(PIXELS, 16, generator=g).to(render.device)
-        scale = (0.05 + 0.45 * torch.rand(PIXELS, generator=g)).to(render.device)
-        valid = torch.ones(PIXELS, dtype=torch.bool, device=render.device)
         losses = heads.losses(features, clip, valid, masks, dino_target, scale, WEIGHTS, instance_factor=1.0)
         loss = loss + sum(losses.values())
     loss.backward()

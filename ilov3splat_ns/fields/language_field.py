@@ -34,8 +34,8 @@ class LanguageFieldConfig(InstantiateConfig):
     """Fold space outside the scene box with the L-inf scene contraction instead of clamping to the box."""
     recompute: bool = False
     """Recompute the encoding and code MLP in the backward instead of keeping their activations ([N, 96] float32
-    encoding plus hidden layers, ~0.6 KB a Gaussian); off by default: measured on an H200 at 300k Gaussians it
-    saved 15% of a joint step's peak memory and cost 49% of its time (docs/performance.md)."""
+    encoding plus hidden layers, ~0.6 KB a Gaussian); off by default: at 300k Gaussians it saved 131 MB of a
+    joint step's peak, but not lego-400's training peak, and costs one more forward (docs/performance.md)."""
 
 
 class LanguageField(nn.Module):
