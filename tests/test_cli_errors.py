@@ -40,7 +40,9 @@ def test_demo_output_folder_that_is_a_file(tmp_path: Path, monkeypatch, capsys) 
     from ilov3splat_ns.demo import entrypoint
 
     (tmp_path / "out").write_text("a file, not a folder")
-    err = _fails_with_one_line(entrypoint, ["ilov3splat-demo", "--output-dir", str(tmp_path / "out")], monkeypatch, capsys)
+    err = _fails_with_one_line(
+        entrypoint, ["ilov3splat-demo", "--output-dir", str(tmp_path / "out")], monkeypatch, capsys
+    )
     assert str(tmp_path / "out") in err and "choose another path" in err
 
 
@@ -70,7 +72,9 @@ def test_query_refuses_a_splatfacto_run_before_loading_it(tmp_path: Path, monkey
     run = tmp_path / "run"
     (run / "nerfstudio_models").mkdir(parents=True)
     (run / "nerfstudio_models" / "step-000000009.ckpt").write_bytes(b"")
-    (run / "config.yml").write_text("!!python/object:nerfstudio.engine.trainer.TrainerConfig\nmethod_name: splatfacto\n")
+    (run / "config.yml").write_text(
+        "!!python/object:nerfstudio.engine.trainer.TrainerConfig\nmethod_name: splatfacto\n"
+    )
     err = _fails_with_one_line(query_entrypoint, ["ilov3splat-query", "--load-config", str(run / "config.yml"), "mug"],
                                monkeypatch, capsys)  # fmt: skip
     assert "a 'splatfacto' run has no instance or language features" in err
@@ -87,8 +91,10 @@ def test_preprocess_on_a_missing_scene(tmp_path: Path, monkeypatch, capsys) -> N
     from ilov3splat_ns.preprocess.cli import entrypoint
 
     err = _fails_with_one_line(
-        lambda: entrypoint(["--data", str(tmp_path / "missing"), "--no-progress"]), ["ilov3splat-preprocess"],
-        monkeypatch, capsys,
+        lambda: entrypoint(["--data", str(tmp_path / "missing"), "--no-progress"]),
+        ["ilov3splat-preprocess"],
+        monkeypatch,
+        capsys,
     )
     assert str(tmp_path / "missing") in err
 
