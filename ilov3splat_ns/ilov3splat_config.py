@@ -12,10 +12,10 @@ from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataPars
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
-from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from ilov3splat_ns.data.datamanager import Ilov3SplatDataManagerConfig
+from ilov3splat_ns.evaluation.pipeline import Ilov3SplatPipelineConfig
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
 
 MAX_ITERATIONS = 30000
@@ -64,7 +64,7 @@ def ilov3splat_trainer_config() -> TrainerConfig:
         max_num_iterations=MAX_ITERATIONS,
         mixed_precision=False,
         machine=MachineConfig(device_type="cuda" if torch.cuda.is_available() else "cpu"),
-        pipeline=VanillaPipelineConfig(
+        pipeline=Ilov3SplatPipelineConfig(
             datamanager=Ilov3SplatDataManagerConfig(
                 dataparser=NerfstudioDataParserConfig(load_3D_points=True),
                 cache_images_type="uint8",

@@ -171,9 +171,18 @@ class TrainedRun:
 
     def eval_views(self) -> List[Tuple[str, object]]:
         """(image stem, camera) of each eval view."""
-        dataset = self.pipeline.datamanager.eval_dataset
-        names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
-        return [(names[i], dataset.cameras[i : i + 1]) for i in range(len(names))]
+        return self.views("eval")
+
+    def views(self, split: str = "eval") -> List[Tuple[str, object]]:
+        """(image stem, camera) of each view of a split: "eval", "train" or "all" (train, then eval)."""
+        manager = self.pipeline.datamanager
+        datasets = {"train": [manager.train_dataset], "eval": [manager.eval_dataset],
+                    "all": [manager.train_dataset, manager.eval_dataset]}[split]  # fmt: skip
+        out = []
+        for dataset in datasets:
+            names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
+            out.extend((names[i], dataset.cameras[i : i + 1]) for i in range(len(names)))
+        return out
 
     # ---------------------------------------------------------------------------------------------------------
     # The saved clustering

@@ -17,14 +17,12 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Tuple
+from typing import Dict, Literal, Optional, Tuple
 
-import numpy as np
-import torch
 import tyro
 
 from ilov3splat_ns.encoders.base import TextEncoder
-from ilov3splat_ns.formats.ground_truth import load_ground_truth
+from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
 from ilov3splat_ns.query.clustering import ClusteringConfig
 from ilov3splat_ns.query.scene_query import (
     DEFAULT_MIN_SCORE,
@@ -142,16 +140,19 @@ def run_query(config: QueryConfig) -> Dict:
 
 @dataclass
 class EvalInstancesConfig:
-    """Class-agnostic 3D instance segmentation against labelled GT points (docs/instances.md)."""
+    """Class-agnostic 3D instance segmentation against labelled GT points (docs/evaluation.md)."""
 
     load_config: Path = Path("config.yml")
     """The run's config.yml."""
     gt: Optional[Path] = None
-    """gt_points.npz (points [M,3] in the scene's frame, instance [M]); default SCENE/gt_points.npz."""
+    """gt_points.npz (points [M,3] in the scene's frame, instance [M]); default: the scene's ScanNet annotation
+    files, else SCENE/gt_points.npz."""
     output_path: Optional[Path] = None
     """JSON results; default RUN/eval_instances.json."""
     iou_threshold: float = 0.25
     """mAcc counts GT instances with IoU above this."""
+    exclude_classes: Tuple[str, ...] = SCANNET_EXCLUDED_CLASSES
+    """ScanNet classes that count as background, not GT instances."""
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     """Two-stage clustering settings."""
     write_renders: bool = True
@@ -159,48 +160,49 @@ class EvalInstancesConfig:
 
 
 def eval_instances(config: EvalInstancesConfig) -> Dict:
-    """`ilov3splat-eval-instances`."""
+    """`ilov3splat-eval-instances`: `evaluation.protocols.evaluate_instances` on the run's scene."""
     from PIL import Image
 
-    from ilov3splat_ns.query.metrics import instance_segmentation_scores, labels_at_points, map_gt_points_to_gaussians
+    from ilov3splat_ns.evaluation.labels import find_point_labels
+    from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_instances
     from ilov3splat_ns.utils.io import atomic_open
 
     run = TrainedRun.load(config.load_config)
-    gt_path = config.gt or run.scene_dir / "gt_points.npz"
-    if not gt_path.is_file():
-        raise QueryError(f"--gt {gt_path}: no such file; pass a gt_points.npz (docs/ground_truth.md)")
-    try:
-        with np.load(gt_path, allow_pickle=False) as gt:
-            points, instance = gt["points"], gt["instance"]
-    except (OSError, ValueError, KeyError) as err:
-        raise QueryError(f"--gt {gt_path}: not a gt_points.npz with 'points' and 'instance' ({err})") from None
-    labels = run.clustering(config.clustering).labels.numpy()
-    nearest = map_gt_points_to_gaussians(points, run.gaussians_in_scene_frame())
-    scores = instance_segmentation_scores(labels_at_points(labels, nearest), instance, config.iou_threshold)
-    results = {"config": str(config.load_config), "gt": str(gt_path), "miou": scores.miou, "macc": scores.macc,
-               "iou_threshold": config.iou_threshold, "num_instances": int(labels.max() + 1),
-               "per_instance": {int(g): {"iou": float(i), "matched": int(m)}
-                                for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip
+    points = find_point_labels(run.scene_dir, config.gt, config.exclude_classes)
+    if points is None:
+        raise QueryError(f"--gt: {run.scene_dir} has no gt_points.npz and no ScanNet annotation files; pass a "
+                         f"gt_points.npz (docs/ground_truth.md)")  # fmt: skip
+    settings = SemanticEvalConfig(gt_points=config.gt, exclude_classes=config.exclude_classes,
+                                  iou_threshold=config.iou_threshold, clustering=config.clustering)  # fmt: skip
+    results = {"config": str(config.load_config), **evaluate_instances(run, points, settings)}
     write_json(config.output_path or config.load_config.parent / "eval_instances.json", results)
     if config.write_renders:
+        labels = run.clustering(config.clustering).labels.numpy()
         for stem, image in render_instances(run, labels).items():
             with atomic_open(config.load_config.parent / "instances" / f"{stem}.png") as f:
                 Image.fromarray(image).save(f, format="PNG")
-    print(f"instance segmentation: mIoU {scores.miou:.4f}, mAcc@{config.iou_threshold} {scores.macc:.4f} over "
-          f"{len(scores.gt_ids)} GT instances ({int(labels.max() + 1)} predicted)")  # fmt: skip
+    print(f"instance segmentation: mIoU {results['miou']:.4f}, mAcc@{config.iou_threshold} {results['macc']:.4f} "
+          f"over {results['count']} GT instances ({results['num_instances']} predicted)")  # fmt: skip
     return results
 
 
 @dataclass
 class EvalSelectionConfig:
-    """Text selection IoU against SCENE/instances/*.png of the eval views: one query per category."""
+    """Text selection IoU per (labelled frame, category): one query per category (docs/evaluation.md)."""
 
     load_config: Path = Path("config.yml")
     """The run's config.yml."""
     output_path: Optional[Path] = None
     """JSON results; default RUN/eval_selection.json."""
+    labels: Optional[Path] = None
+    """LERF-OVS label folder (label/<scene>/); default: SCENE/label/ or SCENE/../label/<scene>/, else the eval
+    views' SCENE/instances/*.png."""
     threshold: float = 0.85
     """Relative selection threshold (see ilov3splat-query)."""
+    iou_threshold: float = 0.25
+    """mAcc counts pairs with IoU above this."""
+    masks_dir: Optional[Path] = None
+    """Write each (frame, category) pair's GT | selection | overlap PNG here."""
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     """Two-stage clustering settings."""
     text: TextEncoderOptions = field(default_factory=TextEncoderOptions)
@@ -208,36 +210,25 @@ class EvalSelectionConfig:
 
 
 def eval_selection(config: EvalSelectionConfig) -> Dict:
-    """`ilov3splat-eval-selection`: per (eval view, category) IoU, then mIoU and mAcc@0.25."""
-    from ilov3splat_ns.query.metrics import mask_iou, selection_scores
+    """`ilov3splat-eval-selection`: `evaluation.protocols.evaluate_selection` on the run's labelled frames."""
+    from ilov3splat_ns.evaluation.labels import find_selection_labels
+    from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_selection
 
     _check_threshold("--threshold", config.threshold, 0.0, 1.0)
     run = TrainedRun.load(config.load_config)
-    gt = load_ground_truth(run.scene_dir, require_points=False)
-    categories = list(gt.categories)
-    results = answer_queries(run, categories, _encoder(run, config.text), threshold=config.threshold,
-                             clustering=config.clustering)  # fmt: skip
-    # Every category's selection in one render per view, and each view's instance map read once.
-    rendered = render_selection(run, torch.stack([result.selection.mask for result in results], dim=-1))
-    instance_maps = {stem: gt.instance_map(stem) for stem in rendered}
-    for stem, masks in rendered.items():
-        if instance_maps[stem].shape != masks.shape[:2]:
-            raise QueryError(f"instances/{stem}.png is {instance_maps[stem].shape} but the render is {masks.shape[:2]}")
-    pairs: List[Dict] = []
-    for q, category in enumerate(categories):
-        ids = list(gt.instances_of_category(category))
-        for stem, masks in rendered.items():
-            target = np.isin(instance_maps[stem], ids)
-            if not target.any():
-                continue  # category not visible in this view
-            pairs.append({"view": stem, "category": category, "iou": mask_iou(masks[..., q], target)})
-    scores = selection_scores([p["iou"] for p in pairs])
-    per_category = {c: float(np.mean([p["iou"] for p in pairs if p["category"] == c] or [0.0])) for c in categories}
-    output = {"config": str(config.load_config), "miou": scores.miou, "macc": scores.macc, "pairs": pairs,
-              "per_category": per_category}  # fmt: skip
+    labels = find_selection_labels(run.scene_dir, [s for s, _ in run.views("all")], [s for s, _ in run.views("eval")],
+                                   config.labels)  # fmt: skip
+    if labels is None:
+        raise QueryError(f"--labels: {run.scene_dir} has no LERF-OVS label folder and no instances.json; pass "
+                         f"--labels label/<scene>/ (docs/evaluation.md)")  # fmt: skip
+    settings = SemanticEvalConfig(labels=config.labels, selection_threshold=config.threshold,
+                                  iou_threshold=config.iou_threshold, clustering=config.clustering)  # fmt: skip
+    result = evaluate_selection(run, labels, settings, _encoder(run, config.text), config.masks_dir)
+    output = {"config": str(config.load_config), **result}
     write_json(config.output_path or config.load_config.parent / "eval_selection.json", output)
-    print(f"text selection: mIoU {scores.miou:.4f}, mAcc@0.25 {scores.macc:.4f} over {scores.count} "
-          f"(view, category) pairs; " + ", ".join(f"{c} {v:.3f}" for c, v in per_category.items()))  # fmt: skip
+    print(f"text selection: mIoU {result['miou']:.4f}, mAcc@{config.iou_threshold} {result['macc']:.4f} over "
+          f"{result['count']} (view, category) pairs; "
+          + ", ".join(f"{c} {v:.3f}" for c, v in result["per_category"].items()))  # fmt: skip
     return output
 
 

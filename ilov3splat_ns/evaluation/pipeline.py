@@ -1,0 +1,87 @@
+"""The Ilov3Splat pipeline: nerfstudio's VanillaPipeline whose `ns-eval` also reports the semantic metrics.
+
+`get_average_eval_image_metrics` returns nerfstudio's photometric metrics unchanged and, when the scene carries
+labels (`evaluation.labels`), adds next to them
+
+    selection_miou, selection_macc, selection_pairs     3D object selection (LERF-OVS labels or instance maps)
+    selection_ious {frame: {category: IoU}}, selection_per_category {category: mean IoU}
+    instance_miou, instance_macc, instance_count        class-agnostic instances (ScanNet or gt_points.npz)
+
+With `--render-output-path DIR`, each labelled frame's selection masks go to DIR/selection/<frame>/<category>.png
+(GT | selection | overlap). Without labels, or for a model without semantic heads, it is VanillaPipeline's.
+During training (the trainer passes a step) the semantic metrics are off unless asked for: clustering costs
+seconds to minutes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Optional, Type
+
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_instances, evaluate_selection
+from ilov3splat_ns.utils.cli import nerfstudio_boundary
+
+
+@dataclass
+class Ilov3SplatPipelineConfig(VanillaPipelineConfig):
+    """VanillaPipeline whose evaluation adds the semantic metrics when the scene carries labels."""
+
+    _target: Type = field(default_factory=lambda: Ilov3SplatPipeline)
+    semantic_metrics: bool = True
+    """ns-eval: add the 3D selection and instance metrics when the scene carries labels."""
+    semantic_metrics_during_training: bool = False
+    """Also compute them at the trainer's all-images evaluations (clusters the Gaussians each time)."""
+    semantic_eval: SemanticEvalConfig = field(default_factory=SemanticEvalConfig)
+    """Labels, thresholds and clustering of the semantic metrics."""
+
+
+def semantic_metrics(pipeline, config: SemanticEvalConfig, output_path: Optional[Path] = None) -> Dict:
+    """The semantic metrics of a pipeline's scene as flat `ns-eval` entries ({} without labels or semantics)."""
+    from ilov3splat_ns.evaluation.labels import find_point_labels, find_selection_labels
+    from ilov3splat_ns.trained_run import TrainedRun
+
+    if not getattr(pipeline.model, "has_semantics", False):
+        return {}
+    run = TrainedRun(pipeline)
+    all_stems = [stem for stem, _ in run.views("all")]
+    eval_stems = [stem for stem, _ in run.views("eval")]
+    selection = find_selection_labels(run.scene_dir, all_stems, eval_stems, config.labels)
+    points = find_point_labels(run.scene_dir, config.gt_points, config.exclude_classes)
+    metrics: Dict = {}
+    if selection is not None:
+        mask_dir = Path(output_path) / "selection" if output_path is not None else None
+        result = evaluate_selection(run, selection, config, mask_dir=mask_dir)
+        ious: Dict[str, Dict[str, float]] = {}
+        for pair in result["pairs"]:
+            ious.setdefault(pair["view"], {})[pair["category"]] = pair["iou"]
+        metrics.update(selection_miou=result["miou"], selection_macc=result["macc"], selection_pairs=result["count"],
+                       selection_ious=ious, selection_per_category=result["per_category"])  # fmt: skip
+        CONSOLE.print(f"3D object selection ({result['source']}, {result['count']} (frame, category) pairs): "
+                      f"mIoU {result['miou']:.4f}, mAcc@{config.iou_threshold} {result['macc']:.4f}")  # fmt: skip
+    if points is not None:
+        result = evaluate_instances(run, points, config)
+        metrics.update(instance_miou=result["miou"], instance_macc=result["macc"], instance_count=result["count"])
+        CONSOLE.print(f"class-agnostic instances ({result['source']}, {result['count']} GT instances, "
+                      f"{result['num_instances']} predicted): mIoU {result['miou']:.4f}, "
+                      f"mAcc@{config.iou_threshold} {result['macc']:.4f}")  # fmt: skip
+    return metrics
+
+
+class Ilov3SplatPipeline(VanillaPipeline):
+    """VanillaPipeline plus the semantic metrics in `get_average_eval_image_metrics` (module docstring)."""
+
+    config: Ilov3SplatPipelineConfig
+
+    def get_average_eval_image_metrics(
+        self, step: Optional[int] = None, output_path: Optional[Path] = None, get_std: bool = False
+    ):
+        metrics = super().get_average_eval_image_metrics(step=step, output_path=output_path, get_std=get_std)
+        if not self.config.semantic_metrics or (step is not None and not self.config.semantic_metrics_during_training):
+            return metrics
+        with nerfstudio_boundary():
+            metrics.update(semantic_metrics(self, self.config.semantic_eval, output_path))
+        return metrics

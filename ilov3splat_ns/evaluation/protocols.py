@@ -1,0 +1,144 @@
+"""The two semantic protocols of METHOD.md §7 on a trained run, shared by `ns-eval` (the Ilov3Splat pipeline), the
+standalone evaluators (`ilov3splat-eval-selection`, `ilov3splat-eval-instances`) and `ilov3splat-benchmark`.
+
+3D object selection: one text query per category; the selected Gaussians' rendered silhouette (selected share of
+the accumulated opacity >= 0.5) in each labelled view, rendered at the label's resolution, against the category's
+mask; IoU per (frame, category) pair of the categories the frame shows; mIoU = mean over the pairs, mAcc@0.25 =
+fraction of pairs with IoU > 0.25 (OpenGaussian's LERF-OVS protocol).
+
+Class-agnostic instance segmentation: every labelled point takes the instance of its nearest Gaussian (GT ->
+Gaussians, in the scene's frame); each GT instance is matched to the prediction of best IoU; mIoU and mAcc@0.25
+over GT instances (`query.metrics.instance_segmentation_scores`; background evaluated, not scored).
+
+Both read the model only through `TrainedRun`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+
+from ilov3splat_ns.encoders.base import TextEncoder
+from ilov3splat_ns.evaluation.labels import LabelsError, PointLabels, SelectionLabels
+from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
+from ilov3splat_ns.query.clustering import ClusteringConfig
+from ilov3splat_ns.query.metrics import (
+    instance_segmentation_scores,
+    labels_at_points,
+    map_gt_points_to_gaussians,
+    mask_iou,
+    selection_scores,
+)
+from ilov3splat_ns.query.scene_query import answer_queries
+from ilov3splat_ns.trained_run import TrainedRun
+
+
+@dataclass
+class SemanticEvalConfig:
+    """Settings of the semantic metrics (`ns-eval` reads them from the run's pipeline config)."""
+
+    labels: Optional[Path] = None
+    """LERF-OVS label folder (label/<scene>/); default: SCENE/label/ or SCENE/../label/<scene>/ when present."""
+    gt_points: Optional[Path] = None
+    """A gt_points.npz for the instance protocol; default: ScanNet's annotation files, else SCENE/gt_points.npz."""
+    exclude_classes: Tuple[str, ...] = SCANNET_EXCLUDED_CLASSES
+    """ScanNet classes that count as background (not GT instances) in the class-agnostic protocol."""
+    selection_threshold: float = 0.85
+    """Relative selection threshold of the text queries (see ilov3splat-query)."""
+    iou_threshold: float = 0.25
+    """mAcc counts pairs / GT instances with IoU above this."""
+    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
+    """Two-stage clustering settings (per-scene min cluster size: configs/)."""
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "category"
+
+
+def _camera_at(camera, height: int, width: int):
+    """The camera with its intrinsics scaled to render at width x height (the label's resolution)."""
+    from nerfstudio.cameras.cameras import Cameras
+
+    h, w = int(camera.height.item()), int(camera.width.item())
+    if (h, w) == (height, width):
+        return camera
+    sx, sy = width / w, height / h
+    if abs(sx - sy) > 0.02 * max(sx, sy):
+        raise LabelsError(f"labels are {width}x{height} but the frame is {w}x{h} (another aspect ratio); label the "
+                          f"images the run was trained on")  # fmt: skip
+    return Cameras(camera_to_worlds=camera.camera_to_worlds, fx=camera.fx * sx, fy=camera.fy * sy,
+                   cx=camera.cx * sx, cy=camera.cy * sy, width=width, height=height,
+                   camera_type=camera.camera_type)  # fmt: skip
+
+
+def _write_comparison(path: Path, gt: np.ndarray, pred: np.ndarray) -> None:
+    """PNG of the GT mask | the selection mask | overlap (green both, red GT only, blue selection only)."""
+    from PIL import Image
+
+    from ilov3splat_ns.utils.io import atomic_open
+
+    white = np.stack([gt, gt, gt], -1).astype(np.uint8) * 255
+    selected = np.stack([pred, pred, pred], -1).astype(np.uint8) * 255
+    overlap = np.zeros(gt.shape + (3,), np.uint8)
+    overlap[gt & pred] = (0, 200, 0)
+    overlap[gt & ~pred] = (220, 0, 0)
+    overlap[~gt & pred] = (0, 80, 255)
+    gap = np.full((gt.shape[0], 4, 3), 128, np.uint8)
+    with atomic_open(path) as f:
+        Image.fromarray(np.concatenate([white, gap, selected, gap, overlap], axis=1)).save(f, format="PNG")
+
+
+@torch.no_grad()
+def evaluate_selection(
+    run: TrainedRun,
+    labels: SelectionLabels,
+    config: SemanticEvalConfig,
+    text_encoder: Optional[TextEncoder] = None,
+    mask_dir: Optional[Path] = None,
+) -> Dict:
+    """The 3D object selection protocol; returns {"miou", "macc", "count", "pairs", "per_category", ...}.
+
+    Args:
+        mask_dir: when given, one PNG per (frame, category) pair, `<frame>/<category>.png`: GT | selection | overlap.
+    """
+    categories = labels.categories
+    results = answer_queries(run, categories, text_encoder, threshold=config.selection_threshold,
+                             clustering=config.clustering)  # fmt: skip
+    selections = torch.stack([result.selection.mask for result in results], dim=-1).to(run.device).float()
+    cameras = dict(run.views(labels.split))
+    index = {category: q for q, category in enumerate(categories)}
+    pairs: List[Dict] = []
+    for frame in labels.frames:
+        if frame.stem not in cameras:
+            raise LabelsError(f"{labels.location}: frame '{frame.stem}' is not a {labels.split} view of the run")
+        camera = _camera_at(cameras[frame.stem], frame.height, frame.width)
+        rendered = (run.render(camera, selections)[0] >= 0.5).cpu().numpy()  # [H, W, Q] silhouettes
+        for category, target in frame.masks().items():
+            predicted = rendered[..., index[category]]
+            pairs.append({"view": frame.stem, "category": category, "iou": mask_iou(predicted, target)})
+            if mask_dir is not None:
+                _write_comparison(Path(mask_dir) / frame.stem / f"{_slug(category)}.png", target, predicted)
+    scores = selection_scores([p["iou"] for p in pairs], config.iou_threshold)
+    per_category = {c: float(np.mean([p["iou"] for p in pairs if p["category"] == c] or [0.0])) for c in categories}
+    return {"source": labels.source, "labels": str(labels.location), "miou": scores.miou, "macc": scores.macc,
+            "count": scores.count, "iou_threshold": config.iou_threshold, "pairs": pairs,
+            "per_category": per_category,
+            "queries": {r.text: {"scale": round(r.scale, 4), "instances": len(r.selection.instances)}
+                        for r in results}}  # fmt: skip
+
+
+def evaluate_instances(run: TrainedRun, points: PointLabels, config: SemanticEvalConfig) -> Dict:
+    """The class-agnostic instance protocol; returns {"miou", "macc", "count", "per_instance", ...}."""
+    labels = run.clustering(config.clustering).labels.numpy()
+    nearest = map_gt_points_to_gaussians(points.points, run.gaussians_in_scene_frame())
+    scores = instance_segmentation_scores(labels_at_points(labels, nearest), points.instance, config.iou_threshold)
+    return {"source": points.source, "gt": str(points.location), "miou": scores.miou, "macc": scores.macc,
+            "count": int(len(scores.gt_ids)), "iou_threshold": config.iou_threshold,
+            "num_instances": int(labels.max() + 1), "excluded_classes": list(points.excluded_classes),
+            "per_instance": {int(g): {"iou": float(i), "matched": int(m)}
+                             for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip
