@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Tuple
 
 import numpy as np
 import pytest
@@ -40,7 +41,7 @@ def _train(output_dir: Path, *dataparser: str) -> Path:
     return output_dir / "e" / "ilov3splat" / "run" / "config.yml"
 
 
-def _ns_eval(config: Path, out: Path) -> dict:
+def _ns_eval(config: Path, out: Path) -> Tuple[dict, str]:
     result = _run("nerfstudio.scripts.eval", "--load-config", str(config), "--output-path", str(out / "eval.json"),
                   "--render-output-path", str(out / "renders"))  # fmt: skip
     return json.loads((out / "eval.json").read_text())["results"], result.stdout

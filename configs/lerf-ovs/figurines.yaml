@@ -1,0 +1,13 @@
+# LERF-OVS "figurines" (paper Table 1). Data as LangSplat released it: lerf_ovs/figurines/images + sparse/0 (COLMAP),
+# labels in lerf_ovs/label/figurines/frame_XXXXX.json.
+suite: lerf-ovs
+scene: figurines
+data: lerf_ovs/figurines
+dataparser: colmap
+dataparser_args: [--colmap-path, sparse/0, --images-path, images, --downscale-factor, "1"]
+labels: lerf_ovs/label/figurines
+preprocess: foundation
+iterations: 30000
+# Authors' settings (50); the paper used 20-100 by scene complexity without listing per-scene values.
+min_cluster_size: 50
+selection_threshold: 0.85

@@ -1,0 +1,12 @@
+# ScanNet scene0590_00 (paper Table 2, OpenGaussian's scene list). Data: scannet/scene0590_00 after the .sens export
+# (color/, depth/, pose/, intrinsic/) plus scene0590_00_vh_clean_2.ply, _vh_clean_2.0.010000.segs.json and
+# .aggregation.json.
+suite: scannet
+scene: "0590_00"
+data: scannet/scene0590_00
+dataparser: scannet-data
+dataparser_args: [--ply-file-path, "{data}/scene0590_00_vh_clean_2.ply"]
+preprocess: foundation
+iterations: 30000
+min_cluster_size: 50
+exclude_classes: [wall, floor, ceiling]

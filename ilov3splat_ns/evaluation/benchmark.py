@@ -1,0 +1,327 @@
+"""`ilov3splat-benchmark`: reproduce the paper's tables, one suite at a time.
+
+    ilov3splat-benchmark --suite lerf-ovs --data-root DATA      # Table 1: figurines, teatime, ramen, waldo_kitchen
+    ilov3splat-benchmark --suite scannet --data-root DATA       # Table 2: OpenGaussian's ten ScanNet scenes
+    ilov3splat-benchmark --suite synthetic --data-root DATA     # the synthetic demo (generated when missing)
+
+For each scene of `configs/<suite>/*.yaml` whose folder is under --data-root: build the semantic cache if the
+scene has none (ilov3splat-preprocess, or the oracle cache for synthetic scenes), train (`ns-train ilov3splat`),
+evaluate (`ns-eval`, which adds the semantic metrics), then write OUTPUT/<suite>/results.md and results.json with
+the paper's rows beside ours and the time each stage took. Scenes already done (same config) are not redone;
+scenes not present are listed, not fatal; a failed scene is reported with its log and the others go on.
+
+Scenes run on a job engine: `--executor local` (default; `--jobs N` scenes at a time, concurrent.futures) or
+`--executor submitit` (SLURM through submitit: one job per scene, `--slurm.*` for partition and resources).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Tuple
+
+from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.evaluation.scenes import SceneConfig, load_suite
+from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
+from ilov3splat_ns.utils.cli import run_cli
+from ilov3splat_ns.utils.io import atomic_write_text
+
+STAGES = ("preprocess", "train", "eval")
+RESULT_FILE = "result.json"
+STATUS_FILE = "status.json"
+
+
+class BenchmarkError(Ilov3SplatError):
+    """A benchmark run cannot start, or some scenes failed (the message lists them and their logs)."""
+
+
+@dataclass
+class SlurmOptions:
+    """SLURM resources of each scene's job (submitit executor only)."""
+
+    partition: Optional[str] = None
+    """SLURM partition (None: the cluster's default)."""
+    timeout_min: int = 720
+    """Wall-clock limit per scene, minutes."""
+    gpus_per_node: int = 1
+    """GPUs per scene."""
+    cpus_per_task: int = 8
+    """CPU cores per scene."""
+    mem_gb: int = 64
+    """Memory per scene, GiB."""
+
+
+@dataclass
+class BenchmarkConfig:
+    """Preprocess, train and evaluate every scene of a suite present under --data-root; write the paper's tables."""
+
+    suite: Literal["lerf-ovs", "scannet", "synthetic"]
+    """Which table: lerf-ovs (Table 1), scannet (Table 2) or synthetic."""
+    data_root: Path = Path("data")
+    """Folder holding the downloaded data (layout: docs/evaluation.md)."""
+    output_dir: Path = Path("outputs/benchmark")
+    """Runs, logs and tables go to OUTPUT/<suite>/."""
+    configs_dir: Optional[Path] = None
+    """Folder of the per-scene configs (<suite>/<scene>.yaml); default: configs/ of the source checkout."""
+    scenes: Tuple[str, ...] = ()
+    """Only these scenes (default: all of the suite)."""
+    iterations: Optional[int] = None
+    """Train every scene for this many iterations instead of its config's (quick checks)."""
+    jobs: int = 1
+    """Local executor: scenes run at a time."""
+    executor: Literal["local", "submitit"] = "local"
+    """Job engine: local processes, or SLURM through submitit (pip install submitit)."""
+    slurm: SlurmOptions = field(default_factory=SlurmOptions)
+    """SLURM resources (submitit executor)."""
+    rerun: bool = False
+    """Redo scenes that already have a result with the same config."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# One scene (runs in a worker: a thread of this process, or a SLURM job)
+
+
+def scene_fingerprint(scene: SceneConfig, iterations: int) -> str:
+    """Hash of what a scene's result depends on (its config and the iteration count)."""
+    payload = json.dumps({**scene.as_dict(), "iterations": iterations}, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def _status(folder: Path, stage: str) -> None:
+    atomic_write_text(folder / STATUS_FILE, json.dumps({"stage": stage, "time": time.time()}) + "\n")
+
+
+def _run_logged(command: List[str], log: Path) -> None:
+    env = dict(os.environ)
+    env.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # nerfstudio 1.1.5 checkpoints, torch >= 2.6
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w", encoding="utf8") as f:
+        f.write("$ " + shlex.join(command) + "\n")
+        f.flush()
+        result = subprocess.run(command, stdout=f, stderr=subprocess.STDOUT, env=env, check=False)
+    if result.returncode != 0:
+        raise BenchmarkError(f"{shlex.join(command[:4])} ... exited {result.returncode}; log: {log}")
+
+
+def _preprocess(scene: SceneConfig, scene_dir: Path, logs: Path) -> None:
+    from ilov3splat_ns.formats.cache import CacheError, SemanticCache
+
+    if scene.preprocess == "oracle" and not (scene_dir / "transforms.json").is_file():
+        from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
+
+        generate_scene(SyntheticSceneConfig(**scene.synthetic), scene_dir)
+    try:
+        SemanticCache.open(scene_dir)
+        return  # already built
+    except CacheError:
+        pass
+    if scene.preprocess == "oracle":
+        from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+
+        build_oracle_cache(OracleCacheConfig(data=scene_dir))
+    else:
+        _run_logged([sys.executable, "-m", "ilov3splat_ns.preprocess.cli", "--data", str(scene_dir)],
+                    logs / "preprocess.log")  # fmt: skip
+
+
+def train_command(scene: SceneConfig, scene_dir: Path, runs_dir: Path, iterations: int, labels: Optional[Path]):
+    """The `ns-train ilov3splat` command of a scene."""
+    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--output-dir", str(runs_dir),
+               "--experiment-name", scene.scene, "--timestamp", "run", "--max-num-iterations", str(iterations),
+               "--steps-per-save", str(iterations), "--vis", "tensorboard",
+               "--pipeline.semantic-eval.clustering.min-cluster-size", str(scene.min_cluster_size),
+               "--pipeline.semantic-eval.selection-threshold", str(scene.selection_threshold)]  # fmt: skip
+    if labels is not None:
+        command += ["--pipeline.semantic-eval.labels", str(labels)]
+    if tuple(scene.exclude_classes) != SCANNET_EXCLUDED_CLASSES:
+        command += ["--pipeline.semantic-eval.exclude-classes", *scene.exclude_classes]
+    command += [*scene.train_args, scene.dataparser, "--data", str(scene_dir)]
+    command += [arg.replace("{data}", str(scene_dir)) for arg in scene.dataparser_args]
+    return command
+
+
+def run_scene(scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Optional[int] = None) -> Dict:
+    """Preprocess (if needed), train (unless the final checkpoint exists) and evaluate one scene; returns and
+    writes OUT/<scene>/result.json."""
+    iterations = iterations or scene.iterations
+    folder = out_dir / scene.scene
+    logs = folder / "logs"
+    scene_dir = (data_root / scene.data).resolve()
+    labels = (data_root / scene.labels).resolve() if scene.labels else None
+    timings: Dict[str, float] = {}
+
+    _status(folder, "preprocess")
+    start = time.perf_counter()
+    _preprocess(scene, scene_dir, logs)
+    timings["preprocess"] = time.perf_counter() - start
+
+    _status(folder, "train")
+    run_dir = folder / "runs" / scene.scene / "ilov3splat" / "run"
+    start = time.perf_counter()
+    train_window = [time.time()]
+    if not (run_dir / "nerfstudio_models" / f"step-{iterations - 1:09d}.ckpt").is_file():
+        _run_logged(train_command(scene, scene_dir, folder / "runs", iterations, labels), logs / "train.log")
+    timings["train"] = time.perf_counter() - start
+    train_window.append(time.time())
+
+    _status(folder, "eval")
+    start = time.perf_counter()
+    eval_json = folder / "eval.json"
+    _run_logged([sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(run_dir / "config.yml"),
+                 "--output-path", str(eval_json)], logs / "eval.log")  # fmt: skip
+    timings["eval"] = time.perf_counter() - start
+    metrics = json.loads(eval_json.read_text(encoding="utf8"))["results"]
+    keys = ("psnr", "ssim", "selection_miou", "selection_macc", "selection_pairs", "instance_miou", "instance_macc",
+            "instance_count")  # fmt: skip
+    result = {"scene": scene.scene, "suite": scene.suite, "status": "done", "config": str(run_dir / "config.yml"),
+              "fingerprint": scene_fingerprint(scene, iterations), "iterations": iterations,
+              **{k: metrics[k] for k in keys if k in metrics}, "eval_json": str(eval_json),
+              "timings_s": {k: round(v, 2) for k, v in timings.items()},
+              "train_window": train_window}  # fmt: skip
+    atomic_write_text(folder / RESULT_FILE, json.dumps(result, indent=2) + "\n")
+    _status(folder, "done")
+    return result
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The suite
+
+
+def _scene_present(scene: SceneConfig, data_root: Path) -> bool:
+    return scene.preprocess == "oracle" or (data_root / scene.data).is_dir()
+
+
+def _previous_result(folder: Path, fingerprint: str) -> Optional[Dict]:
+    try:
+        result = json.loads((folder / RESULT_FILE).read_text(encoding="utf8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    return result if result.get("fingerprint") == fingerprint and result.get("status") == "done" else None
+
+
+def _executor(config: BenchmarkConfig, log_dir: Path):
+    if config.executor == "local":
+        # Each scene's heavy steps are subprocesses (ns-train, ns-eval); a thread per scene waits on them.
+        return ThreadPoolExecutor(max_workers=max(1, config.jobs))
+    try:
+        import submitit
+    except ImportError:
+        raise BenchmarkError("--executor submitit: submitit is not installed; pip install submitit") from None
+    executor = submitit.AutoExecutor(folder=str(log_dir / "submitit"))
+    slurm = config.slurm
+    executor.update_parameters(timeout_min=slurm.timeout_min, gpus_per_node=slurm.gpus_per_node,
+                               cpus_per_task=slurm.cpus_per_task, mem_gb=slurm.mem_gb,
+                               **({"slurm_partition": slurm.partition} if slurm.partition else {}))  # fmt: skip
+    return executor
+
+
+def run_benchmark(config: BenchmarkConfig) -> Dict:
+    """`ilov3splat-benchmark`; returns the suite's JSON table."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from ilov3splat_ns.evaluation.tables import suite_tables
+
+    if config.jobs < 1:
+        raise BenchmarkError(f"--jobs {config.jobs}: must be >= 1")
+    if config.iterations is not None and config.iterations < 1:
+        raise BenchmarkError(f"--iterations {config.iterations}: must be >= 1")
+    scenes = load_suite(config.suite, config.configs_dir)
+    if config.scenes:
+        unknown = sorted(set(config.scenes) - {s.scene for s in scenes})
+        if unknown:
+            raise BenchmarkError(f"--scenes {unknown[0]}: no such {config.suite} scene; known: "
+                                 f"{', '.join(s.scene for s in scenes)}")  # fmt: skip
+        scenes = [s for s in scenes if s.scene in config.scenes]
+    data_root = config.data_root.resolve()
+    out_dir = (config.output_dir / config.suite).resolve()
+    results: Dict[str, Dict] = {}
+    todo: List[SceneConfig] = []
+    for scene in scenes:
+        if not _scene_present(scene, data_root):
+            results[scene.scene] = {"scene": scene.scene, "status": "missing", "data": str(data_root / scene.data)}
+            continue
+        previous = None if config.rerun else _previous_result(out_dir / scene.scene,
+                                                              scene_fingerprint(scene, config.iterations or
+                                                                                scene.iterations))  # fmt: skip
+        if previous is not None:
+            results[scene.scene] = {**previous, "resumed": True}
+        else:
+            todo.append(scene)
+    missing = [s for s, r in results.items() if r["status"] == "missing"]
+    if missing:
+        print(f"missing under {data_root} (skipped): " + ", ".join(f"{s} ({results[s]['data']})" for s in missing))
+    failures: List[str] = []
+    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} stages"),
+               TimeElapsedColumn())  # fmt: skip
+    with Progress(*columns) as progress:
+        tasks = {}
+        for scene in scenes:
+            if scene.scene in results:
+                done = results[scene.scene]["status"] != "missing"
+                progress.add_task(f"{scene.scene}: {'done (resumed)' if done else 'missing'}", total=len(STAGES),
+                                  completed=len(STAGES) if done else 0)  # fmt: skip
+        for scene in todo:
+            tasks[scene.scene] = progress.add_task(f"{scene.scene}: queued", total=len(STAGES))
+        executor = _executor(config, out_dir)
+        futures = {scene.scene: executor.submit(run_scene, scene, data_root, out_dir, config.iterations)
+                   for scene in todo}  # fmt: skip
+        pending = dict(futures)
+        while pending:
+            for name, future in list(pending.items()):
+                stage = _read_stage(out_dir / name)
+                if future.done():
+                    del pending[name]
+                    try:
+                        results[name] = future.result()
+                        progress.update(tasks[name], description=f"{name}: done", completed=len(STAGES))
+                    except Exception as err:  # a failed scene is reported; the others go on
+                        results[name] = {"scene": name, "status": "failed", "error": str(err)}
+                        failures.append(f"{name}: {err}")
+                        progress.update(tasks[name], description=f"{name}: FAILED at {stage}")
+                elif stage in STAGES:
+                    progress.update(tasks[name], description=f"{name}: {stage}", completed=STAGES.index(stage))
+            if pending:
+                _wait_any(list(pending.values()), timeout=0.5)
+        if hasattr(executor, "shutdown"):
+            executor.shutdown()
+    markdown, table = suite_tables(config.suite, results, [s.scene for s in scenes])
+    atomic_write_text(out_dir / "results.md", markdown)
+    atomic_write_text(out_dir / "results.json", json.dumps(table, indent=2) + "\n")
+    print(markdown)
+    print(f"Tables: {out_dir / 'results.md'}, {out_dir / 'results.json'}")
+    if failures:
+        raise BenchmarkError(f"{len(failures)} scene(s) failed: " + "; ".join(failures))
+    return table
+
+
+def _read_stage(folder: Path) -> Optional[str]:
+    try:
+        return json.loads((folder / STATUS_FILE).read_text(encoding="utf8"))["stage"]
+    except (OSError, json.JSONDecodeError, KeyError):
+        return None
+
+
+def _wait_any(futures, timeout: float) -> None:
+    """Block until one future finishes or `timeout` passes (concurrent.futures, or submitit jobs by polling)."""
+    import concurrent.futures
+
+    if all(isinstance(f, concurrent.futures.Future) for f in futures):
+        concurrent.futures.wait(futures, timeout=timeout, return_when=concurrent.futures.FIRST_COMPLETED)
+    else:
+        time.sleep(timeout * 10)  # submitit jobs: poll the scheduler every few seconds
+
+
+def entrypoint() -> None:
+    run_cli(run_benchmark, BenchmarkConfig)
+
+
+if __name__ == "__main__":
+    entrypoint()

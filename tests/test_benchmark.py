@@ -1,0 +1,93 @@
+"""The per-scene configs/ and `ilov3splat-benchmark --suite synthetic` end to end (two scenes in parallel)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from ilov3splat_ns.evaluation.scenes import REPO_CONFIGS_DIR, SceneConfigError, load_scene_config, load_suite
+from ilov3splat_ns.evaluation.tables import LERF_SCENES, PAPER_TABLE1, SCANNET_SCENES, selection_table
+
+
+def test_every_config_loads() -> None:
+    files = sorted(REPO_CONFIGS_DIR.rglob("*.yaml"))
+    assert len(files) == 15  # 4 LERF-OVS + 10 ScanNet + the synthetic demo
+    lerf, scannet, synthetic = (load_suite(s) for s in ("lerf-ovs", "scannet", "synthetic"))
+    assert sorted(s.scene for s in lerf) == sorted(LERF_SCENES)
+    assert [s.scene for s in scannet] == list(SCANNET_SCENES)
+    assert [s.scene for s in synthetic] == ["demo"] and synthetic[0].preprocess == "oracle"
+    for scene in lerf:
+        assert scene.dataparser == "colmap" and scene.labels == f"lerf_ovs/label/{scene.scene}"
+    for scene in scannet:
+        assert scene.dataparser == "scannet-data" and scene.data == f"scannet/scene{scene.scene}"
+        assert f"scene{scene.scene}_vh_clean_2.ply" in " ".join(scene.dataparser_args)
+        assert scene.exclude_classes == ["wall", "floor", "ceiling"]
+
+
+def test_bad_configs(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    cases = {"suite: lerf-ovs\nscene: x\ndata: y\nmin_cluster: 5\n": "unknown key 'min_cluster'",
+             "suite: lerf-ovs\nscene: x\n": "missing key 'data'",
+             "suite: kitti\nscene: x\ndata: y\n": "suite 'kitti' is not one of",
+             "suite: scannet\nscene: x\ndata: y\niterations: many\n": "iterations must be int",
+             "suite: synthetic\nscene: x\ndata: y\nsynthetic: {colour: red}\n": "synthetic.colour is no"}  # fmt: skip
+    for text, message in cases.items():
+        bad.write_text(text)
+        with pytest.raises(SceneConfigError, match=message):
+            load_scene_config(bad)
+
+
+def test_table_format_and_partial_mean() -> None:
+    markdown, table = selection_table({"figurines": {"selection_miou": 0.5, "selection_macc": 0.75},
+                                       "ramen": {"selection_miou": 0.25, "selection_macc": 0.5}})  # fmt: skip
+    lines = markdown.splitlines()
+    assert lines[0].startswith("| method | mIoU figurines | mIoU teatime | mIoU ramen | mIoU waldo_kitchen | mIoU mean")
+    assert (
+        lines[2] == "| LangSplat (paper) | 10.16 | 11.38 | 7.92 | 9.18 | 9.66 | 8.93 | 20.34 | 11.27 | 9.09 | 12.41 |"
+    )
+    assert (
+        lines[-1]
+        == "| Ilov3Splat (ours, this run) (2/4 scenes) | 50.00 | – | 25.00 | – | 37.50 | 75.00 | – | 50.00 | – | 62.50 |"
+    )
+    assert table["ours"]["miou"] == [50.0, None, 25.0, None, 37.5] and table["paper"] == PAPER_TABLE1
+
+
+@pytest.mark.slow
+def test_synthetic_suite_end_to_end(tmp_path: Path) -> None:
+    from ilov3splat_ns.evaluation.benchmark import BenchmarkConfig, run_benchmark
+
+    configs = tmp_path / "configs" / "synthetic"
+    configs.mkdir(parents=True)
+    flags = ('train_args: [--pipeline.model.warmup-length, "5", --pipeline.model.refine-every, "5", '
+             '--pipeline.model.semantic-start-step, "5", '
+             "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size, \"12\", "
+             "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size, \"12\"]\n")  # fmt: skip
+    for name, seed in (("tiny_a", 3), ("tiny_b", 4)):
+        (configs / f"{name}.yaml").write_text(
+            f"suite: synthetic\nscene: {name}\ndata: synthetic/{name}\npreprocess: oracle\niterations: 20\n"
+            f"min_cluster_size: 10\nsynthetic: {{seed: {seed}, num_views: 12, width: 48, height: 36}}\n" + flags
+        )
+    config = BenchmarkConfig(suite="synthetic", data_root=tmp_path / "data", output_dir=tmp_path / "out",
+                             configs_dir=tmp_path / "configs", jobs=2)  # fmt: skip
+    table = run_benchmark(config)
+    out = tmp_path / "out" / "synthetic"
+    markdown = (out / "results.md").read_text()
+    assert "## 3D object selection (Table 1 format; x 100)" in markdown and "| tiny_a | done |" in markdown
+    assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(table))
+    results = table["scenes"]
+    for name in ("tiny_a", "tiny_b"):
+        r = results[name]
+        assert r["status"] == "done" and 0.0 <= r["selection_miou"] <= 1.0 and r["instance_count"] >= 4
+        assert (tmp_path / "data" / "synthetic" / name / "ilov3splat_cache").is_dir()
+        assert set(r["timings_s"]) == {"preprocess", "train", "eval"}
+    # The two scenes trained at the same time (the local executor, --jobs 2): their train stages overlap.
+    spans = {name: results[name]["train_window"] for name in ("tiny_a", "tiny_b")}  # wall-clock [start, end]
+    assert spans["tiny_a"][0] < spans["tiny_b"][1] and spans["tiny_b"][0] < spans["tiny_a"][1]
+    # Resume: a second run redoes nothing; a missing scene is listed, not fatal.
+    (configs / "absent.yaml").write_text("suite: synthetic\nscene: absent\ndata: synthetic/absent\n"
+                                         "preprocess: foundation\n")  # fmt: skip
+    again = run_benchmark(config)
+    assert again["scenes"]["tiny_a"]["resumed"] and again["missing"] == ["absent"]
+    assert "Missing (not under --data-root): absent" in (out / "results.md").read_text()
