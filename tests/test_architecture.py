@@ -70,13 +70,14 @@ def test_messages_carry_no_source_paths() -> None:
     assert not hits, hits
 
 
-def test_only_the_demo_uses_the_synthetic_generator() -> None:
+def test_only_runners_use_the_synthetic_generator() -> None:
+    # Readers of ground truth use formats/ground_truth.py; only the demo and the benchmark runner generate scenes.
     users = sorted(
         str(path.relative_to(PACKAGE))
         for path in PACKAGE.rglob("*.py")
         if path.parent.name != "synthetic" and any(n.startswith("ilov3splat_ns.synthetic") for n in _imports(path))
     )
-    assert users == ["demo.py"], users
+    assert users == ["demo.py", "evaluation/benchmark.py", "evaluation/scenes.py"], users
 
 
 def test_every_console_script_goes_through_the_runner() -> None:
