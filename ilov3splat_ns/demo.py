@@ -26,13 +26,14 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
+from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import CacheError, SemanticCache
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
-from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
+from ilov3splat_ns.synthetic.scene import SCENE_MARKER, SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.utils.cli import run_cli
-from ilov3splat_ns.utils.io import atomic_write_text
+from ilov3splat_ns.utils.io import atomic_write_text, check_output_dir
 
 
 @dataclass
@@ -69,14 +70,32 @@ def _run(command: List[str], log_path: Path) -> float:
     return time.perf_counter() - start
 
 
+def _existing_scene_seed(scene_dir: Path) -> Optional[int]:
+    """The seed an earlier demo generated OUTPUT/scene with (None when there is no readable record)."""
+    try:
+        seed = json.loads((scene_dir / SCENE_MARKER).read_text(encoding="utf8"))["config"]["seed"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return int(seed) if isinstance(seed, int) else None
+
+
 def run_demo(config: DemoConfig) -> Dict:
+    if config.max_num_iterations < 1 or not 0 <= config.semantic_start_step < config.max_num_iterations:
+        raise Ilov3SplatError(f"--semantic-start-step {config.semantic_start_step} / --max-num-iterations "
+                              f"{config.max_num_iterations}: need 0 <= start < iterations")  # fmt: skip
     out = config.output_dir.resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_dir(out, expected_bytes=50 * 2**20)  # scene, run and renders: a few tens of MB
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     timings: Dict[str, float] = {}
 
     scene_dir = out / "scene"
+    seed = _existing_scene_seed(scene_dir)
+    if not config.overwrite and (scene_dir / "transforms.json").exists() and seed is not None and seed != config.seed:
+        # The existing scene and run were made with another seed: reporting the new one would be wrong.
+        raise Ilov3SplatError(f"--seed {config.seed}: {scene_dir} was generated with seed {seed} (and the run "
+                              f"trained on it); pass --overwrite to start over with seed {config.seed}, or another "
+                              f"--output-dir")  # fmt: skip
     if config.overwrite or not (scene_dir / "transforms.json").exists():
         start = time.perf_counter()
         generate_scene(SyntheticSceneConfig(seed=config.seed), scene_dir, overwrite=True)
@@ -86,7 +105,8 @@ def run_demo(config: DemoConfig) -> Dict:
         SemanticCache.open(scene_dir)
     except CacheError:
         start = time.perf_counter()
-        build_oracle_cache(OracleCacheConfig(data=scene_dir))  # synthetic supervision from the ground truth
+        # synthetic supervision from the ground truth
+        build_oracle_cache(OracleCacheConfig(data=scene_dir, overwrite=config.overwrite))
         timings["oracle_cache_s"] = time.perf_counter() - start
 
     run_dir = out / "runs" / "synthetic" / "ilov3splat" / "run"

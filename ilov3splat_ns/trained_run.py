@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from dataclasses import asdict
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
@@ -25,7 +26,13 @@ from torch import Tensor
 from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import SemanticsRecord
-from ilov3splat_ns.formats.instances import ClusteringFileError, InstanceLabels, load_clustering, save_clustering
+from ilov3splat_ns.formats.instances import (
+    ClusteringFileError,
+    CorruptClusteringError,
+    InstanceLabels,
+    load_clustering,
+    save_clustering,
+)
 
 METHOD_NAME = "ilov3splat"
 
@@ -202,12 +209,18 @@ class TrainedRun:
                 result = load_clustering(path, key, self.num_gaussians)
                 self._clusterings[key] = result
                 return result
+            except CorruptClusteringError as err:
+                print(f"notice: {err}", file=sys.stderr)  # a derived file: rebuilt, never a dead end
             except ClusteringFileError:
-                pass  # another checkpoint or setting, or unreadable: rebuilt below
+                pass  # another checkpoint or setting: rebuilt below
         result = cluster_instances(self.instance_features.cpu(), self.means.cpu(), self.opacities.cpu(), config)
         result.parameters, result.source = asdict(config), source
         if path is not None:
-            save_clustering(path, result, key)
+            try:
+                save_clustering(path, result, key)
+            except OSError as err:  # a read-only or full run folder still answers queries
+                print(f"notice: cannot save the clustering to {path} ({err.strerror or err}); it is kept in memory "
+                      f"for this command", file=sys.stderr)  # fmt: skip
         self._clusterings[key] = result
         return result
 
@@ -231,8 +244,14 @@ def _resolve_run_paths(config, config_path: Path):
     config.output_dir = output_dir
     datamanager = config.pipeline.datamanager
     data = datamanager.data if datamanager.data is not None else datamanager.dataparser.data
-    if data is not None and not Path(data).is_absolute() and not Path(data).exists():
-        training_dir = Path.cwd() if saved_output.is_absolute() else output_dir.parents[len(saved_output.parts) - 1]
-        if (training_dir / data).exists():
-            datamanager.data = datamanager.dataparser.data = training_dir / data
+    if data is not None and not Path(data).is_absolute():
+        # Where training ran: given by a relative output_dir; otherwise try the run's ancestors, then here.
+        candidates = [] if saved_output.is_absolute() else [output_dir.parents[len(saved_output.parts) - 1]]
+        candidates += [*config_path.resolve().parents, Path.cwd()]
+        found = next((folder / data for folder in candidates if (folder / data).exists()), None)
+        if found is None:
+            raise RunError(f"{config_path}: the run's data path '{data}' is relative and exists neither beside the "
+                           f"run nor here; run the command from the folder training ran in, or make 'data' "
+                           f"absolute in {config_path.name}")  # fmt: skip
+        datamanager.data = datamanager.dataparser.data = found.resolve()
     return config

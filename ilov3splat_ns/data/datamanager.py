@@ -32,6 +32,7 @@ from ilov3splat_ns.formats.cache import (
     ViewCache,
     build_command,
 )
+from ilov3splat_ns.data.scene_check import check_dataparser_scene
 from ilov3splat_ns.formats.langsplat import LANGSPLAT_DIR_NAME, LangSplatCache
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
 from ilov3splat_ns.data.targets import (
@@ -152,6 +153,10 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         local_rank: int = 0,
         **kwargs,
     ):
+        # Our users' scene mistakes (missing transforms.json or images, sizes, too few frames for the split) are
+        # one line each, checked before nerfstudio's dataparser turns them into tracebacks.
+        with nerfstudio_boundary():
+            self._scene_images = check_dataparser_scene(config.dataparser, config.data)
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
         with nerfstudio_boundary():
@@ -170,6 +175,9 @@ class Ilov3SplatDataManager(FullImageDatamanager):
                 raise
             CONSOLE.print(f"No semantic cache in {self.scene_dir} (require_semantics=False): training RGB only; "
                           f"build one with {build_command(self.scene_dir)}", style="bold yellow")
+        check_scene = getattr(self.semantic_source, "check_scene", None)
+        if check_scene is not None and getattr(self, "_scene_images", None):
+            check_scene(self._scene_images)  # a cache copied from another scene (or stale images) is refused
         if self.semantic_source is not None and self.semantic_source.synthetic:
             CONSOLE.print(f"Semantic cache {self.semantic_source.location} is SYNTHETIC (producer "
                           f"'{self.semantic_source.producer}', built from ground truth, not SAM/CLIP/DINO)",

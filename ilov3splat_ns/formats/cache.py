@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Protocol, Sequence, Tuple, Union, runtime_checkable
@@ -75,6 +76,45 @@ def build_command(scene_dir: Union[str, Path], producer: Optional[str] = None) -
     return f"`{PREPROCESS_COMMAND} --data {scene_dir}`"
 
 
+PRODUCER_COMMANDS = {"preprocess": f"{PREPROCESS_COMMAND} (SAM/CLIP/DINO)", "oracle": f"{ORACLE_COMMAND} (synthetic)"}
+
+
+def producer_description(producer: Optional[str]) -> str:
+    """How a producer is named in messages: its command."""
+    if producer is None:
+        return "an unknown producer"
+    return PRODUCER_COMMANDS.get(producer, f"producer '{producer}'")
+
+
+def image_fingerprint(path: Path) -> Optional[Dict[str, int]]:
+    """{"width", "height", "bytes"} of an image file, read from its header only (None when it cannot be read)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+        return {"width": int(width), "height": int(height), "bytes": int(Path(path).stat().st_size)}
+    except (OSError, UnidentifiedImageError, ValueError):
+        return None
+
+
+def scene_fingerprint(scene_dir: Path, images: Mapping[str, Path]) -> Dict[str, Dict[str, Any]]:
+    """What a cache records about the scene it was built for: per view stem, the image file (relative to the
+    scene), its pixel size and its byte size. Cheap (file headers and stat only); images that cannot be read are
+    left out."""
+    record: Dict[str, Dict[str, Any]] = {}
+    for stem, path in images.items():
+        fingerprint = image_fingerprint(Path(path))
+        if fingerprint is None:
+            continue
+        try:
+            name = str(Path(path).resolve().relative_to(Path(scene_dir).resolve()))
+        except ValueError:
+            name = str(path)
+        record[stem] = {"image": name, **fingerprint}
+    return record
+
+
 def grid_shape(height: int, width: int, long_side: int) -> Tuple[int, int]:
     """(rows, cols) of a grid with `long_side` cells along the image's longer side, the other in proportion, at
     most one per pixel: the pyramid's tile-centre grid and the oracle's DINO grid (every producer uses this rule)."""
@@ -85,6 +125,28 @@ def grid_shape(height: int, width: int, long_side: int) -> Tuple[int, int]:
         rows = min(long_side, height)
         cols = min(width, max(1, round(rows * width / height)))
     return rows, cols
+
+
+def expected_cache_bytes(
+    view_sizes: Iterable[Tuple[int, int]],
+    clip_dim: int,
+    dino_dim: int,
+    pyramid_scales: int = 0,
+    pyramid_grid_long_side: int = 32,
+    dino_long_side: int = 0,
+    masks_per_view: int = 64,
+) -> int:
+    """Rough size in bytes of a cache of views of (H, W): the up-front free-space check of the producers."""
+    total = 0
+    for height, width in view_sizes:
+        total += 2 * height * width + 2 * masks_per_view * clip_dim + 4096  # masks, clip rows, headers
+        if pyramid_scales:
+            gh, gw = grid_shape(height, width, pyramid_grid_long_side)
+            total += 2 * pyramid_scales * gh * gw * clip_dim
+        if dino_long_side:
+            h, w = grid_shape(height, width, dino_long_side)
+            total += 2 * h * w * dino_dim
+    return total
 
 
 def config_hash(config: Mapping[str, Any], depends_on: Optional[Mapping[str, str]] = None) -> str:
@@ -484,8 +546,39 @@ class SemanticCache:
         problem = _layout_problem(header, *expected)
         if problem:
             raise CacheError(f"{path}: {stage} of view '{stem}' {problem}; {fix}")
+        if header.dtype.kind == "f" and not _all_finite(memmap_npy(path, header)):
+            # NaN/Inf targets would silently train no language on those pixels; checked once per file.
+            raise CacheError(f"{path}: {stage} of view '{stem}' holds non-finite values (NaN or Inf); {fix}")
         self._headers[stage, stem] = header
         return header
+
+    def check_scene(self, images: Mapping[str, Path]) -> None:
+        """Refuse a cache built for other images (copied from another scene, or images replaced since).
+
+        Args:
+            images: view stem -> the scene's image file now (the original images, as in transforms.json).
+
+        Raises:
+            CacheError: an image's pixel size or byte size differs from what the producer recorded. Caches
+                written before the record existed are not checked.
+        """
+        record = self.manifest.get("scene")
+        if not isinstance(record, dict):
+            return
+        for stem, path in images.items():
+            built = record.get(stem)
+            if not isinstance(built, dict):
+                continue
+            now = image_fingerprint(Path(path))
+            if now is None:
+                continue
+            if any(now[k] != built.get(k) for k in ("width", "height", "bytes")):
+                raise CacheError(
+                    f"{self.root / MANIFEST_NAME}: built for other images (view '{stem}': {path} is "
+                    f"{now['width']}x{now['height']}, {now['bytes']} bytes; the cache was built from "
+                    f"{built.get('width')}x{built.get('height')}, {built.get('bytes')} bytes): copied from another "
+                    f"scene or the images changed; rebuild with {self.rebuild_command} --overwrite"
+                )
 
 
 def expected_stage_layout(
@@ -517,6 +610,13 @@ def _layout_problem(header: NpyHeader, shape: Sequence[Optional[int]], dtypes: S
     if any(s == 0 for s, e in zip(header.shape, shape) if e is None):
         return f"has an empty dimension (shape {list(header.shape)})"
     return ""
+
+
+def _all_finite(array: np.ndarray, chunk_bytes: int = 1 << 26) -> bool:
+    """np.isfinite(array).all() in bounded memory (memory-mapped files are paged in chunk by chunk)."""
+    flat = array.reshape(-1)
+    step = max(1, chunk_bytes // max(1, flat.itemsize))
+    return all(bool(np.isfinite(flat[i : i + step]).all()) for i in range(0, flat.shape[0], step))
 
 
 def _valid_pyramid_scales(scales: Sequence[float]) -> bool:
@@ -606,6 +706,10 @@ class CacheWriter:
         dino_dim: Dd of the dino features.
         cache_dir_name: folder name inside the scene.
         extra: producer information stored under "producer_info" in the manifest.
+        overwrite: replace a cache this writer would otherwise refuse to touch (another producer's, a finished
+            one of other settings or other images); the old producer's files are all removed.
+        scene_images: view stem -> image file; recorded in the manifest so that a cache copied to another scene
+            (or kept after the images changed) is refused by readers (`SemanticCache.check_scene`).
     """
 
     def __init__(
@@ -618,6 +722,8 @@ class CacheWriter:
         dino_dim: int = 16,
         cache_dir_name: str = DEFAULT_CACHE_DIR_NAME,
         extra: Optional[Mapping[str, Any]] = None,
+        overwrite: bool = False,
+        scene_images: Optional[Mapping[str, Path]] = None,
     ):
         self.scene_dir = Path(scene_dir)
         self.root = self.scene_dir / cache_dir_name
@@ -656,10 +762,11 @@ class CacheWriter:
             )
             self.stage_hashes[stage] = config_hash({"stage": stage, **dims, **config}, depends)
 
+        self.scene_record = scene_fingerprint(self.scene_dir, scene_images) if scene_images is not None else None
         manifest_path = self.root / MANIFEST_NAME
         self._previous_views: Dict[str, Any] = {}
+        previous = self._guard_existing(overwrite)
         if manifest_path.is_file():
-            previous = _read_stage_record(manifest_path) or {}
             if isinstance(previous.get("views"), dict):
                 self._previous_views = previous["views"]
             manifest_path.unlink()
@@ -670,6 +777,65 @@ class CacheWriter:
 
         self._mask_max: Dict[str, int] = {}
         self._view_extras: Dict[str, Dict[str, Any]] = {}
+
+    def _guard_existing(self, overwrite: bool) -> Dict[str, Any]:
+        """Never destroy another producer's data: refuse (without `overwrite`) a cache folder written by another
+        producer, or a finished cache whose stages these settings would discard or that was built for other images;
+        with `overwrite`, remove every file of the old cache that the new one does not keep. Returns the old
+        manifest ({} when none is readable)."""
+        root = self.root
+        if not root.exists():
+            return {}
+        if not root.is_dir():
+            raise CacheError(f"{root}: is a file, not a cache folder; move it away or choose another --cache-dir-name")
+        entries = [p for p in root.iterdir() if not p.name.startswith(".")]
+        foreign = [p.name for p in entries if p.name != MANIFEST_NAME and p.name not in STAGES]
+        if foreign:
+            raise CacheError(
+                f"{root}: holds files that are not a semantic cache (e.g. '{foreign[0]}'); choose another "
+                f"--cache-dir-name (nothing was changed)"
+            )
+        manifest_path = root / MANIFEST_NAME
+        previous = _read_stage_record(manifest_path) if manifest_path.is_file() else None
+        finished = isinstance(previous, dict)
+        records = {stage: _read_stage_record(root / stage / STAGE_RECORD_NAME) for stage in STAGES}
+        old_producer = previous.get("producer") if finished else None
+        if old_producer is None:
+            old_producer = next((r["producer"] for r in records.values() if r and isinstance(r.get("producer"), str)),
+                                None)  # fmt: skip
+        problem = None
+        replace_all = False
+        if old_producer is not None and old_producer != self.producer:
+            state = "a finished cache" if finished else "an unfinished cache"
+            problem = f"holds {state} of {producer_description(old_producer)}"
+            replace_all = True
+        elif finished:
+            old_scene = previous.get("scene")
+            if isinstance(old_scene, dict) and self.scene_record is not None and old_scene != self.scene_record:
+                problem = "holds a finished cache built for other images (another scene, or the images changed)"
+                replace_all = True
+            else:
+                discarded = [
+                    stage for stage, record in records.items()
+                    if record is not None and (stage not in self.stage_hashes
+                                               or record.get("config_hash") != self.stage_hashes[stage])
+                ]  # fmt: skip
+                if discarded:
+                    problem = (f"holds a finished cache of other settings (these settings would discard its "
+                               f"{', '.join(discarded)} files)")  # fmt: skip
+        if problem is not None and not overwrite:
+            raise CacheError(
+                f"{root}: {problem}; pass --overwrite to replace it, or --cache-dir-name NAME to write a new cache "
+                f"beside it (nothing was changed)"
+            )
+        if overwrite and replace_all:
+            for entry in entries:
+                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        elif overwrite:
+            for stage in STAGES:  # stages these settings no longer write are stale
+                if stage not in self.stage_configs and (root / stage).is_dir():
+                    shutil.rmtree(root / stage)
+        return previous if finished else {}
 
     def _prepare_stage_dir(self, stage: str) -> int:
         """Delete stale files of a stage and record its config; return how many finished views are kept."""
@@ -682,7 +848,12 @@ class CacheWriter:
         if record is None or record.get("config_hash") != self.stage_hashes[stage]:
             for path in stage_dir.glob("*.npy"):
                 path.unlink()
-            record = {"stage": stage, "config": self.stage_configs[stage], "config_hash": self.stage_hashes[stage]}
+            record = {
+                "stage": stage,
+                "producer": self.producer,
+                "config": self.stage_configs[stage],
+                "config_hash": self.stage_hashes[stage],
+            }
             atomic_write_text(record_path, json.dumps(record, indent=2, sort_keys=True, default=_json_default))
         return sum(1 for _ in stage_dir.glob("*.npy"))
 
@@ -824,6 +995,8 @@ class CacheWriter:
             "stages": stages,
             "views": views,
         }
+        if self.scene_record is not None:
+            manifest["scene"] = self.scene_record
         if self.extra:
             manifest["producer_info"] = self.extra
         atomic_write_text(

@@ -200,6 +200,14 @@ def _read_instances_json(path: Path) -> tuple:
         raise GroundTruthError(f"{path}: not valid JSON ({err})") from None
     if not isinstance(document, dict):
         raise GroundTruthError(f"{path}: top level must be an object with 'version', 'categories', 'instances'")
+    if "version" not in document and document and all(isinstance(v, str) for v in document.values()):
+        # The plain form {"<id>": "<category>"}: categories in order of first appearance by increasing id.
+        ordered = sorted(document.items(), key=lambda item: int(item[0]) if item[0].isdigit() else -1)
+        document = {
+            "version": GROUND_TRUTH_VERSION,
+            "categories": list(dict.fromkeys(category for _, category in ordered)),
+            "instances": {key: {"category": category} for key, category in ordered},
+        }
     if document.get("version") != GROUND_TRUTH_VERSION:
         raise GroundTruthError(
             f"{path}: unsupported version {document.get('version')!r}, expected {GROUND_TRUTH_VERSION}"
@@ -252,6 +260,20 @@ def _read_gt_points(path: Path, known_ids: set) -> tuple:
     if unknown:
         raise GroundTruthError(f"{path}: instance ids {unknown[:10]} are not in {INSTANCES_JSON}")
     return points, point_instance
+
+
+def load_gt_points(path: Path, instances_json: Path) -> tuple:
+    """Read and validate a gt_points.npz given outside a scene's layout (e.g. `--gt`): points float32 [N, 3],
+    instance int32 [N], every id listed in `instances_json` (an unlisted id would be scored as an extra instance).
+
+    Returns:
+        (points [N, 3] float32, instance [N] int32).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise GroundTruthFileNotFoundError(f"{path}: not found; pass a gt_points.npz (docs/ground_truth.md)")
+    _, instance_categories = _read_instances_json(Path(instances_json))
+    return _read_gt_points(path, set(instance_categories))
 
 
 def _frame_sizes(scene_dir: Path) -> Optional[Dict[str, tuple]]:

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional
@@ -32,6 +34,10 @@ _ARRAYS = ("labels", "semantic_labels", "instance_semantic", "counts", "centroid
 
 class ClusteringFileError(Ilov3SplatError):
     """A saved clustering is unreadable or belongs to something else."""
+
+
+class CorruptClusteringError(ClusteringFileError):
+    """A saved clustering cannot be read (truncated, damaged, another format): it is rebuilt with a notice."""
 
 
 @dataclass
@@ -106,14 +112,17 @@ def load_clustering(path: Path, key: Optional[str] = None, num_points: Optional[
             header = json.loads(str(data["header"]))
             arrays = {name: np.array(data[name]) for name in _ARRAYS}
             eps = np.array(data["spatial_eps"]) if "spatial_eps" in data.files else None
-    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as err:
-        raise ClusteringFileError(f"{path}: unreadable clustering ({type(err).__name__}); it is rebuilt") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+        # a truncated or damaged file (BadZipFile), an unreadable one, or one without the expected arrays
+        raise CorruptClusteringError(f"{path}: unreadable clustering ({type(err).__name__}); it is rebuilt") from None
+    if not isinstance(header, dict):
+        raise CorruptClusteringError(f"{path}: unreadable clustering (bad header); it is rebuilt")
     if header.get("format") != CLUSTERING_FORMAT or header.get("version") != CLUSTERING_VERSION:
-        raise ClusteringFileError(f"{path}: not a version-{CLUSTERING_VERSION} clustering; it is rebuilt")
+        raise CorruptClusteringError(f"{path}: not a version-{CLUSTERING_VERSION} clustering; it is rebuilt")
     if key is not None and header.get("key") != key:
         raise ClusteringFileError(f"{path}: computed from another checkpoint or settings; it is rebuilt")
     if num_points is not None and arrays["labels"].shape != (num_points,):
-        raise ClusteringFileError(f"{path}: {arrays['labels'].shape[0]} labels for {num_points} Gaussians; rebuilt")
+        raise CorruptClusteringError(f"{path}: {arrays['labels'].shape[0]} labels for {num_points} Gaussians; rebuilt")
     return InstanceLabels(
         **{name: torch.from_numpy(value) for name, value in arrays.items()},
         spatial_eps=None if eps is None else torch.from_numpy(eps), backend=str(header.get("backend", "")),

@@ -29,7 +29,9 @@ from ilov3splat_ns.formats.cache import (
     CacheWriter,
     SemanticCache,
     check_stem,
+    expected_cache_bytes,
     grid_shape,
+    image_fingerprint,
     transforms_frame_paths,
 )
 from ilov3splat_ns.preprocess.clip_embeddings import (
@@ -57,7 +59,8 @@ from ilov3splat_ns.preprocess.models import (
     sam_weights_name,
 )
 from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, generate_id_map, make_mask_generator
-from ilov3splat_ns.utils.cli import one_line_errors
+from ilov3splat_ns.utils.cli import check_finite_options, one_line_errors
+from ilov3splat_ns.utils.io import check_output_dir
 
 PRODUCER = "preprocess"
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -91,6 +94,9 @@ class PreprocessConfig:
     """FOR TESTS/TIMING ONLY: randomly initialised models (seeded by --seed); the cache is labelled and meaningless."""
     seed: int = 0
     """Seed of --random-weights."""
+    overwrite: bool = False
+    """Replace a cache folder that holds another producer's cache, or a finished cache of other settings or images
+    (without it such a cache is kept and the run stops with one line)."""
 
     sam_model_type: str = "vit_h"
     """SAM image encoder: vit_h, vit_l, vit_b or mobile_sam (needs the mobile_sam package)."""
@@ -213,6 +219,13 @@ def validate_config(config: PreprocessConfig) -> None:
     def need(condition: bool, flag: str, rule: str) -> None:
         if not condition:
             raise PreprocessError(f"{flag} {getattr(config, flag[2:].replace('-', '_'))!r}: {rule}")
+
+    check_finite_options(config)
+    for flag in ("--sam-pred-iou-thresh", "--sam-stability-score-thresh", "--sam-box-nms-thresh",
+                 "--sam-crop-nms-thresh", "--mask-nms-iou-thresh", "--mask-nms-inner-thresh"):  # fmt: skip
+        need(0.0 <= getattr(config, flag[2:].replace("-", "_")) <= 1.0, flag, "must be in [0, 1]")
+    need(config.sam_min_mask_region_area >= 0, "--sam-min-mask-region-area", "must be >= 0")
+    need(config.mask_min_visible_pixels >= 0, "--mask-min-visible-pixels", "must be >= 0")
 
     need(config.max_height >= 8, "--max-height", "must be at least 8")
     need(config.sam_points_per_side >= 1, "--sam-points-per-side", "must be at least 1")
@@ -521,6 +534,13 @@ def preprocess_scene(
         extra["note"] = RANDOM_WEIGHTS_NOTE
     # The text tower that matches these image embeddings, recorded for the model, queries and evaluation.
     text_encoder = clip_text_encoder_spec(config.clip_model, config.clip_pretrained, config.random_weights, config.seed)
+    # Before any model loads: the cache folder must be writable with room for the whole cache.
+    sizes = [(f["height"], f["width"]) for f in map(image_fingerprint, (p for _, p in views)) if f is not None]
+    sizes = [(min(h, config.max_height), w if h <= config.max_height else int(w * config.max_height / h))
+             for h, w in sizes]  # fmt: skip
+    expected = expected_cache_bytes(sizes, text_encoder.dim, config.dino_dim, config.pyramid_num_scales * config.pyramid,
+                                    config.pyramid_grid_long_side, 64 if config.dino else 0)  # fmt: skip
+    check_output_dir(scene_dir / config.cache_dir_name, expected, create=False)
     writer = CacheWriter(
         scene_dir,
         PRODUCER,
@@ -530,6 +550,8 @@ def preprocess_scene(
         dino_dim=config.dino_dim,
         cache_dir_name=config.cache_dir_name,
         extra=extra,
+        overwrite=config.overwrite,
+        scene_images=dict(views),
     )
     seconds: Dict[str, float] = {}
     warned: List[str] = []

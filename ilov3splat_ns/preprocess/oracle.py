@@ -13,6 +13,7 @@ embedding, so text queries can be answered exactly; the cache is marked `"produc
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Mapping, Sequence, Tuple
@@ -26,11 +27,13 @@ from ilov3splat_ns.formats.cache import (
     CacheError,
     CacheWriter,
     SemanticCache,
+    expected_cache_bytes,
     grid_shape,
     transforms_frame_paths,
 )
 from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.utils.cli import run_cli
+from ilov3splat_ns.utils.io import check_output_dir
 
 ORACLE_PRODUCER = "oracle"
 BACKGROUND_CATEGORY = "background"
@@ -67,6 +70,9 @@ class OracleCacheConfig:
     """Cells of the low-resolution DINO map along the image's longer side."""
     dino_position_weight: float = 0.1
     """Scale of the linear position code added to the per-instance DINO vectors."""
+    overwrite: bool = False
+    """Replace a cache folder that holds another producer's cache (e.g. ilov3splat-preprocess's SAM/CLIP/DINO
+    files), or a finished cache of other settings or images; without it such a cache is kept and nothing runs."""
     background_mask: bool = True
     """Give the visible background (id 0 where depth > 0: the table) a mask and a "background" embedding, as
     SAM and CLIP would; off: background pixels get no mask and no language target."""
@@ -204,6 +210,12 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
     scene_dir = Path(config.data)
     if config.clip_dim < 2 or config.dino_dim < 1:
         raise CacheError(f"--clip-dim must be >= 2 and --dino-dim >= 1, got {config.clip_dim}, {config.dino_dim}")
+    if config.pyramid and (config.pyramid_grid_long_side < 1 or not config.pyramid_scales):
+        raise CacheError("--pyramid-grid-long-side must be >= 1 and --pyramid-scales non-empty (or --no-pyramid)")
+    if config.dino and config.dino_long_side < 1:
+        raise CacheError(f"--dino-long-side {config.dino_long_side}: must be >= 1 (or --no-dino)")
+    if not math.isfinite(config.dino_position_weight) or config.dino_position_weight < 0:
+        raise CacheError(f"--dino-position-weight {config.dino_position_weight}: must be a finite number >= 0")
     gt = load_ground_truth(scene_dir, require_points=False, require_instance_maps=True, check_maps=False)
     stems = _scene_stems(scene_dir, gt.instance_map_paths)
     instance_categories = dict(gt.instance_categories)
@@ -232,6 +244,14 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
     text_encoder = TextEncoderSpec(
         "oracle", config.clip_dim, ORACLE_SCHEME, seed=config.seed, categories=tuple(categories)
     )
+    frame_paths = transforms_frame_paths(scene_dir)
+    scene_images = {p.stem: p for p in frame_paths} if frame_paths is not None else None
+    # Before any view is computed: the cache folder must be writable with room for the whole cache.
+    sizes = [gt.instance_map(stem).shape for stem in stems[:1]] * len(stems)
+    expected = expected_cache_bytes(sizes, config.clip_dim, config.dino_dim, len(config.pyramid_scales) * config.pyramid,
+                                    config.pyramid_grid_long_side, config.dino_long_side if config.dino else 0,
+                                    masks_per_view=len(instance_categories))  # fmt: skip
+    check_output_dir(scene_dir / config.cache_dir_name, expected, create=False)
     writer = CacheWriter(
         scene_dir,
         ORACLE_PRODUCER,
@@ -244,6 +264,8 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
             "note": SYNTHETIC_NOTE,
             "instance_categories": {str(k): v for k, v in sorted(gt.instance_categories.items())},
         },
+        overwrite=config.overwrite,
+        scene_images=scene_images,
     )
     for stem in stems:
         instance_map = gt.instance_map(stem)

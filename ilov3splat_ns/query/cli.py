@@ -24,7 +24,7 @@ import torch
 import tyro
 
 from ilov3splat_ns.encoders.base import TextEncoder
-from ilov3splat_ns.formats.ground_truth import load_ground_truth
+from ilov3splat_ns.formats.ground_truth import INSTANCES_JSON, load_ground_truth, load_gt_points
 from ilov3splat_ns.query.clustering import ClusteringConfig
 from ilov3splat_ns.query.scene_query import (
     DEFAULT_MIN_SCORE,
@@ -37,6 +37,7 @@ from ilov3splat_ns.query.scene_query import (
 )
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
+from ilov3splat_ns.utils.io import check_output_dir
 
 
 @dataclass
@@ -107,8 +108,10 @@ def run_query(config: QueryConfig) -> Dict:
                          '--load-config RUN/config.yml "red toy chair"')  # fmt: skip
     _check_threshold("--threshold", config.threshold, 0.0, 1.0)
     _check_threshold("--min-score", config.min_score, 0.0, 1.0)
-    run = TrainedRun.load(config.load_config)
     out = config.output_dir or config.load_config.parent / "queries"
+    if config.load_config.is_file():
+        check_output_dir(out)  # a file, read-only or full output folder stops here, before loading and clustering
+    run = TrainedRun.load(config.load_config)
     start = time.perf_counter()
     instances = run.clustering(config.clustering)
     cluster_s = time.perf_counter() - start
@@ -134,7 +137,10 @@ def run_query(config: QueryConfig) -> Dict:
         summary["queries"].append(entry)
         found = ", ".join(f"#{i['id']} ({i['num_gaussians']} Gaussians, score {i['score']:.3f})"
                           for i in entry["instances"])  # fmt: skip
-        print(f"{result.text!r}: " + (f"{len(entry['instances'])} instance(s): {found}" if found else "no match"))
+        answer = f"{len(entry['instances'])} instance(s): {found}" if found else "no match"
+        if instances.num_instances == 0:
+            answer = "no instances (the clustering found none; train longer or lower --clustering.min-cluster-size)"
+        print(f"{result.text!r}: {answer}")
     write_json(out / "summary.json", summary)
     print(f"Summary: {out / 'summary.json'}")
     return summary
@@ -165,15 +171,22 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
     from ilov3splat_ns.query.metrics import instance_segmentation_scores, labels_at_points, map_gt_points_to_gaussians
     from ilov3splat_ns.utils.io import atomic_open
 
+    _check_threshold("--iou-threshold", config.iou_threshold, 0.0, 1.0)
+    output_path = config.output_path or config.load_config.parent / "eval_instances.json"
+    if config.gt is not None and not config.gt.is_file():
+        raise QueryError(f"--gt {config.gt}: no such file; pass a gt_points.npz (docs/ground_truth.md)")
+    if config.load_config.is_file():
+        check_output_dir(output_path.parent)
+        if config.write_renders:
+            check_output_dir(config.load_config.parent / "instances")
     run = TrainedRun.load(config.load_config)
     gt_path = config.gt or run.scene_dir / "gt_points.npz"
     if not gt_path.is_file():
         raise QueryError(f"--gt {gt_path}: no such file; pass a gt_points.npz (docs/ground_truth.md)")
-    try:
-        with np.load(gt_path, allow_pickle=False) as gt:
-            points, instance = gt["points"], gt["instance"]
-    except (OSError, ValueError, KeyError) as err:
-        raise QueryError(f"--gt {gt_path}: not a gt_points.npz with 'points' and 'instance' ({err})") from None
+    # The one validated loader: an id that instances.json does not list would be scored as an extra instance.
+    instances_json = gt_path.parent / INSTANCES_JSON
+    points, instance = load_gt_points(gt_path, instances_json if instances_json.is_file() else run.scene_dir /
+                                      INSTANCES_JSON)  # fmt: skip
     labels = run.clustering(config.clustering).labels.numpy()
     nearest = map_gt_points_to_gaussians(points, run.gaussians_in_scene_frame())
     scores = instance_segmentation_scores(labels_at_points(labels, nearest), instance, config.iou_threshold)
@@ -181,7 +194,7 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
                "iou_threshold": config.iou_threshold, "num_instances": int(labels.max() + 1),
                "per_instance": {int(g): {"iou": float(i), "matched": int(m)}
                                 for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip
-    write_json(config.output_path or config.load_config.parent / "eval_instances.json", results)
+    write_json(output_path, results)
     if config.write_renders:
         for stem, image in render_instances(run, labels).items():
             with atomic_open(config.load_config.parent / "instances" / f"{stem}.png") as f:
@@ -212,6 +225,9 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     from ilov3splat_ns.query.metrics import mask_iou, selection_scores
 
     _check_threshold("--threshold", config.threshold, 0.0, 1.0)
+    output_path = config.output_path or config.load_config.parent / "eval_selection.json"
+    if config.load_config.is_file():
+        check_output_dir(output_path.parent)
     run = TrainedRun.load(config.load_config)
     gt = load_ground_truth(run.scene_dir, require_points=False)
     categories = list(gt.categories)
@@ -235,7 +251,7 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     per_category = {c: float(np.mean([p["iou"] for p in pairs if p["category"] == c] or [0.0])) for c in categories}
     output = {"config": str(config.load_config), "miou": scores.miou, "macc": scores.macc, "pairs": pairs,
               "per_category": per_category}  # fmt: skip
-    write_json(config.output_path or config.load_config.parent / "eval_selection.json", output)
+    write_json(output_path, output)
     print(f"text selection: mIoU {scores.miou:.4f}, mAcc@0.25 {scores.macc:.4f} over {scores.count} "
           f"(view, category) pairs; " + ", ".join(f"{c} {v:.3f}" for c, v in per_category.items()))  # fmt: skip
     return output

@@ -73,6 +73,14 @@ class QueryResult:
         }
 
 
+def empty_selection(num_gaussians: int) -> Selection:
+    """The answer when the clustering found no instance: nothing kept, nothing scored."""
+    none = torch.zeros(0, dtype=torch.bool)
+    return Selection(instances=[], mask=torch.zeros(num_gaussians, dtype=torch.bool),
+                     cluster_ids=torch.zeros(0, dtype=torch.long), cluster_scores=torch.zeros(0), kept=none,
+                     dropped_by_negative=none)  # fmt: skip
+
+
 @torch.no_grad()
 def answer_queries(
     run: TrainedRun,
@@ -107,6 +115,9 @@ def answer_queries(
     encoder = text_encoder if text_encoder is not None else run.text_encoder()
     device = run.device
     instances = run.clustering(clustering)
+    if instances.num_instances == 0:
+        # Nothing to score: every query is answered "no instances" (the CLI says so and exits 0).
+        return [QueryResult(text, 0.0, empty_selection(run.num_gaussians)) for text in texts]
     labels = instances.labels.to(device)
     positives = encoder.encode_text(texts).to(device)
     canonical = encoder.encode_text(list(CANONICAL_NEGATIVES)).to(device)

@@ -8,7 +8,9 @@ Set ILOV3SPLAT_TRACEBACK=1 to see the traceback instead. Other exceptions are bu
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
+import math
 import os
 import sys
 from typing import Any, Callable, Iterator, Optional, Sequence, Tuple, Type, TypeVar
@@ -36,8 +38,25 @@ def os_error_message(err: OSError) -> str:
     """One line for an OSError: the path, the errno's meaning and the fix."""
     path = err.filename if err.filename is not None else "(no path)"
     hint = _OS_HINTS.get(err.errno or -1, "check the path")
-    reason = err.strerror or type(err).__name__
+    reason = (err.strerror or type(err).__name__).replace("\n", " ")
     return f"{path}: {reason}: {hint}"
+
+
+def check_finite_options(config: Any, prefix: str = "--") -> None:
+    """Every float option of a config dataclass (nested ones too) must be a finite number: `--threshold nan`
+    would otherwise compare false everywhere and silently match nothing. Raises Ilov3SplatError naming the flag."""
+    if not dataclasses.is_dataclass(config):
+        return
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name, None)
+        flag = prefix + field.name.replace("_", "-")
+        if dataclasses.is_dataclass(value):
+            check_finite_options(value, flag + ".")
+            continue
+        values = value if isinstance(value, (tuple, list)) else (value,)
+        for item in values:
+            if isinstance(item, float) and not math.isfinite(item):
+                raise Ilov3SplatError(f"{flag} {value}: must be a finite number")
 
 
 def user_error_message(err: BaseException) -> Optional[str]:
@@ -73,6 +92,7 @@ def run_cli(
 
     config = tyro.cli(config_type, args=args, config=tyro_config or None)
     with one_line_errors():
+        check_finite_options(config)
         main(config)
 
 
