@@ -138,7 +138,10 @@ def test_resume_keeps_finished_views_and_invalidates_changed_stages(cache_scene)
     writer.finalize()
     # Changing the masks config makes masks and clip (indexed by mask id) stale; pyramid and dino stay.
     changed = dict(STAGE_CONFIGS, masks={"model": "sam-other"})
-    writer = CacheWriter(scene, "preprocess", changed, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
+    # A finished cache is never discarded by accident: other settings need overwrite (--overwrite).
+    with pytest.raises(CacheError, match="other settings .*discard its masks, clip files"):
+        CacheWriter(scene, "preprocess", changed, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
+    writer = CacheWriter(scene, "preprocess", changed, TextEncoderSpec("clip", 8, "test"), dino_dim=4, overwrite=True)
     assert not writer.has_view("masks", "frame_00000") and not writer.has_view("clip", "frame_00000")
     assert writer.has_view("pyramid", "frame_00000") and writer.has_view("dino", "frame_00000")
     assert not list((root / "clip").glob("*.npy"))

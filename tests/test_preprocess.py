@@ -229,7 +229,7 @@ def test_changed_clip_setting_recomputes_clip_and_pyramid_only(built, scene):
     shutil.copytree(built[0] / "ilov3splat_cache", scene / "ilov3splat_cache")
     root = scene / "ilov3splat_cache"
     before = {s: {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (root / s).glob("*.npy")} for s in STAGES}
-    report = preprocess_scene(tiny_config(scene, clip_background="grey"))
+    report = preprocess_scene(tiny_config(scene, clip_background="grey", overwrite=True))
     assert report.computed == {"masks": 0, "clip": 10, "pyramid": 10, "dino": 0}
     assert report.models_loaded == ["clip"]  # SAM and DINO were never built
     after = {s: {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (root / s).glob("*.npy")} for s in STAGES}
@@ -239,7 +239,7 @@ def test_changed_clip_setting_recomputes_clip_and_pyramid_only(built, scene):
             after[stage][n][1] != before[stage][n][1] for n in before[stage] if np.load(root / stage / n).size > 0
         )
     # and a DINO setting recomputes dino only
-    report = preprocess_scene(tiny_config(scene, clip_background="grey", dino_short_side=84))
+    report = preprocess_scene(tiny_config(scene, clip_background="grey", dino_short_side=84, overwrite=True))
     assert report.computed == {"masks": 0, "clip": 0, "pyramid": 0, "dino": 10} and report.models_loaded == ["dino"]
     assert SemanticCache.open(scene).view("frame_00000").dino.shape == (6, 8, 16)  # 48 -> 84 px = 6 patches
 

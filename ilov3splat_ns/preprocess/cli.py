@@ -221,8 +221,8 @@ def validate_config(config: PreprocessConfig) -> None:
             raise PreprocessError(f"{flag} {getattr(config, flag[2:].replace('-', '_'))!r}: {rule}")
 
     check_finite_options(config)
-    for flag in ("--sam-pred-iou-thresh", "--sam-stability-score-thresh", "--sam-box-nms-thresh",
-                 "--sam-crop-nms-thresh", "--mask-nms-iou-thresh", "--mask-nms-inner-thresh"):  # fmt: skip
+    # IoU thresholds of the duplicate removals (score filters may lie outside [0, 1]: they then keep all or none)
+    for flag in ("--sam-box-nms-thresh", "--sam-crop-nms-thresh", "--mask-nms-iou-thresh", "--mask-nms-inner-thresh"):
         need(0.0 <= getattr(config, flag[2:].replace("-", "_")) <= 1.0, flag, "must be in [0, 1]")
     need(config.sam_min_mask_region_area >= 0, "--sam-min-mask-region-area", "must be >= 0")
     need(config.mask_min_visible_pixels >= 0, "--mask-min-visible-pixels", "must be >= 0")

@@ -218,6 +218,8 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
         raise CacheError(f"--dino-position-weight {config.dino_position_weight}: must be a finite number >= 0")
     gt = load_ground_truth(scene_dir, require_points=False, require_instance_maps=True, check_maps=False)
     stems = _scene_stems(scene_dir, gt.instance_map_paths)
+    # Every map is checked (ids, sizes) before the writer touches the cache: a bad map leaves the old cache whole.
+    load_ground_truth(scene_dir, require_points=False, require_instance_maps=True, check_maps=True)
     instance_categories = dict(gt.instance_categories)
     background_id = max(instance_categories, default=0) + 1
     if config.background_mask:

@@ -1,0 +1,769 @@
+"""Reliability suite (issue 12): bad data and faults, as a hostile but realistic user meets them.
+
+Every case runs a console script's entry point in-process (two ns-train subprocesses in all: the trained run and
+one scene check) and asserts the exit code, that a failure is ONE line `error: ...` naming the file or flag with
+no traceback, and that no good file changed (SHA-256 of every file before and after). Scenes are 12 views of
+32x24 with a 16-d oracle cache; operating-system faults (read-only mount, full disk, permission denied) are
+injected where the tests run as root, which no permission bit stops.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections import namedtuple
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Callable, Dict, Sequence, Tuple
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import ilov3splat_ns.utils.io as io_module
+from ilov3splat_ns.formats.cache import SemanticCache
+from ilov3splat_ns.formats.ground_truth import load_ground_truth, save_gt_points
+from ilov3splat_ns.formats.instances import load_clustering
+from ilov3splat_ns.preprocess import oracle as oracle_module
+from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+from ilov3splat_ns.query import cli as query_cli
+from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
+from ilov3splat_ns.trained_run import TrainedRun
+from ilov3splat_ns.utils.cli import one_line_errors
+from ilov3splat_ns.utils.io import atomic_write_text
+
+ORACLE_FLAGS = ["--clip-dim", "16", "--dino-dim", "4", "--pyramid-scales", "0.1", "0.3"]
+ORACLE_FLAGS += ["--pyramid-grid-long-side", "8", "--dino-long-side", "8"]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Helpers
+
+
+def tree_hashes(*folders: Path) -> Dict[str, str]:
+    """SHA-256 of every file under the folders (what "nothing good was changed" compares)."""
+    hashes = {}
+    for folder in folders:
+        for path in sorted(Path(folder).rglob("*")):
+            if path.is_file():
+                hashes[str(path)] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return hashes
+
+
+def call(entry: Callable[[], None], argv: Sequence[str], monkeypatch, capsys) -> Tuple[int, str, str]:
+    """Run a console script's entry point in-process with argv; (exit code, stdout, stderr)."""
+    monkeypatch.setattr(sys, "argv", ["prog", *map(str, argv)])
+    code = 0
+    try:
+        entry()
+    except SystemExit as exit_:
+        code = exit_.code if isinstance(exit_.code, int) else 1
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def call_guarded(function: Callable[[], object], capsys) -> Tuple[int, str]:
+    """Run code that nerfstudio's CLIs call (data manager setup) inside the same boundary; (exit code, stderr)."""
+    code = 0
+    try:
+        with one_line_errors():
+            function()
+    except SystemExit as exit_:
+        code = int(exit_.code)
+    return code, capsys.readouterr().err
+
+
+def assert_one_line_error(code: int, err: str, *names: str) -> str:
+    """Exit 2, no traceback, exactly one `error:` line, naming every given file or flag."""
+    assert code == 2, err
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1, err
+    for name in names:
+        assert str(name) in errors[0], errors[0]
+    return errors[0]
+
+
+def oracle(scene: Path, monkeypatch, capsys, *extra: str) -> Tuple[int, str, str]:
+    return call(oracle_module.entrypoint, ["--data", str(scene), *ORACLE_FLAGS, *extra], monkeypatch, capsys)
+
+
+def failing_writes(monkeypatch, folder: Path, error: int) -> None:
+    """Every atomic write (and the up-front write check) under `folder` fails with `error` (as on a read-only
+    mount, a full disk or a folder without write permission)."""
+    real = tempfile.mkstemp
+    folder = Path(folder).resolve()
+
+    def mkstemp(*args, dir=None, **kwargs):
+        if dir is not None and Path(dir).resolve().is_relative_to(folder):
+            raise OSError(error, os.strerror(error), str(dir))
+        return real(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(io_module.tempfile, "mkstemp", mkstemp)
+
+
+def make_scene(root: Path, seed: int = 3, num_views: int = 12) -> Path:
+    return generate_scene(SyntheticSceneConfig(seed=seed, num_views=num_views, width=32, height=24), root)
+
+
+def small_oracle(scene: Path, **overrides) -> SemanticCache:
+    settings = dict(clip_dim=16, dino_dim=4, pyramid_scales=(0.1, 0.3), pyramid_grid_long_side=8, dino_long_side=8)
+    settings.update(overrides)
+    return build_oracle_cache(OracleCacheConfig(data=scene, **settings))
+
+
+@pytest.fixture(scope="module")
+def base_scene(tmp_path_factory) -> Path:
+    """12-view 32x24 scene with a small oracle cache (never modified: tests copy it)."""
+    scene = make_scene(tmp_path_factory.mktemp("reliability") / "scene")
+    small_oracle(scene)
+    return scene
+
+
+@pytest.fixture
+def scene(base_scene, tmp_path) -> Path:
+    return Path(shutil.copytree(base_scene, tmp_path / "scene"))
+
+
+@pytest.fixture(scope="module")
+def preprocessed(base_scene, tmp_path_factory) -> Path:
+    """The scene with an ilov3splat-preprocess cache (tiny random-weight models) instead of the oracle's."""
+    from test_preprocess import tiny_config
+
+    from ilov3splat_ns.preprocess.cli import preprocess_scene
+
+    scene = Path(shutil.copytree(base_scene, tmp_path_factory.mktemp("pre") / "scene"))
+    shutil.rmtree(scene / "ilov3splat_cache")
+    preprocess_scene(tiny_config(scene, pyramid_num_scales=2, dino_pca_views=3))
+    return scene
+
+
+def datamanager(scene: Path):
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+    from ilov3splat_ns.data.datamanager import Ilov3SplatDataManagerConfig
+
+    config = Ilov3SplatDataManagerConfig(
+        dataparser=NerfstudioDataParserConfig(data=scene, downscale_factor=1), cache_images="gpu"
+    )
+    return config.setup(device="cpu", test_mode="val")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 1. Producers never destroy another producer's data
+
+
+def test_oracle_refuses_a_preprocess_cache(preprocessed, monkeypatch, capsys):
+    before = tree_hashes(preprocessed)
+    code, _, err = oracle(preprocessed, monkeypatch, capsys)
+    line = assert_one_line_error(code, err, preprocessed / "ilov3splat_cache", "ilov3splat-preprocess", "--overwrite")
+    assert "--cache-dir-name" in line
+    assert tree_hashes(preprocessed) == before
+
+
+def test_oracle_overwrite_replaces_every_preprocess_file(preprocessed, tmp_path, monkeypatch, capsys):
+    scene = Path(shutil.copytree(preprocessed, tmp_path / "scene"))
+    old = {p.relative_to(scene) for p in (scene / "ilov3splat_cache").rglob("*") if p.is_file()}
+    assert any(p.name == "_pca.npz" for p in old)
+    code, out, err = oracle(scene, monkeypatch, capsys, "--overwrite", "--no-dino")
+    assert code == 0, err
+    cache = SemanticCache.open(scene)
+    assert cache.producer == "oracle" and set(cache.stages) == {"masks", "clip", "pyramid"}
+    assert not (scene / "ilov3splat_cache" / "dino").exists()  # the old producer's stage is gone, PCA included
+    for record in (scene / "ilov3splat_cache").glob("*/_stage.json"):
+        assert json.loads(record.read_text())["producer"] == "oracle"
+
+
+def test_preprocess_refuses_an_oracle_cache(scene, monkeypatch, capsys):
+    from test_preprocess import tiny_config
+
+    from ilov3splat_ns.preprocess.cli import preprocess_scene
+
+    before = tree_hashes(scene)
+    code, err = call_guarded(lambda: preprocess_scene(tiny_config(scene)), capsys)
+    assert_one_line_error(code, err, scene / "ilov3splat_cache", "ilov3splat-oracle-cache", "--overwrite")
+    assert tree_hashes(scene) == before
+
+
+def test_oracle_refuses_an_unfinished_preprocess_cache(preprocessed, tmp_path, monkeypatch, capsys):
+    scene = Path(shutil.copytree(preprocessed, tmp_path / "scene"))
+    (scene / "ilov3splat_cache" / "manifest.json").unlink()  # an interrupted build: hours of SAM kept on disk
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys)
+    line = assert_one_line_error(code, err, "unfinished cache", "ilov3splat-preprocess")
+    assert "--overwrite" in line and tree_hashes(scene) == before
+
+
+def test_finished_cache_of_other_settings_is_kept(scene, monkeypatch, capsys):
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys, "--seed", "5")
+    line = assert_one_line_error(code, err, scene / "ilov3splat_cache", "other settings", "--overwrite")
+    assert "clip" in line
+    assert tree_hashes(scene) == before
+
+
+def test_overwrite_with_fewer_stages_removes_the_stale_stage(scene, monkeypatch, capsys):
+    code, _, err = oracle(scene, monkeypatch, capsys, "--seed", "5", "--no-pyramid", "--overwrite")
+    assert code == 0, err
+    assert not (scene / "ilov3splat_cache" / "pyramid").exists()
+    assert SemanticCache.open(scene).text_encoder.seed == 5
+
+
+def test_same_settings_rerun_changes_nothing(scene, monkeypatch, capsys):
+    before = tree_hashes(scene / "ilov3splat_cache")
+    code, out, err = oracle(scene, monkeypatch, capsys)
+    assert code == 0, err
+    assert tree_hashes(scene / "ilov3splat_cache") == before  # same inputs, same bytes
+
+
+def test_cache_dir_that_is_not_a_cache_is_never_touched(scene, monkeypatch, capsys):
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys, "--cache-dir-name", "images", "--overwrite")
+    assert_one_line_error(code, err, scene / "images", "not a semantic cache", "--cache-dir-name")
+    assert tree_hashes(scene) == before
+
+
+def test_cache_dir_that_is_a_file(scene, monkeypatch, capsys):
+    (scene / "ilov3splat_cache_file").write_text("x")
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys, "--cache-dir-name", "ilov3splat_cache_file")
+    assert_one_line_error(code, err, scene / "ilov3splat_cache_file")
+    assert tree_hashes(scene) == before
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 2. Values checked, not only headers
+
+
+def _poison(path: Path, value: float) -> None:
+    array = np.load(path)
+    array.reshape(-1)[0] = value
+    np.save(path, array)
+
+
+@pytest.mark.parametrize(("stage", "value"), [("clip", np.nan), ("pyramid", np.inf), ("dino", -np.inf)])
+def test_non_finite_cache_values_are_refused(scene, stage, value, capsys):
+    path = scene / "ilov3splat_cache" / stage / "frame_00004.npy"
+    _poison(path, value)
+    before = tree_hashes(scene)
+    code, err = call_guarded(lambda: datamanager(scene), capsys)
+    assert_one_line_error(code, err, path, "frame_00004", "non-finite", "ilov3splat-oracle-cache")
+    assert tree_hashes(scene) == before
+
+
+def test_cache_copied_from_another_scene_is_refused(scene, tmp_path, capsys):
+    other = make_scene(tmp_path / "other", seed=8)  # same frame names and sizes, other images
+    shutil.copytree(scene / "ilov3splat_cache", other / "ilov3splat_cache")
+    before = tree_hashes(other)
+    code, err = call_guarded(lambda: datamanager(other), capsys)
+    line = assert_one_line_error(code, err, other / "ilov3splat_cache" / "manifest.json", "other images")
+    assert "--overwrite" in line and tree_hashes(other) == before
+
+
+def test_cache_of_this_scene_is_accepted(scene):
+    manager = datamanager(scene)
+    assert manager.semantic_source.producer == "oracle" and len(manager.train_dataset) == 11
+
+
+def test_producer_refuses_a_cache_of_other_images(scene, tmp_path, monkeypatch, capsys):
+    other = make_scene(tmp_path / "other", seed=8)
+    shutil.copytree(scene / "ilov3splat_cache", other / "ilov3splat_cache")
+    before = tree_hashes(other)
+    code, _, err = oracle(other, monkeypatch, capsys)
+    assert_one_line_error(code, err, "built for other images", "--overwrite")
+    assert tree_hashes(other) == before
+
+
+@pytest.mark.parametrize(
+    ("flags", "flag"),
+    [
+        (["--dino-position-weight", "nan"], "--dino-position-weight"),
+        (["--pyramid-scales", "0.1", "inf"], "--pyramid-scales"),
+        (["--dino-position-weight", "-1"], "--dino-position-weight"),
+    ],
+)
+def test_oracle_numeric_options(scene, flags, flag, monkeypatch, capsys):
+    before = tree_hashes(scene)
+    code, _, err = call(oracle_module.entrypoint, ["--data", scene, *flags], monkeypatch, capsys)
+    assert_one_line_error(code, err, flag)
+    assert tree_hashes(scene) == before
+
+
+@pytest.mark.parametrize(
+    ("overrides", "flag"),
+    [
+        ({"sam_box_nms_thresh": 1.5}, "--sam-box-nms-thresh"),
+        ({"pyramid_min_scale": float("nan")}, "--pyramid-min-scale"),
+        ({"mask_nms_iou_thresh": float("inf")}, "--mask-nms-iou-thresh"),
+    ],
+)
+def test_preprocess_numeric_options(preprocessed, overrides, flag, capsys):
+    from test_preprocess import tiny_config
+
+    from ilov3splat_ns.preprocess.cli import preprocess_scene
+
+    before = tree_hashes(preprocessed)
+    code, err = call_guarded(lambda: preprocess_scene(tiny_config(preprocessed, **overrides)), capsys)
+    assert_one_line_error(code, err, flag)
+    assert tree_hashes(preprocessed) == before
+
+
+def test_plain_instances_json_is_read(scene, monkeypatch, capsys):
+    plain = {"1": "red ball", "2": "blue box", "3": "green cylinder", "4": "red ball", "5": "yellow cone"}
+    (scene / "instances.json").write_text(json.dumps(plain))
+    gt = load_ground_truth(scene)
+    assert gt.categories == ["red ball", "blue box", "green cylinder", "yellow cone"]
+    assert gt.instance_categories == {
+        1: "red ball",
+        2: "blue box",
+        3: "green cylinder",
+        4: "red ball",
+        5: "yellow cone",
+    }
+    before = tree_hashes(scene / "ilov3splat_cache")
+    code, _, err = oracle(scene, monkeypatch, capsys)  # same categories: the same cache, bitwise
+    assert code == 0, err
+    assert tree_hashes(scene / "ilov3splat_cache") == before
+
+
+def test_instances_json_with_a_bad_plain_id(scene, monkeypatch, capsys):
+    (scene / "instances.json").write_text(json.dumps({"1": "red ball", "zero": "table"}))
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys)
+    assert_one_line_error(code, err, scene / "instances.json", "'zero'")
+    assert tree_hashes(scene) == before
+
+
+def test_instance_map_id_not_in_instances_json(scene, monkeypatch, capsys):
+    path = scene / "instances" / "frame_00002.png"
+    ids = np.asarray(Image.open(path)).astype(np.uint16)
+    ids[0, 0] = 42
+    Image.fromarray(ids).save(path)
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys, "--overwrite")
+    assert_one_line_error(code, err, path, "[42]", "instances.json")
+    assert tree_hashes(scene) == before
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Demo
+
+
+def test_demo_refuses_another_seed_over_an_existing_output(tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns import demo
+
+    out = tmp_path / "demo"
+    make_scene(out / "scene", seed=0)
+    before = tree_hashes(out)
+    code, _, err = call(demo.entrypoint, ["--output-dir", out, "--seed", "5"], monkeypatch, capsys)
+    assert_one_line_error(code, err, "--seed 5", "seed 0", "--overwrite")
+    assert tree_hashes(out) == before
+
+
+@pytest.mark.parametrize(("flags", "flag"), [(["--max-num-iterations", "0"], "--max-num-iterations"),
+                                             (["--semantic-start-step", "-3"], "--semantic-start-step")])  # fmt: skip
+def test_demo_numeric_options(tmp_path, flags, flag, monkeypatch, capsys):
+    from ilov3splat_ns import demo
+
+    code, _, err = call(demo.entrypoint, ["--output-dir", tmp_path / "demo", *flags], monkeypatch, capsys)
+    assert_one_line_error(code, err, flag)
+    assert not (tmp_path / "demo").exists()
+
+
+def test_demo_output_dir_is_a_file(tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns import demo
+
+    (tmp_path / "demo").write_text("mine")
+    code, _, err = call(demo.entrypoint, ["--output-dir", tmp_path / "demo"], monkeypatch, capsys)
+    assert_one_line_error(code, err, tmp_path / "demo", "not a folder")
+    assert (tmp_path / "demo").read_text() == "mine"
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 4. OS errors are messages, up front where they can be checked
+
+
+def test_full_disk_is_found_before_the_work(scene, monkeypatch, capsys):
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(io_module.shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 1000, 1000))
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys, "--cache-dir-name", "new_cache")
+    line = assert_one_line_error(code, err, scene / "new_cache", "disk is full")
+    assert "MiB needed" in line
+    assert tree_hashes(scene) == before and not (scene / "new_cache").exists()
+
+
+@pytest.mark.parametrize(
+    ("error", "meaning"),
+    [(errno.EROFS, "read-only"), (errno.EACCES, "permission denied"), (errno.ENOSPC, "disk is full")],
+)
+def test_unwritable_scene_folder_before_the_work(scene, error, meaning, monkeypatch, capsys):
+    failing_writes(monkeypatch, scene, error)
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys, "--cache-dir-name", "new_cache")
+    assert_one_line_error(code, err, str(scene), meaning)
+    assert tree_hashes(scene) == before
+
+
+def test_preprocess_read_only_scene_before_any_model(preprocessed, monkeypatch, capsys):
+    from test_preprocess import tiny_config
+
+    from ilov3splat_ns.preprocess import cli as preprocess_cli
+
+    failing_writes(monkeypatch, preprocessed, errno.EROFS)
+    monkeypatch.setattr(preprocess_cli, "_Models", None)  # would fail with a TypeError if it were reached
+    before = tree_hashes(preprocessed)
+    config = tiny_config(preprocessed, cache_dir_name="other_cache")
+    code, err = call_guarded(lambda: preprocess_cli.preprocess_scene(config), capsys)
+    assert_one_line_error(code, err, str(preprocessed), "read-only")
+    assert tree_hashes(preprocessed) == before
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 5. Scene mistakes checked before nerfstudio parses
+
+
+def test_ns_train_without_transforms_json_is_one_line(tmp_path):
+    scene = tmp_path / "scene"
+    (scene / "images").mkdir(parents=True)
+    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--vis", "tensorboard",
+               "--output-dir", str(tmp_path / "out"), "nerfstudio-data", "--data", str(scene)]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert_one_line_error(result.returncode, result.stderr, scene / "transforms.json", "ns-process-data")
+    assert "Traceback" not in result.stdout
+
+
+def _edit_transforms(scene: Path, edit: Callable[[dict], None]) -> None:
+    meta = json.loads((scene / "transforms.json").read_text())
+    edit(meta)
+    (scene / "transforms.json").write_text(json.dumps(meta))
+
+
+def _missing_image(scene: Path) -> str:
+    (scene / "images" / "frame_00003.png").unlink()
+    return "images/frame_00003.png"
+
+
+def _resized_image(scene: Path) -> str:
+    path = scene / "images" / "frame_00005.png"
+    Image.open(path).convert("RGB").resize((30, 24)).save(path)
+    return "30x24"
+
+
+def _truncated_image(scene: Path) -> str:
+    path = scene / "images" / "frame_00001.png"
+    path.write_bytes(path.read_bytes()[:60])
+    return "images/frame_00001.png"
+
+
+def _too_few_frames(scene: Path) -> str:
+    _edit_transforms(scene, lambda meta: meta.update(frames=meta["frames"][:9]))
+    return "--eval-mode fraction"
+
+
+def _bad_json(scene: Path) -> str:
+    (scene / "transforms.json").write_text('{"frames": [')
+    return "not valid JSON"
+
+
+def _bad_pose(scene: Path) -> str:
+    _edit_transforms(scene, lambda meta: meta["frames"][2].update(transform_matrix=[[1, 0, 0]]))
+    return "transform_matrix"
+
+
+def _no_frames(scene: Path) -> str:
+    _edit_transforms(scene, lambda meta: meta.update(frames=[]))
+    return "'frames'"
+
+
+def _missing_mask(scene: Path) -> str:
+    _edit_transforms(scene, lambda meta: meta["frames"][0].update(mask_path="masks/frame_00000.png"))
+    return "masks/frame_00000.png"
+
+
+def _no_transforms(scene: Path) -> str:
+    (scene / "transforms.json").unlink()
+    return "transforms.json"
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [_missing_image, _resized_image, _truncated_image, _too_few_frames, _bad_json, _bad_pose, _no_frames,
+     _missing_mask, _no_transforms],
+)  # fmt: skip
+def test_scene_mistakes_are_one_line_before_nerfstudio(scene, damage, capsys):
+    expected = damage(scene)
+    before = tree_hashes(scene)
+    code, err = call_guarded(lambda: datamanager(scene), capsys)
+    assert_one_line_error(code, err, expected)
+    assert tree_hashes(scene) == before
+
+
+def test_split_rules_match_nerfstudio():
+    from nerfstudio.data.utils.dataparsers_utils import get_train_eval_split_fraction, get_train_eval_split_interval
+
+    from ilov3splat_ns.data.scene_check import _split_sizes
+
+    names = [f"images/frame_{i:05d}.png" for i in range(13)]
+    for count in (1, 9, 10, 13):
+        train, evaluation = get_train_eval_split_fraction(names[:count], 0.9)
+        assert _split_sizes(count, names[:count], "fraction", 0.9, 8) == (len(train), len(evaluation))
+        train, evaluation = get_train_eval_split_interval(names[:count], 8)
+        assert _split_sizes(count, names[:count], "interval", 0.9, 8) == (len(train), len(evaluation))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 6. Permissions follow the umask
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077])
+def test_written_files_get_the_umask_permissions(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        atomic_write_text(tmp_path / "summary.json", "{}")
+        save_gt_points(tmp_path / "gt_points.npz", np.zeros((2, 3)), np.zeros(2))
+        scene = make_scene(tmp_path / "scene", num_views=2)
+        small_oracle(scene, pyramid=False, dino=False)
+    finally:
+        os.umask(old)
+    expected = 0o666 & ~umask
+    files = [tmp_path / "summary.json", tmp_path / "gt_points.npz", scene / "ilov3splat_cache" / "manifest.json",
+             scene / "ilov3splat_cache" / "clip" / "frame_00000.npy", scene / "instances.json"]  # fmt: skip
+    for path in files:
+        assert (path.stat().st_mode & 0o777) == expected, path
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Runs: 3. derived files are disposable, 4. OS errors, 2. GT, 5. paths
+
+
+@pytest.fixture(scope="module")
+def trained(base_scene, tmp_path_factory):
+    """A 10-iteration run on the scene (one ns-train subprocess), opened once in-process."""
+    out = tmp_path_factory.mktemp("run")
+    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--output-dir", str(out),
+               "--experiment-name", "rel", "--timestamp", "run", "--max-num-iterations", "10",
+               "--steps-per-save", "10", "--vis", "tensorboard", "--pipeline.model.warmup-length", "5",
+               "--pipeline.model.refine-every", "5", "--pipeline.model.semantic-start-step", "2",
+               "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size", "10",
+               "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "10",
+               "nerfstudio-data", "--data", str(base_scene)]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr[-3000:]
+    config = out / "rel" / "ilov3splat" / "run" / "config.yml"
+    return config, TrainedRun.load(config)
+
+
+@pytest.fixture
+def run(trained, monkeypatch):
+    """The loaded run, handed to the CLIs in place of a fresh load (which takes many seconds); no clustering kept
+    from an earlier test, and none saved beside the checkpoint."""
+    config, loaded = trained
+    loaded._clusterings.clear()
+    path = loaded.clustering_path()
+    if path.exists():
+        path.unlink()
+    loads = []
+
+    def load(cls, config_path):
+        loads.append(config_path)
+        return loaded
+
+    monkeypatch.setattr(TrainedRun, "load", classmethod(load))
+    return SimpleNamespace(config=config, run=loaded, dir=config.parent, loads=loads)
+
+
+def query(run, monkeypatch, capsys, *argv) -> Tuple[int, str, str]:
+    return call(query_cli.query_entrypoint, ["--load-config", run.config, "--masks", "none", *argv], monkeypatch,
+                capsys)  # fmt: skip
+
+
+@pytest.mark.parametrize("damage", [lambda b: b[: len(b) // 2], lambda b: b"\x00garbage" * 10, lambda b: b""])
+def test_unreadable_clustering_is_rebuilt_with_a_notice(run, damage, tmp_path, monkeypatch, capsys):
+    path = run.run.clustering_path()
+    code, _, err = query(run, monkeypatch, capsys, "--output-dir", tmp_path / "q1", "red ball")
+    assert code == 0, err
+    assert path.is_file()
+    path.write_bytes(damage(path.read_bytes()))
+    run.run._clusterings.clear()
+    before = tree_hashes(run.dir / "nerfstudio_models")
+    code, out, err = query(run, monkeypatch, capsys, "--output-dir", tmp_path / "q2", "red ball")
+    assert code == 0, err
+    assert "Traceback" not in err
+    notices = [line for line in err.splitlines() if line.startswith("notice: ")]
+    assert len(notices) == 1 and str(path) in notices[0] and "rebuilt" in notices[0]
+    assert load_clustering(path).labels.shape == (run.run.num_gaussians,)  # a good file again
+    after = tree_hashes(run.dir / "nerfstudio_models")
+    assert {k: v for k, v in after.items() if k != str(path)} == {k: v for k, v in before.items() if k != str(path)}
+
+
+def test_read_only_run_folder_answers_into_the_output_folder(run, tmp_path, monkeypatch, capsys):
+    failing_writes(monkeypatch, run.dir, errno.EROFS)
+    before = tree_hashes(run.dir)
+    code, out, err = query(run, monkeypatch, capsys, "--output-dir", tmp_path / "answers", "red ball")
+    assert code == 0, err
+    assert "Traceback" not in err and "kept in memory" in err
+    assert json.loads((tmp_path / "answers" / "summary.json").read_text())["queries"][0]["query"] == "red ball"
+    assert tree_hashes(run.dir) == before
+
+
+def test_read_only_run_folder_without_output_dir(run, monkeypatch, capsys):
+    failing_writes(monkeypatch, run.dir, errno.EROFS)
+    before = tree_hashes(run.dir)
+    code, _, err = query(run, monkeypatch, capsys, "red ball")
+    assert_one_line_error(code, err, run.dir / "queries", "read-only", "--output-dir")
+    assert run.loads == []  # refused before the run was loaded or clustered
+    assert tree_hashes(run.dir) == before
+
+
+def test_empty_clustering_answers_no_instances(run, tmp_path, monkeypatch, capsys):
+    code, out, err = query(run, monkeypatch, capsys, "--output-dir", tmp_path / "q", "--clustering.min-cluster-size",
+                           "1000000", "red ball", "blue box")  # fmt: skip
+    assert code == 0, err
+    assert out.count("no instances") == 2
+    summary = json.loads((tmp_path / "q" / "summary.json").read_text())
+    assert summary["num_instances"] == 0 and [q["matched"] for q in summary["queries"]] == [False, False]
+
+
+@pytest.mark.parametrize("make_path", [lambda tmp: tmp / "afile", lambda tmp: tmp / "afile" / "sub"])
+def test_query_output_dir_is_a_file_or_under_one(run, tmp_path, make_path, monkeypatch, capsys):
+    (tmp_path / "afile").write_text("keep me")
+    code, _, err = query(run, monkeypatch, capsys, "--output-dir", make_path(tmp_path), "red ball")
+    assert_one_line_error(code, err, tmp_path / "afile", "not a folder")
+    assert run.loads == [] and (tmp_path / "afile").read_text() == "keep me"
+
+
+def test_disk_full_while_writing_the_summary(run, tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns.query import scene_query
+
+    def full(path, text):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(scene_query, "atomic_write_text", full)
+    code, _, err = query(run, monkeypatch, capsys, "--output-dir", tmp_path / "q", "red ball")
+    assert_one_line_error(code, err, tmp_path / "q" / "summary.json", "disk is full", "--output-dir")
+
+
+@pytest.mark.parametrize(
+    ("flags", "flag"),
+    [(["--threshold", "nan"], "--threshold"), (["--min-score", "inf"], "--min-score"),
+     (["--threshold", "1.5"], "--threshold"), (["--clustering.spatial-eps-factor", "nan"],
+                                               "--clustering.spatial-eps-factor")],
+)  # fmt: skip
+def test_query_numeric_options(run, flags, flag, monkeypatch, capsys):
+    before = tree_hashes(run.dir)
+    code, _, err = query(run, monkeypatch, capsys, *flags, "red ball")
+    assert_one_line_error(code, err, flag)
+    assert run.loads == [] and tree_hashes(run.dir) == before
+
+
+def test_gt_points_with_an_unlisted_id(run, base_scene, tmp_path, monkeypatch, capsys):
+    gt = tmp_path / "gt_points.npz"
+    with np.load(base_scene / "gt_points.npz") as data:
+        instance = data["instance"].copy()
+        instance[:5] = 99  # not in instances.json: would be scored as one more instance
+        save_gt_points(gt, data["points"], instance)
+    shutil.copy(base_scene / "instances.json", tmp_path / "instances.json")
+    before = tree_hashes(tmp_path, run.dir)
+    code, _, err = call(query_cli.eval_instances_entrypoint, ["--load-config", run.config, "--gt", gt,
+                        "--output-path", tmp_path / "eval.json"], monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(code, err, gt, "[99]", "instances.json")
+    assert tree_hashes(tmp_path, run.dir) == before
+
+
+def test_eval_instances_iou_threshold(run, tmp_path, monkeypatch, capsys):
+    code, _, err = call(query_cli.eval_instances_entrypoint, ["--load-config", run.config, "--iou-threshold", "nan",
+                        "--output-path", tmp_path / "eval.json"], monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(code, err, "--iou-threshold")
+    assert run.loads == []
+
+
+def test_eval_selection_output_under_a_file(run, tmp_path, monkeypatch, capsys):
+    (tmp_path / "afile").write_text("keep me")
+    code, _, err = call(query_cli.eval_selection_entrypoint, ["--load-config", run.config, "--output-path",
+                        tmp_path / "afile" / "sel.json"], monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(code, err, tmp_path / "afile", "not a folder")
+    assert run.loads == [] and (tmp_path / "afile").read_text() == "keep me"
+
+
+def test_splatfacto_run_is_refused_before_loading(trained, tmp_path, monkeypatch, capsys):
+    config, _ = trained
+    run_dir = tmp_path / "splatfacto" / "run"
+    shutil.copytree(config.parent, run_dir)
+    text = (run_dir / "config.yml").read_text().replace("method_name: ilov3splat", "method_name: splatfacto")
+    (run_dir / "config.yml").write_text(text)
+    import nerfstudio.utils.eval_utils as eval_utils
+
+    monkeypatch.setattr(eval_utils, "eval_setup", None)  # a TypeError if reached: no CUDA or model set-up
+    before = tree_hashes(run_dir)
+    code, _, err = call(query_cli.query_entrypoint, ["--load-config", run_dir / "config.yml", "--output-dir",
+                        tmp_path / "q", "red ball"], monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(code, err, run_dir / "config.yml", "'splatfacto'", "ns-train ilov3splat")
+    assert tree_hashes(run_dir) == before
+
+
+def test_rgb_only_run_says_so_before_any_text_encoder(trained, tmp_path, monkeypatch, capsys):
+    import nerfstudio.utils.eval_utils as eval_utils
+
+    import ilov3splat_ns.trained_run as trained_run
+
+    config, _ = trained
+    pipeline = SimpleNamespace(model=SimpleNamespace(has_semantics=False))
+    checkpoint = sorted((config.parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
+    monkeypatch.setattr(eval_utils, "eval_setup", lambda *args, **kwargs: (None, pipeline, checkpoint, 0))
+    monkeypatch.setattr(trained_run, "build_text_encoder", None)  # CLIP must never be tried
+    code, _, err = call(query_cli.query_entrypoint, ["--load-config", config, "--output-dir", tmp_path / "q",
+                        "red ball"], monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(code, err, config, "no semantic heads")
+
+
+def test_missing_run_config(tmp_path, monkeypatch, capsys):
+    code, _, err = call(query_cli.query_entrypoint, ["--load-config", tmp_path / "nope.yml", "red ball"],
+                        monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(code, err, "--load-config", tmp_path / "nope.yml")
+    assert not (tmp_path / "queries").exists()
+
+
+def _relative_run(trained, tmp_path):
+    """The run's config as if trained in tmp/work with relative `--output-dir outputs` and `--data scene`."""
+    import yaml
+
+    config_path, loaded = trained
+    work = tmp_path / "work"
+    run_dir = work / "outputs" / "rel" / "ilov3splat" / "run"
+    run_dir.mkdir(parents=True)
+    shutil.copy(config_path, run_dir / "config.yml")
+    os.symlink(loaded.scene_dir, work / "scene")
+    config = yaml.load((run_dir / "config.yml").read_text(), Loader=yaml.Loader)
+    config.output_dir = Path("outputs")
+    config.pipeline.datamanager.data = None
+    config.pipeline.datamanager.dataparser.data = Path("scene")
+    return config, run_dir / "config.yml", work
+
+
+def test_relative_data_resolves_from_another_directory(trained, tmp_path, monkeypatch):
+    from ilov3splat_ns.trained_run import _resolve_run_paths
+
+    config, config_path, work = _relative_run(trained, tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    resolved = _resolve_run_paths(config, config_path)
+    assert Path(resolved.pipeline.datamanager.dataparser.data) == (work / "scene").resolve()
+    assert Path(resolved.output_dir) == (work / "outputs").resolve()
+
+
+def test_relative_data_that_exists_nowhere(trained, tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns.trained_run import _resolve_run_paths
+
+    config, config_path, work = _relative_run(trained, tmp_path)
+    (work / "scene").unlink()
+    monkeypatch.chdir(tmp_path)
+    code, err = call_guarded(lambda: _resolve_run_paths(config, config_path), capsys)
+    assert_one_line_error(code, err, config_path, "'scene'", "relative")
