@@ -63,7 +63,7 @@ def test_query_refuses_a_non_finite_threshold(tmp_path: Path, monkeypatch, capsy
 
     argv = ["ilov3splat-query", "--load-config", str(tmp_path / "config.yml"), "--threshold", "nan", "mug"]
     err = _fails_with_one_line(query_entrypoint, argv, monkeypatch, capsys)
-    assert "--threshold nan: must be a number in [0.0, 1.0]" in err
+    assert "--threshold nan: must be a finite number" in err
 
 
 def test_query_refuses_a_splatfacto_run_before_loading_it(tmp_path: Path, monkeypatch, capsys) -> None:

@@ -20,7 +20,7 @@ import numpy as np
 
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats import lerf_ovs, scannet
-from ilov3splat_ns.formats.ground_truth import GT_POINTS_FILE, INSTANCES_JSON, load_ground_truth
+from ilov3splat_ns.formats.ground_truth import GT_POINTS_FILE, INSTANCES_JSON, load_ground_truth, load_gt_points
 
 
 class LabelsError(Ilov3SplatError):
@@ -118,11 +118,16 @@ def find_selection_labels(
     return None
 
 
-def read_gt_points(path: Path) -> PointLabels:
-    """A gt_points.npz (docs/ground_truth.md)."""
+def read_gt_points(path: Path, scene_dir: Optional[Path] = None) -> PointLabels:
+    """A gt_points.npz (docs/ground_truth.md), validated against the instances.json beside it or in the scene (an
+    id it does not list would be scored as an extra instance)."""
     path = Path(path)
     if not path.is_file():
         raise LabelsError(f"--gt {path}: no such file; pass a gt_points.npz (docs/ground_truth.md)")
+    listing = [p / INSTANCES_JSON for p in (path.parent, scene_dir) if p is not None and (p / INSTANCES_JSON).is_file()]
+    if listing:
+        points, instance = load_gt_points(path, listing[0])
+        return PointLabels("gt-points", path, points, instance)
     try:
         with np.load(path, allow_pickle=False) as gt:
             points, instance = gt["points"], gt["instance"]
@@ -138,11 +143,11 @@ def find_point_labels(
 ) -> Optional[PointLabels]:
     """The scene's labelled points (module docstring for the order), or None when it carries none."""
     if gt_points is not None:
-        return read_gt_points(gt_points)
+        return read_gt_points(gt_points, Path(scene_dir))
     scene_dir = Path(scene_dir)
     if scannet.has_annotations(scene_dir):
         annotations = scannet.load_scannet_annotations(scene_dir, exclude_classes)
         return PointLabels("scannet", scene_dir, annotations.points, annotations.instance, annotations.excluded)
     if (scene_dir / GT_POINTS_FILE).is_file():
-        return read_gt_points(scene_dir / GT_POINTS_FILE)
+        return read_gt_points(scene_dir / GT_POINTS_FILE, scene_dir)
     return None

@@ -35,6 +35,7 @@ from ilov3splat_ns.query.scene_query import (
 )
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
+from ilov3splat_ns.utils.io import check_output_dir
 
 
 @dataclass
@@ -105,8 +106,10 @@ def run_query(config: QueryConfig) -> Dict:
                          '--load-config RUN/config.yml "red toy chair"')  # fmt: skip
     _check_threshold("--threshold", config.threshold, 0.0, 1.0)
     _check_threshold("--min-score", config.min_score, 0.0, 1.0)
-    run = TrainedRun.load(config.load_config)
     out = config.output_dir or config.load_config.parent / "queries"
+    if config.load_config.is_file():
+        check_output_dir(out)  # a file, read-only or full output folder stops here, before loading and clustering
+    run = TrainedRun.load(config.load_config)
     start = time.perf_counter()
     instances = run.clustering(config.clustering)
     cluster_s = time.perf_counter() - start
@@ -132,7 +135,10 @@ def run_query(config: QueryConfig) -> Dict:
         summary["queries"].append(entry)
         found = ", ".join(f"#{i['id']} ({i['num_gaussians']} Gaussians, score {i['score']:.3f})"
                           for i in entry["instances"])  # fmt: skip
-        print(f"{result.text!r}: " + (f"{len(entry['instances'])} instance(s): {found}" if found else "no match"))
+        answer = f"{len(entry['instances'])} instance(s): {found}" if found else "no match"
+        if instances.num_instances == 0:
+            answer = "no instances (the clustering found none; train longer or lower --clustering.min-cluster-size)"
+        print(f"{result.text!r}: {answer}")
     write_json(out / "summary.json", summary)
     print(f"Summary: {out / 'summary.json'}")
     return summary
@@ -167,6 +173,14 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
     from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_instances
     from ilov3splat_ns.utils.io import atomic_open
 
+    _check_threshold("--iou-threshold", config.iou_threshold, 0.0, 1.0)
+    output_path = config.output_path or config.load_config.parent / "eval_instances.json"
+    if config.gt is not None and not config.gt.is_file():
+        raise QueryError(f"--gt {config.gt}: no such file; pass a gt_points.npz (docs/ground_truth.md)")
+    if config.load_config.is_file():
+        check_output_dir(output_path.parent)
+        if config.write_renders:
+            check_output_dir(config.load_config.parent / "instances")
     run = TrainedRun.load(config.load_config)
     points = find_point_labels(run.scene_dir, config.gt, config.exclude_classes)
     if points is None:
@@ -215,6 +229,9 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_selection
 
     _check_threshold("--threshold", config.threshold, 0.0, 1.0)
+    output_path = config.output_path or config.load_config.parent / "eval_selection.json"
+    if config.load_config.is_file():
+        check_output_dir(output_path.parent)
     run = TrainedRun.load(config.load_config)
     labels = find_selection_labels(run.scene_dir, [s for s, _ in run.views("all")], [s for s, _ in run.views("eval")],
                                    config.labels)  # fmt: skip
