@@ -155,6 +155,11 @@ class TrainedRun:
         params["opacities"] = params["opacities"].squeeze(-1)
         return {name: value.cpu() for name, value in params.items()}
 
+    def dataparser_transform(self) -> Tuple[np.ndarray, float]:
+        """nerfstudio's ([3, 4] [R | t], scale) with x_train = scale * (R @ x_scene + t)."""
+        outputs = self.pipeline.datamanager.train_dataparser_outputs
+        return outputs.dataparser_transform.cpu().double().numpy(), float(outputs.dataparser_scale)
+
     def gaussians_in_scene_frame(self) -> np.ndarray:
         """[N, 3] Gaussian means mapped back to the scene's own world frame (undoing the dataparser transform)."""
         outputs = self.pipeline.datamanager.train_dataparser_outputs
@@ -171,7 +176,14 @@ class TrainedRun:
 
     def eval_views(self) -> List[Tuple[str, object]]:
         """(image stem, camera) of each eval view."""
-        dataset = self.pipeline.datamanager.eval_dataset
+        return self._views(self.pipeline.datamanager.eval_dataset)
+
+    def train_views(self) -> List[Tuple[str, object]]:
+        """(image stem, camera) of each training view."""
+        return self._views(self.pipeline.datamanager.train_dataset)
+
+    @staticmethod
+    def _views(dataset) -> List[Tuple[str, object]]:
         names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
         return [(names[i], dataset.cameras[i : i + 1]) for i in range(len(names))]
 

@@ -1,6 +1,7 @@
 """Command-line tools on trained runs.
 
     ilov3splat-query --load-config RUN/config.yml "red toy chair" "mug"
+    ilov3splat-query --map MAP/ "red mug"         (an exported object map alone: no checkpoint, docs/object_map.md)
     ilov3splat-eval-instances --load-config RUN/config.yml --gt SCENE/gt_points.npz
     ilov3splat-eval-selection --load-config RUN/config.yml
 
@@ -74,6 +75,8 @@ class QueryConfig:
     """Text queries, e.g. "red toy chair"."""
     load_config: Path = Path("config.yml")
     """The run's config.yml."""
+    map: Optional[Path] = None
+    """Answer from an exported object map folder instead of the run (ilov3splat-export-map); writes MAP/queries/."""
     negatives: Tuple[str, ...] = ()
     """Negative prompts: clusters closer to one of these than to the query are dropped."""
     threshold: float = 0.85
@@ -107,6 +110,8 @@ def run_query(config: QueryConfig) -> Dict:
                          '--load-config RUN/config.yml "red toy chair"')  # fmt: skip
     _check_threshold("--threshold", config.threshold, 0.0, 1.0)
     _check_threshold("--min-score", config.min_score, 0.0, 1.0)
+    if config.map is not None:
+        return _run_map_query(config)
     run = TrainedRun.load(config.load_config)
     out = config.output_dir or config.load_config.parent / "queries"
     start = time.perf_counter()
@@ -135,6 +140,33 @@ def run_query(config: QueryConfig) -> Dict:
         found = ", ".join(f"#{i['id']} ({i['num_gaussians']} Gaussians, score {i['score']:.3f})"
                           for i in entry["instances"])  # fmt: skip
         print(f"{result.text!r}: " + (f"{len(entry['instances'])} instance(s): {found}" if found else "no match"))
+    write_json(out / "summary.json", summary)
+    print(f"Summary: {out / 'summary.json'}")
+    return summary
+
+
+def _run_map_query(config: QueryConfig) -> Dict:
+    """`ilov3splat-query --map MAP/`: the map and its text encoder only (no checkpoint, no nerfstudio)."""
+    from ilov3splat_ns.object_map import ObjectMap
+
+    object_map = ObjectMap.load(config.map)
+    spec = object_map.manifest.text_encoder
+    if config.text.kind not in ("auto", spec.kind) or config.text.clip_model not in (None, spec.model):
+        raise QueryError(f"--text.*: the map was exported with {spec.describe()}; drop the flag")
+    if config.text.clip_pretrained is not None:
+        object_map.text_encoder(config.text.clip_pretrained)
+    start = time.perf_counter()
+    results = object_map.query(list(config.queries), config.negatives, config.threshold, config.threshold_mode,
+                               config.min_score, config.score_level)  # fmt: skip
+    summary: Dict = {"map": str(config.map), "text_encoder": spec.describe(), "num_objects": len(object_map),
+                     "query_s": round(time.perf_counter() - start, 4),
+                     "queries": [result.summary() for result in results]}  # fmt: skip
+    for result in results:
+        found = ", ".join(f"#{m.object.id} ({m.object.labels[0][0] if m.object.labels else '-'}, score "
+                          f"{m.score:.3f}, centroid {np.round(m.object.centroid, 3).tolist()})"
+                          for m in result.matches)  # fmt: skip
+        print(f"{result.text!r}: " + (f"{len(result.matches)} object(s): {found}" if found else "no match"))
+    out = config.output_dir or config.map / "queries"
     write_json(out / "summary.json", summary)
     print(f"Summary: {out / 'summary.json'}")
     return summary
