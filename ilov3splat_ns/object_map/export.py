@@ -25,6 +25,7 @@ from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.ground_truth import GroundTruthFileNotFoundError, load_ground_truth
 from ilov3splat_ns.object_map.format import (
     EXPORT_COMMAND,
+    MANIFEST_NAME,
     OBJECT_PLY_DIR,
     SCENE_PLY,
     MapManifest,
@@ -179,6 +180,7 @@ def export_object_map(run: TrainedRun, config: ExportMapConfig) -> Dict:
     start = time.perf_counter()
     out = Path(config.output_dir)
     out.mkdir(parents=True, exist_ok=True)
+    (out / MANIFEST_NAME).unlink(missing_ok=True)  # until the new one is written, the folder is not a map
     instances = run.clustering(config.clustering)
     labels = instances.labels.cpu().long()
     num_objects = instances.num_instances

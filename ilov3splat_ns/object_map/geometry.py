@@ -29,7 +29,7 @@ def oriented_box(points: np.ndarray):
 
     The axes are the covariance's eigenvectors (largest variance first; each signed so its largest component is
     positive, the third the cross product of the first two), the extents the points' range along each: the
-    PCA box, which for a box-shaped object is its own box (tested on rotated boxes).
+    PCA box, which for points filling a box is that box to within 1 % (tested on a rotated box).
     """
     points = np.asarray(points, dtype=np.float64)
     centroid = points.mean(axis=0)
