@@ -227,3 +227,17 @@ def test_gaussians_to_world_render_the_same() -> None:
     assert not torch.allclose(colour(train, dirs_world), colour(train, dirs_train))  # the rotation matters
     block = sh_rotation(rotation, 1)
     assert abs(block[0, 0] - 1) < 1e-9 and np.abs(block[0, 1:]).max() < 1e-9  # DC untouched
+
+
+def test_map_query_imports_no_model_code(tmp_path: Path) -> None:
+    _write_map(tmp_path / "map", np.stack([category_embedding(c, DIM) for c in CATEGORIES]))
+    script = (
+        "import sys\n"
+        "from ilov3splat_ns.object_map import ObjectMap\n"
+        f"print(ObjectMap.load({str(tmp_path / 'map')!r}).query('blue plate').ids)\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('nerfstudio', 'ilov3splat_ns.trained_run', "
+        "'ilov3splat_ns.query', 'gsplat'))))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split("\n")[:2] == ["[1]", "[]"]

@@ -69,11 +69,14 @@ def test_map_answers_equal_the_full_query(exported) -> None:
         assert sorted(i.id for i in f.selection.instances) == sorted(m.ids), text
     assert all(not m.is_empty for m in mapped[:-1]) and mapped[-1].is_empty
     assert len(mapped[categories.index("red ball")].ids) == 2  # the demo's two red balls stay two objects
-    # Negatives and the absolute threshold, as in the normal query.
-    for negatives, mode, threshold in ((("blue box",), "relative", 0.85), ((), "absolute", 0.7)):
+    # Negatives and an absolute threshold, as in the normal query. (The map scores an object by its mean embedding,
+    # the full query by its Gaussians' mean relevancy at the query's scale: objects that do not match score within
+    # ~0.07 of each other, so a bar placed in that band, e.g. absolute 0.7, can split them differently.)
+    for negatives, mode, threshold in ((("blue box",), "relative", 0.85), ((), "absolute", 0.9)):
         full = answer_queries(run, texts, negatives=negatives, threshold=threshold, threshold_mode=mode)
         mapped = scene.query(texts, negatives, threshold, mode)
         assert [sorted(i.id for i in f.selection.instances) for f in full] == [sorted(m.ids) for m in mapped]
+        assert sum(len(m.ids) for m in mapped) >= len(categories)
 
 
 def test_map_geometry_labels_and_files(exported) -> None:

@@ -5,8 +5,9 @@ robot loads and queries in milliseconds without the model (docs/object_map.md).
 
     result = ObjectMap.load("MAP/").query("red mug")
 
-Importing this package loads numpy and the text-encoder protocol only; the exporter
-(`ilov3splat_ns.object_map.export`) is the one part that opens a run.
+Importing this package loads numpy and the text-encoder protocol (which imports torch, as every text encoder
+needs it): no nerfstudio, no model code. The exporter (`ilov3splat_ns.object_map.export`) is the one part that
+opens a run.
 """
 
 from ilov3splat_ns.object_map.format import MapManifest, MapObject, ObjectMapError
