@@ -241,3 +241,19 @@ def test_map_query_imports_no_model_code(tmp_path: Path) -> None:
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.split("\n")[:2] == ["[1]", "[]"]
+
+
+def test_export_vocabulary_choice(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from ilov3splat_ns.formats.ground_truth import write_instances_json
+    from ilov3splat_ns.object_map.export import _vocabulary
+
+    run = SimpleNamespace(scene_dir=tmp_path)
+    labels, source = _vocabulary(run, None)  # no instances.json: the packaged household list
+    assert labels == read_vocabulary(default_vocabulary_path()) and "household" in source
+    write_instances_json(tmp_path / "instances.json", {1: "red mug", 2: "sink"})
+    assert _vocabulary(run, None) == (["red mug", "sink"], str(tmp_path / "instances.json"))
+    mine = tmp_path / "mine.txt"
+    mine.write_text("kettle\n")
+    assert _vocabulary(run, mine) == (["kettle"], str(mine))
