@@ -24,6 +24,7 @@ from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics
 from ilov3splat_ns.losses import SemanticLossSchedule
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
+from ilov3splat_ns.viewer.panel import QueryPanel
 
 # torchvision's AlexNet checkpoint that torchmetrics' LPIPS downloads when it is constructed.
 _LPIPS_ALEXNET_CHECKPOINT = "alexnet-owt-7be5be79.pth"
@@ -135,6 +136,8 @@ class Ilov3SplatModel(SplatfactoModel):
         self.semantics_record: Optional[SemanticsRecord] = self.kwargs.get("metadata", {}).get(SEMANTICS_METADATA_KEY)
         self.semantic_supervision = self.semantics_record is not None
         self.semantic_heads: Optional[SemanticHeads] = None
+        # The viewer's query panel; nerfstudio names its folder after this attribute ("Ilov3Splat").
+        self.Ilov3Splat = QueryPanel()
         if self.config.semantics:
             with nerfstudio_boundary():
                 widths = self._semantic_widths()
@@ -316,7 +319,10 @@ class Ilov3SplatModel(SplatfactoModel):
 
     @property
     def instance_features(self) -> torch.Tensor:
-        """[N, instance_dim] per-Gaussian instance features."""
+        """[N, instance_dim] per-Gaussian instance features; [N, 0] without semantic heads (nerfstudio's viewer reads
+        every attribute of the model when it starts, so this must not raise)."""
+        if "instance_features" not in self.gauss_params:
+            return self.means.new_zeros(self.means.shape[0], 0)
         return self.gauss_params["instance_features"]
 
     @torch.no_grad()
@@ -428,6 +434,13 @@ class Ilov3SplatModel(SplatfactoModel):
         }
         if render_semantics:
             outputs["semantic_features"] = render[0, ..., 3 : 3 + self.semantic_heads.feature_dim]  # [H, W, C]
+        return outputs
+
+    def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, torch.Tensor]:
+        """Splatfacto's render of one camera, plus the query panel's `relevancy`, `selection` and `instances` while
+        a query is set in the viewer (one extra rasterisation; nothing changes without a query)."""
+        outputs = super().get_outputs_for_camera(camera, obb_box)
+        outputs.update(self.Ilov3Splat.outputs_for_camera(camera, outputs["rgb"]))
         return outputs
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:

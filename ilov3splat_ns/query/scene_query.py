@@ -53,6 +53,8 @@ class QueryResult:
     """Tile scale chosen by the sweep."""
     selection: Selection
     """Kept instances and per-cluster scores."""
+    relevancy: Optional[Tensor] = None
+    """[N] LERF relevancy of every Gaussian at the chosen scale (what the viewer's heat map shows)."""
 
     def summary(self) -> Dict:
         """JSON-serialisable description."""
@@ -139,7 +141,7 @@ def answer_queries(
         semantic_labels=instances.semantic_labels.to(device) if score_level == "semantic" else None,
         min_score=min_score, instance_boxes=boxes,
     )  # fmt: skip
-    return [QueryResult(text, float(sweep.best_scale[i]), selections[i]) for i, text in enumerate(texts)]
+    return [QueryResult(text, float(sweep.best_scale[i]), selections[i], relevancy[i]) for i, text in enumerate(texts)]
 
 
 @torch.no_grad()

@@ -1,0 +1,426 @@
+"""The "Ilov3Splat" panel of the Nerfstudio viewer: text queries, click to select, export (METHOD.md §6).
+
+The model owns one `QueryPanel` (an attribute, so nerfstudio's viewer finds its elements and installs them in the
+Control tab, in `ns-train ilov3splat --vis viewer` and in `ns-viewer --load-config RUN/config.yml`). The panel
+reads the run only through `TrainedRun` and answers queries with `answer_queries`, the function behind
+`ilov3splat-query`, with the same defaults: a query typed here selects the same instances as on the command line.
+
+A query is answered once per Gaussian; each frame then costs one extra five-channel rasterisation
+(`ilov3splat_ns.viewer.outputs`), whatever the number of queries and instances. Without a query (or click) the
+model's outputs are the RGB model's, unchanged.
+
+Threading: nerfstudio calls the elements' callbacks and renders under the same lock (the viewer's train lock), so
+the panel's state never changes during a frame; the click callback takes that lock itself.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from nerfstudio.viewer.viewer_elements import (
+    ViewerButton,
+    ViewerCheckbox,
+    ViewerClick,
+    ViewerControl,
+    ViewerDropdown,
+    ViewerElement,
+    ViewerSlider,
+    ViewerText,
+)
+from torch import Tensor
+
+from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.query.clustering import ClusteringConfig
+from ilov3splat_ns.query.export import instance_colors, write_mask_png
+from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, default_scales, lerf_relevancy, representative_indices
+from ilov3splat_ns.query.scene_query import DEFAULT_MIN_SCORE, QueryResult, answer_queries, write_json
+from ilov3splat_ns.trained_run import RunError, TrainedRun
+from ilov3splat_ns.viewer.outputs import (
+    compose_outputs,
+    gaussian_values,
+    instance_along_ray,
+    normalised_relevancy,
+    selected_pixels,
+)
+
+NO_VIEW = "(free camera)"
+NO_QUERY = "type a query (e.g. red ball), or press Cluster instances / Click to select"
+TOP_MATCHES = 3
+"""Text matches shown for a clicked instance."""
+
+
+def split_queries(text: str) -> List[str]:
+    """The comma-separated queries of a text box, stripped, empty ones dropped."""
+    return [part.strip() for part in text.split(",") if part.strip()]
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "query"
+
+
+class _PanelControl(ViewerControl):
+    """nerfstudio hands every ViewerControl the viewer once it is built; the panel needs it for the pipeline, the
+    run folder, the step, the lock and pointer clicks."""
+
+    def __init__(self, panel: "QueryPanel") -> None:
+        self._panel = panel
+
+    def _setup(self, viewer) -> None:
+        super()._setup(viewer)
+        self._panel._on_viewer(viewer)
+
+
+class QueryPanel(torch.nn.Module):
+    """The viewer panel and its query state. A Module without parameters (nothing enters the checkpoint), so that
+    nerfstudio's viewer looks inside it for elements; they are installed in the order of their attribute names."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._run: Optional[TrainedRun] = None
+        self._run_error: Optional[str] = None
+        self._viewer = None
+        self._lock = threading.RLock()
+        self._results: List[QueryResult] = []
+        self._clicked = -1  # instance id picked by a click, -1 = none
+        self._clustered_at = ""  # which step / checkpoint the clustering reflects
+        self._values: Optional[Tensor] = None  # [N, 5] per-Gaussian channels (viewer.outputs)
+        self._show_selection = False  # a query or a click is set: relevancy and selection are shown
+        self._history: List[str] = []
+        self._last_view: Optional[Dict] = None  # camera and selected pixels of the last frame (for the export)
+        self.viewer_control = _PanelControl(self)
+        elements: Dict[str, ViewerElement] = {
+            "view": ViewerDropdown("Go to eval view", NO_VIEW, [NO_VIEW], cb_hook=lambda e: self.go_to_view(e.value),
+                                   hint="Move the camera to an eval view (to compare with its image)"),
+            "query": ViewerText("Query", "", cb_hook=lambda _: self.update_query(),
+                                hint="Comma-separated text queries, e.g. red ball, blue box"),
+            "negatives": ViewerText("Negatives", "", cb_hook=lambda _: self.update_query(),
+                                    hint="Comma-separated negative prompts: instances closer to one of them are "
+                                         "dropped; the canonical negatives (" + ", ".join(CANONICAL_NEGATIVES)
+                                         + ") always apply"),
+            "threshold": ViewerSlider("Relative threshold", 0.85, 0.0, 1.0, 0.01,
+                                      cb_hook=lambda _: self.update_query(),
+                                      hint="Keep instances scoring at least this times the best instance"),
+            "min_score": ViewerSlider("Absolute floor", DEFAULT_MIN_SCORE, 0.0, 1.0, 0.01,
+                                      cb_hook=lambda _: self.update_query(),
+                                      hint="Instances below this mean relevancy never match (0.5 is a tie with "
+                                           "the canonical negatives)"),
+            "auto_scale": ViewerCheckbox("Auto scale", True, cb_hook=lambda _: self.update_query(),
+                                         hint="Sweep 20 tile scales in [0.05, 0.5] per query; off: the Scale slider"),
+            "scale": ViewerSlider("Scale", 0.1, 0.05, 0.5, 0.01, cb_hook=lambda _: self._scale_changed(),
+                                  hint="Fixed tile scale of the language field (when Auto scale is off)"),
+            "cluster": ViewerButton("Cluster instances", cb_hook=lambda _: self.cluster(rebuild=self.live)),
+            "click": ViewerButton("Click to select", cb_hook=lambda _: self._arm_click()),
+            "clear": ViewerButton("Clear", cb_hook=lambda _: self.clear()),
+            "export": ViewerButton("Export selection", cb_hook=lambda _: self.export()),
+            "status": ViewerText("Status", NO_QUERY, disabled=True, hint="Instances found, scores, Gaussian counts"),
+            "matches": ViewerText("Clicked instance", "", disabled=True,
+                                  hint="Best text matches of the clicked instance (query history, scene categories)"),
+            "exported": ViewerText("Exported to", "", disabled=True, hint="Where Export selection wrote"),
+        }  # fmt: skip
+        self._elements = elements
+        for index, (name, element) in enumerate(elements.items()):
+            setattr(self, f"element_{index:02d}_{name}", element)  # nerfstudio installs them sorted by name
+
+    # ---------------------------------------------------------------------------------------------------------
+    # The run
+
+    def attach(self, run: TrainedRun) -> None:
+        """Answer queries on `run` (the viewer attaches the pipeline it shows by itself)."""
+        self._run, self._run_error = run, None
+
+    @property
+    def live(self) -> bool:
+        """Whether the panel runs in the viewer of a training run (the Gaussians keep changing)."""
+        return self._viewer is not None and getattr(self._viewer, "trainer", None) is not None
+
+    def _on_viewer(self, viewer) -> None:
+        self._viewer = viewer
+        if not getattr(viewer.pipeline.model, "has_semantics", False):
+            self._open_run()  # says "no semantic heads" in the status line right away
+        views = [NO_VIEW] + [stem for stem, _ in self._eval_cameras()]
+        self._elements["view"].set_options(views)  # type: ignore[attr-defined]
+
+    def _eval_cameras(self) -> List[tuple]:
+        if self._run is not None:
+            return self._run.eval_views()
+        dataset = self._viewer.pipeline.datamanager.eval_dataset if self._viewer is not None else None
+        if dataset is None:
+            return []
+        names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
+        return [(names[i], dataset.cameras[i : i + 1]) for i in range(len(names))]
+
+    def go_to_view(self, stem: str) -> None:
+        """Move every connected browser's camera to the eval view `stem` (pose and vertical field of view)."""
+        import viser.transforms as vtf
+        from nerfstudio.viewer.viewer import VISER_NERFSTUDIO_SCALE_RATIO
+
+        cameras = dict(self._eval_cameras())
+        if self._viewer is None or stem not in cameras:
+            return
+        camera = cameras[stem]
+        c2w = camera.camera_to_worlds[0].cpu().numpy()
+        rotation = vtf.SO3.from_matrix(c2w[:3, :3]) @ vtf.SO3.from_x_radians(np.pi)  # OpenGL -> viser's OpenCV
+        fov = float(2 * np.arctan(float(camera.height[0]) / (2 * float(camera.fy[0]))))
+        for client in self._viewer.viser_server.get_clients().values():
+            with client.atomic():
+                client.camera.fov = fov
+                client.camera.wxyz = rotation.wxyz
+                client.camera.position = c2w[:3, 3] * VISER_NERFSTUDIO_SCALE_RATIO
+
+    def _open_run(self) -> Optional[TrainedRun]:
+        if self._run is not None or self._viewer is None:
+            return self._run
+        run_dir = Path(self._viewer.log_filename).parent
+        checkpoint = None
+        if not self.live:  # ns-viewer: the checkpoint it loaded (its latest), to find the saved clustering
+            saved = sorted((run_dir / "nerfstudio_models").glob("step-*.ckpt"))
+            wanted = run_dir / "nerfstudio_models" / f"step-{int(getattr(self._viewer, 'step', 0)):09d}.ckpt"
+            checkpoint = wanted if wanted.exists() else (saved[-1] if saved else None)
+        try:
+            self._run = TrainedRun(self._viewer.pipeline, checkpoint, run_dir / "config.yml")
+        except RunError as err:
+            self._run_error = f"no semantic heads: {err}"
+            self._set("status", self._run_error)
+        return self._run
+
+    def _set(self, name: str, text: str) -> None:
+        self._elements[name].value = text  # type: ignore[attr-defined]
+
+    def _get(self, name: str):
+        return self._elements[name].value  # type: ignore[attr-defined]
+
+    def _step_label(self) -> str:
+        if self.live:
+            return f"step {int(getattr(self._viewer, 'step', 0))}"
+        run = self._run
+        return run.checkpoint.stem if run is not None and run.checkpoint is not None else "this checkpoint"
+
+    # ---------------------------------------------------------------------------------------------------------
+    # Actions (element callbacks; tests call them directly)
+
+    def cluster(self, rebuild: bool = False):
+        """Run (or load the saved) clustering of this checkpoint; during training `rebuild` re-runs it on the
+        current Gaussians. Returns the clustering, or None without semantic heads."""
+        run = self._open_run()
+        if run is None:
+            self._set("status", self._run_error or "no run attached")
+            return None
+        instances = run.clustering(ClusteringConfig(), rebuild=rebuild)
+        if instances.labels.shape[0] != run.num_gaussians:  # densified since (training): the old labels are stale
+            instances = run.clustering(ClusteringConfig(), rebuild=True)
+            rebuild = True
+        if rebuild or not self._clustered_at:
+            self._clustered_at = self._step_label()
+        self._refresh(run)
+        if not self._show_selection:
+            self._set("status", f"{instances.num_instances} instances (clustering of {self._clustered_at}); "
+                                f"output 'instances' shows them")  # fmt: skip
+        return instances
+
+    def update_query(self) -> List[QueryResult]:
+        """Answer the Query box with the panel's settings (the same call as `ilov3splat-query`)."""
+        with self._lock:
+            texts = split_queries(self._get("query"))
+            if not texts:
+                self._results = []
+                self._show_selection = self._clicked >= 0
+                if self._run is not None and self._values is not None:
+                    self._refresh(self._run)
+                if self._clicked < 0:
+                    self._set("status", self._run_error or NO_QUERY)
+                return []
+            if self.cluster() is None:
+                return []
+            run = self._run
+            assert run is not None
+            scales = None if self._get("auto_scale") else [float(self._get("scale"))]
+            self._results = answer_queries(run, texts, negatives=split_queries(self._get("negatives")),
+                                           threshold=float(self._get("threshold")), threshold_mode="relative",
+                                           scales=scales, min_score=float(self._get("min_score")))  # fmt: skip
+            self._history = list(dict.fromkeys(self._history + texts))
+            self._show_selection = True
+            self._refresh(run)
+            self._set("status", self.describe())
+            return self._results
+
+    def _scale_changed(self) -> None:
+        if not self._get("auto_scale"):
+            self.update_query()
+
+    def clear(self) -> None:
+        """Forget the query and the click: the viewer shows the RGB model's outputs again."""
+        with self._lock:
+            self._results, self._clicked, self._values, self._show_selection = [], -1, None, False
+            self._last_view = None
+            self._set("query", "")
+            self._set("matches", "")
+            self._set("status", self._run_error or NO_QUERY)
+
+    def describe(self) -> str:
+        """The status line: per query, its instances (id, score, Gaussian count) or "no match"."""
+        parts = []
+        for result in self._results:
+            found = ", ".join(f"#{i.id} {i.score:.3f} ({i.gaussian_indices.numel()} G)"
+                              for i in result.selection.instances)  # fmt: skip
+            count = len(result.selection.instances)
+            parts.append(f"{result.text!r}: " + (f"{count} instance(s): {found}" if count else "no match"))
+        return "; ".join(parts) + f" [clustering of {self._clustered_at}]"
+
+    def _refresh(self, run: TrainedRun) -> None:
+        """Rebuild the per-Gaussian channels from the query results, the click and the clustering."""
+        instances = run.clustering(ClusteringConfig())
+        labels = instances.labels
+        selected = torch.zeros(labels.shape[0], dtype=torch.bool)
+        for result in self._results:
+            selected |= result.selection.mask.cpu()
+        if self._clicked >= 0:
+            selected |= labels == self._clicked
+        heat = normalised_relevancy([r.relevancy for r in self._results]) if self._results else None
+        self._values = gaussian_values(heat, selected, instance_colors(labels), labels.shape[0], run.device)
+
+    # ---------------------------------------------------------------------------------------------------------
+    # Click to select
+
+    def _arm_click(self) -> None:
+        if self._viewer is None:
+            return
+        self.viewer_control.register_pointer_cb("click", self._on_click)
+        self._set("matches", "click on the render to select the instance under the pointer")
+
+    def _on_click(self, click: ViewerClick) -> None:
+        lock = getattr(self._viewer, "train_lock", None) if self._viewer is not None else None
+        with lock if lock is not None else nullcontext():
+            self.select_at(torch.tensor(click.origin, dtype=torch.float32),
+                           torch.tensor(click.direction, dtype=torch.float32))  # fmt: skip
+        self.viewer_control.unregister_pointer_cb()
+        if self._viewer is not None:
+            self._viewer._trigger_rerender()
+
+    def select_at(self, origin: Tensor, direction: Tensor) -> int:
+        """Select the instance hit by a ray (viewer click, in the training frame) and show its best text matches
+        from the query history and the scene's categories. Returns the instance id, -1 for none."""
+        with self._lock:
+            instances = self.cluster()
+            if instances is None:
+                return -1
+            run = self._run
+            assert run is not None
+            params = run.gaussian_parameters()
+            self._clicked = instance_along_ray(run.means.cpu(), params["scales"], run.opacities.cpu(),
+                                               instances.labels, origin, direction)  # fmt: skip
+            self._show_selection = bool(self._results) or self._clicked >= 0
+            self._refresh(run)
+            if self._clicked < 0:
+                self._set("matches", "no instance under the pointer")
+                return -1
+            count = int((instances.labels == self._clicked).sum())
+            matches = self.text_matches(self._clicked)
+            found = ", ".join(f"{text} {score:.3f}" for text, score in matches) or "no vocabulary yet: type a query"
+            self._set("matches", f"#{self._clicked} ({count} G): {found}")
+            return self._clicked
+
+    def vocabulary(self) -> List[str]:
+        """The texts a clicked instance is matched against: the query history, then the scene's categories."""
+        words = list(self._history)
+        if self._run is not None:
+            from ilov3splat_ns.formats.ground_truth import load_ground_truth
+
+            try:
+                words += load_ground_truth(self._run.scene_dir, require_points=False).categories
+            except (Ilov3SplatError, OSError):
+                pass  # a scene without ground truth: the query history only
+        return list(dict.fromkeys(words))
+
+    @torch.no_grad()
+    def text_matches(self, instance: int, texts: Optional[Sequence[str]] = None) -> List[tuple]:
+        """(text, score) best first: mean LERF relevancy of the instance's Gaussians to each text, at the best
+        scale of the sweep (the score a query for that text would give the instance)."""
+        run = self._run
+        texts = list(texts) if texts is not None else self.vocabulary()
+        if run is None or not texts:
+            return []
+        labels = run.clustering(ClusteringConfig()).labels
+        members = torch.nonzero(labels == instance).reshape(-1)
+        if members.numel() == 0:
+            return []
+        members = members[representative_indices(torch.zeros(members.numel(), dtype=torch.long))]
+        encoder = run.text_encoder()
+        vocabulary = encoder.encode_text(texts).to(run.device)
+        canonical = encoder.encode_text(list(CANONICAL_NEGATIVES)).to(run.device)
+        codes = run.language_codes(members.to(run.device))
+        scores = torch.stack([lerf_relevancy(run.decode_language(codes, float(s)), vocabulary, canonical).mean(-1)
+                              for s in default_scales()]).amax(dim=0)  # fmt: skip
+        order = torch.argsort(scores, descending=True)[:TOP_MATCHES].tolist()
+        return [(texts[i], float(scores[i])) for i in order]
+
+    # ---------------------------------------------------------------------------------------------------------
+    # Rendering and export
+
+    @torch.no_grad()
+    def outputs_for_camera(self, camera, rgb: Tensor) -> Dict[str, Tensor]:
+        """The panel's outputs for one camera: `relevancy` and `selection` while a query or click is set,
+        `instances` once clustered; {} otherwise (the RGB model's outputs stay as they are)."""
+        run, values = self._run, self._values
+        if run is None or values is None:
+            return {}
+        if values.shape[0] != run.num_gaussians:  # training densified or pruned since the query
+            self._values = None
+            self._set("status", f"the Gaussians changed since the clustering of {self._clustered_at}: press "
+                                f"Cluster instances (or edit the query) to update")  # fmt: skip
+            return {}
+        rendered, _ = run.render(camera, values)
+        outputs = compose_outputs(rgb, rendered)
+        if not self._show_selection:
+            return {"instances": outputs["instances"]}
+        self._last_view = {"camera": camera, "selected": selected_pixels(rendered).cpu().numpy()}
+        return outputs
+
+    def export(self) -> Optional[Path]:
+        """Write the selection where `ilov3splat-query` writes: RUN/queries/<query>.ply per matched query and
+        summary.json, plus the selected pixels of the last viewer frame (viewer_view.png, its camera in the
+        summary). Returns the summary's path (None when nothing is selected)."""
+        from ilov3splat_ns.query.scene_query import write_selection_ply
+
+        with self._lock:
+            run = self._run
+            if run is None or not self._show_selection:
+                self._set("exported", "nothing selected: type a query or click an instance first")
+                return None
+            out = (run.config_path.parent if run.config_path is not None else Path("outputs")) / "queries"
+            summary: Dict = {"source": "ilov3splat viewer", "config": str(run.config_path),
+                             "checkpoint": str(run.checkpoint), "clustering": self._clustered_at,
+                             "text_encoder": run.semantics.text_encoder.describe(),
+                             "num_gaussians": run.num_gaussians, "queries": []}  # fmt: skip
+            selections = [(result.text, result.selection.mask, result.summary()) for result in self._results]
+            if self._clicked >= 0:
+                mask = run.clustering(ClusteringConfig()).labels == self._clicked
+                selections.append(
+                    (
+                        f"instance {self._clicked}",
+                        mask,
+                        {"query": f"instance {self._clicked}", "instances": [{"id": self._clicked}]},
+                    )
+                )
+            for text, mask, entry in selections:
+                if bool(mask.any()):
+                    entry["ply"] = str(out / f"{_slug(text)}.ply")
+                    write_selection_ply(run, out / f"{_slug(text)}.ply", mask)
+                summary["queries"].append(entry)
+            if self._last_view is not None:
+                camera = self._last_view["camera"]
+                write_mask_png(out / "viewer_view.png", self._last_view["selected"])
+                summary["view"] = {
+                    "mask": str(out / "viewer_view.png"),
+                    "camera_to_world": camera.camera_to_worlds[0].cpu().tolist(),
+                    "fx": float(camera.fx[0]), "fy": float(camera.fy[0]), "cx": float(camera.cx[0]),
+                    "cy": float(camera.cy[0]), "width": int(camera.width[0]), "height": int(camera.height[0]),
+                }  # fmt: skip
+            write_json(out / "summary.json", summary)
+            self._set("exported", str(out / "summary.json"))
+            return out / "summary.json"
