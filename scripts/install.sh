@@ -28,6 +28,16 @@ PY
 [ -n "$torch_pins" ] || torch_pins="torch==2.14.1 torchvision==0.29.1"
 target="."
 [ "$extra" = test ] && target=".[test]"
+
+# The viewer's browser test drives Debian's Chromium with selenium (tests/test_viewer.py); without root or apt it
+# skips with the reason, so this is best effort.
+if [ "$extra" = test ] && ! command -v chromedriver >/dev/null; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        { apt-get update -qq && apt-get install -y -qq chromium chromium-driver >/dev/null; } || echo "install.sh: chromium not installed" >&2
+    else
+        echo "install.sh: no root/apt for chromium + chromium-driver; the browser test will skip" >&2
+    fi
+fi
 # shellcheck disable=SC2086
 "$python" -m pip install -q $torch_pins -e "$target"
 echo "install.sh: installed ilov3splat-ns with $torch_pins"
