@@ -155,3 +155,32 @@ def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: P
     assert len(masks) == len(trained.eval_views())
     empty = subprocess.run(command[:-2] + [""], capture_output=True, text=True, check=False)
     assert empty.returncode == 2 and "empty query" in empty.stderr and "Traceback" not in empty.stderr
+
+
+def test_viewer_panel_selection_matches_the_ground_truth(trained: TrainedRun) -> None:
+    """The viewer panel on the trained demo-size scene: relevancy in [0, 1], the highlighted pixels of `selection`
+    against the ground-truth mask of the queried category (IoU >= 0.7), RGB restored exactly by Clear."""
+    from ilov3splat_ns.query.metrics import mask_iou
+    from ilov3splat_ns.viewer.outputs import highlighted_pixels
+
+    gt, views = _gt_views(trained)
+    model, panel = trained.pipeline.model, trained.pipeline.model.Ilov3Splat
+    panel.attach(trained)
+    plain = {stem: model.get_outputs_for_camera(camera)["rgb"] for stem, camera, _ in views}
+    ious = []
+    for category in gt.categories:
+        panel._elements["query"].value = category
+        panel.update_query()
+        for stem, camera, instance_map in views:
+            target = np.isin(instance_map, gt.instances_of_category(category))
+            if not target.any():
+                continue
+            outputs = model.get_outputs_for_camera(camera)
+            assert 0.0 <= float(outputs["relevancy"].min()) and float(outputs["relevancy"].max()) <= 1.0
+            ious.append(mask_iou(highlighted_pixels(outputs["selection"], outputs["rgb"]).cpu().numpy(), target))
+    panel.clear()
+    for stem, camera, _ in views:
+        outputs = model.get_outputs_for_camera(camera)
+        assert "selection" not in outputs and torch.equal(outputs["rgb"], plain[stem])
+    print(f"viewer selection vs GT masks: mean IoU {np.mean(ious):.3f} over {len(ious)} (view, category) pairs")
+    assert np.mean(ious) >= 0.7

@@ -351,10 +351,10 @@ def test_browser_query_highlights_the_object(runs: SimpleNamespace, tmp_path: Pa
     b, a = before.astype(float), after.astype(float)
     overlay = np.abs(a - b).max(-1) <= 2  # unchanged pixels: the browser's own drawing over the render, not the render
     highlighted = (np.abs(a - DIM * b).max(-1) > 12) & ~overlay
-    # Edges are resampled by the browser: compare away from the mask's boundary.
+    # The browser resamples the 512-px frame to the canvas (bilinear): compare 4 px away from the mask boundary.
     from scipy.ndimage import binary_dilation, binary_erosion
 
-    boundary = binary_dilation(expected, iterations=2) & ~binary_erosion(expected, iterations=2)
+    boundary = binary_dilation(expected, iterations=4) & ~binary_erosion(expected, iterations=4)
     inside, outside = expected & ~boundary & ~overlay, ~expected & ~boundary & ~overlay
     print(f"browser: {inside.sum()} px inside the selection, highlighted {highlighted[inside].mean():.3f}; "
           f"{outside.sum()} px outside, dimmed only {1 - highlighted[outside].mean():.4f}")  # fmt: skip
