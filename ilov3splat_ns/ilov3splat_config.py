@@ -1,7 +1,7 @@
 """The `ilov3splat` method for `ns-train`, registered through the `nerfstudio.method_configs` entry point.
 
 Built from nerfstudio's components directly (not from `nerfstudio.configs.method_configs`, whose import during
-method discovery is circular).
+method discovery is circular). Importing it registers the checkpoints' safe globals (`utils.checkpoints`).
 """
 
 from __future__ import annotations
@@ -17,6 +17,11 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from ilov3splat_ns.data.datamanager import Ilov3SplatDataManagerConfig
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
+from ilov3splat_ns.utils.checkpoints import register_safe_globals
+
+# ns-eval, ns-viewer, ns-render and resuming ns-train import this module (the entry point) before they load a
+# checkpoint: allow-list the numpy scalars nerfstudio saves, so torch's weights-only loader reads our checkpoints.
+register_safe_globals()
 
 MAX_ITERATIONS = 30000
 

@@ -26,6 +26,7 @@ from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import SemanticsRecord
 from ilov3splat_ns.formats.instances import ClusteringFileError, InstanceLabels, load_clustering, save_clustering
+from ilov3splat_ns.utils.checkpoints import register_safe_globals
 
 METHOD_NAME = "ilov3splat"
 
@@ -77,11 +78,9 @@ class TrainedRun:
         if method != METHOD_NAME:
             raise RunError(f"--load-config {config_path}: a {method!r} run has no instance or language features; "
                            f"train with `ns-train {METHOD_NAME}`")  # fmt: skip
-        import os
-
         from nerfstudio.utils.eval_utils import eval_setup
 
-        os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # nerfstudio 1.1.5 checkpoints
+        register_safe_globals()  # nerfstudio's checkpoints hold numpy scalars (weights-only loading)
 
         def locate(config):
             return _resolve_run_paths(config, config_path)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +16,9 @@ pytestmark = pytest.mark.slow
 
 def _ns(script: str, *args: str) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", f"nerfstudio.scripts.{script}", *args]
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    # As a user runs them: no switch to unsafe checkpoint loading (the plugin registers what the loader needs).
+    env = {k: v for k, v in os.environ.items() if k != "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD"}
+    result = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
     assert result.returncode == 0, f"{' '.join(command)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
     return result
 
@@ -54,8 +57,9 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
     assert checkpoints and checkpoints[-1].name == "step-000000019.ckpt"
 
     eval_json = tmp_path / "eval.json"
-    _ns("eval", "--load-config", str(run_dir / "config.yml"), "--output-path", str(eval_json))
+    result = _ns("eval", "--load-config", str(run_dir / "config.yml"), "--output-path", str(eval_json))
     results = json.loads(eval_json.read_text())["results"]
+    assert "FutureWarning" not in result.stderr and "No CUDA runtime" not in result.stderr
     # 20 iterations at 1/4 resolution from the coloured point cloud reproduce the scene coarsely (an untrained
     # model, opacity 0.1 everywhere, scores below 9 dB here).
     assert results["psnr"] > 12.0
@@ -63,7 +67,9 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
 
     # Resume: nerfstudio continues at the saved step + 1 and runs --max-num-iterations more steps (20..29), with
     # the saved Gaussians (densification changed their count, so loading resizes the parameters).
-    state = torch.load(checkpoints[-1], map_location="cpu", weights_only=False)
+    import ilov3splat_ns.ilov3splat_config  # noqa: F401  (the entry point registers the safe globals)
+
+    state = torch.load(checkpoints[-1], map_location="cpu", weights_only=True)
     num_saved = state["pipeline"]["_model.gauss_params.means"].shape[0]
     resumed = _train(small_scene, tmp_path / "resumed", 10, "--load-dir", str(run_dir / "nerfstudio_models"))
     names = sorted(p.name for p in (resumed / "nerfstudio_models").glob("step-*.ckpt"))
