@@ -6,14 +6,19 @@ import os
 from pathlib import Path
 
 import pytest
-from tiny_models import register as register_tiny_models
+
+# Before torch loads OpenMP (tiny_models imports torch): passive waiting and threads from the idle cores, for this
+# process and the ns-train / ns-eval subprocesses of the end-to-end tests (docs/performance.md). An
+# OMP_NUM_THREADS in the environment wins.
+from ilov3splat_ns.utils.threads import apply_thread_policy, thread_env  # noqa: I001
+
+os.environ.update(thread_env())
+apply_thread_policy()
+
+from tiny_models import register as register_tiny_models  # noqa: E402
 
 # The few-layer test-only SAM / CLIP / DINO (tests/tiny_models.py), usable as "tiny-test" in every test.
 register_tiny_models()
-
-# nerfstudio 1.1.5 checkpoints hold optimiser state that torch >= 2.6's weights-only loader refuses; the
-# subprocesses started by the end-to-end tests inherit this.
-os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
 
 
 @pytest.fixture(scope="session")
