@@ -155,3 +155,22 @@ def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: P
     assert len(masks) == len(trained.eval_views())
     empty = subprocess.run(command[:-2] + [""], capture_output=True, text=True, check=False)
     assert empty.returncode == 2 and "empty query" in empty.stderr and "Traceback" not in empty.stderr
+
+
+def test_open_vocabulary_queries(trained: TrainedRun) -> None:
+    # The demo's queries beyond the exact category names (the oracle encoder's compositional embeddings).
+    gt = load_ground_truth(trained.scene_dir)
+    ball, red_ball, table, banana = answer_queries(trained, ["ball", "red ball", "table", "a banana"])
+    big = [i for i in ball.selection.instances if i.gaussian_indices.numel() >= 100]
+    print("ball:", [(i.id, int(i.gaussian_indices.numel()), round(i.score, 3)) for i in ball.selection.instances])
+    assert len(big) == 2, "'ball' finds both red balls"
+    red_ids = {i.id for i in red_ball.selection.instances if i.gaussian_indices.numel() >= 100}
+    assert {i.id for i in big} == red_ids  # the scene's only balls are the red ones
+    assert banana.selection.is_empty, "'a banana' finds nothing"
+    assert not table.selection.is_empty
+    # The table's Gaussians: most selected means lie nearest a ground-truth point of the background (the table).
+    means = trained.gaussians_in_scene_frame()[table.selection.gaussian_indices.cpu().numpy()]
+    nearest = np.argmin(((means[:, None, :] - gt.points[None, ::20, :]) ** 2).sum(-1), axis=1)
+    on_table = float(np.mean(gt.point_instance[::20][nearest] == 0))
+    print(f"table: {len(table.selection.instances)} instance(s), {len(means)} Gaussians, {on_table:.3f} on the table")
+    assert on_table >= 0.8
