@@ -24,6 +24,7 @@ from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics
 from ilov3splat_ns.losses import SemanticLossSchedule
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
+from ilov3splat_ns.utils.progress import progress_callbacks
 
 # torchvision's AlexNet checkpoint that torchmetrics' LPIPS downloads when it is constructed.
 _LPIPS_ALEXNET_CHECKPOINT = "alexnet-owt-7be5be79.pth"
@@ -232,7 +233,9 @@ class Ilov3SplatModel(SplatfactoModel):
                 f"Semantic heads sized from {self.semantics_record.cache_dir_name}: clip_dim "
                 f"{self.semantics_record.clip_dim}, text encoder {self.semantics_record.text_encoder.describe()}"
             )
-        return super().get_training_callbacks(training_callback_attributes)
+        callbacks = super().get_training_callbacks(training_callback_attributes)
+        # RUN/progress.jsonl: loss and times per logged step, for live progress (the demo follows it).
+        return callbacks + progress_callbacks(getattr(training_callback_attributes, "trainer", None))
 
     # ---------------------------------------------------------------------------------------------------------
     # The semantics record in every checkpoint

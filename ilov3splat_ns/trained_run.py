@@ -27,6 +27,7 @@ from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import SemanticsRecord
 from ilov3splat_ns.formats.instances import ClusteringFileError, InstanceLabels, load_clustering, save_clustering
 from ilov3splat_ns.utils.checkpoints import register_safe_globals
+from ilov3splat_ns.utils.progress import status
 
 METHOD_NAME = "ilov3splat"
 
@@ -203,7 +204,8 @@ class TrainedRun:
                 return result
             except ClusteringFileError:
                 pass  # another checkpoint or setting, or unreadable: rebuilt below
-        result = cluster_instances(self.instance_features.cpu(), self.means.cpu(), self.opacities.cpu(), config)
+        with status(f"Clustering {self.num_gaussians} Gaussians into instances (once per checkpoint)"):
+            result = cluster_instances(self.instance_features.cpu(), self.means.cpu(), self.opacities.cpu(), config)
         result.parameters, result.source = asdict(config), source
         if path is not None:
             save_clustering(path, result, key)

@@ -32,6 +32,7 @@ from ilov3splat_ns.query.relevancy import (
 )
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.io import atomic_write_text
+from ilov3splat_ns.utils.progress import track
 
 DEFAULT_MIN_SCORE = 0.55
 """A cluster must be clearly closer to the query than to the canonical negatives on average (relevancy 0.5 is a
@@ -150,7 +151,7 @@ def render_selection(run: TrainedRun, gaussian_mask: Tensor, threshold: float = 
     values = gaussian_mask.to(run.device).float()
     channels = values if values.ndim == 2 else values[:, None]
     out = {}
-    for stem, camera in run.eval_views():
+    for stem, camera in track(run.eval_views(), "Rendering selection masks of the eval views"):
         silhouette = (run.render(camera, channels)[0] >= threshold).cpu().numpy()
         out[stem] = silhouette if values.ndim == 2 else silhouette[..., 0]
     return out
@@ -163,7 +164,7 @@ def render_instances(run: TrainedRun, labels: np.ndarray) -> Dict[str, np.ndarra
 
     colors = torch.as_tensor(np.asarray(instance_colors(labels)), dtype=torch.float32)
     out = {}
-    for stem, camera in run.eval_views():
+    for stem, camera in track(run.eval_views(), "Rendering instances in the eval views"):
         render, _ = run.render(camera, colors)
         out[stem] = (render.clamp(0, 1) * 255).round().byte().cpu().numpy()
     return out
