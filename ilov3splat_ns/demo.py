@@ -8,31 +8,36 @@ selection against the ground truth, leaving under the output folder:
     OUTPUT/runs/synthetic/ilov3splat/run/config.yml   the run (checkpoints in nerfstudio_models/)
     OUTPUT/renders/                    ns-eval's rendered eval views (ground truth | render)
     OUTPUT/eval.json                   ns-eval metrics
-    OUTPUT/query/                      the query's summary.json, <query>.ply and per-view masks <query>/<view>.png
+    OUTPUT/query/                      the queries' summary.json, <query>.ply and per-view masks <query>/<view>.png
     OUTPUT/eval_instances.json, eval_selection.json   instance and text-selection scores
     OUTPUT/summary.md, summary.json    what ran, how long it took, the metrics
+    OUTPUT/logs/<step>.log             each step's full output; RUN/progress.jsonl the training's per-step progress
 
-Every step is a separate nerfstudio command, printed before it runs, so the demo doubles as a recipe. A finished
-step is not redone when the demo is run again (delete OUTPUT, or pass --overwrite, to start over).
+Every step is a separate nerfstudio command, printed before it runs, so the demo doubles as a recipe; training shows
+a live progress line (step, loss, elapsed, remaining). Every step runs with passive OpenMP waiting and threads from
+the idle cores (`--threads` to choose), so a busy machine slows it down instead of stalling it. A finished step is not
+redone when the demo is run again (delete OUTPUT, or pass --overwrite, to start over).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shlex
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional, Tuple
 
 from ilov3splat_ns.formats.cache import CacheError, SemanticCache
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+from ilov3splat_ns.query.metrics import format_score
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import atomic_write_text
+from ilov3splat_ns.utils.progress import PROGRESS_FILE, follow_progress, format_progress
+from ilov3splat_ns.utils.threads import apply_thread_policy, thread_env
 
 
 @dataclass
@@ -45,31 +50,65 @@ class DemoConfig:
     """Training iterations (the CPU default trains in a few minutes)."""
     semantic_start_step: int = 200
     """Step at which the language, instance and DINO losses start."""
-    query: str = "red ball"
-    """Text query run on the trained scene (the demo scene has two red balls)."""
+    queries: Tuple[str, ...] = ("red ball", "ball", "tabletop", "a banana")
+    """Text queries run on the trained scene (two red balls, no other ball, a table, no banana). Any text works: the
+    synthetic scene's oracle text encoder embeds words and their synonyms compositionally (not CLIP)."""
+    threads: int = 0
+    """CPU threads of every step (0: the idle cores, from the CPU affinity and the load average; see
+    docs/performance.md). An OMP_NUM_THREADS in the environment is kept unless this is set."""
     seed: int = 0
     """Seed of the synthetic scene."""
     overwrite: bool = False
     """Redo every step even if its output exists."""
 
 
-def _run(command: List[str], log_path: Path) -> float:
-    """Run one step, echoing the command; its output goes to `log_path`. Returns seconds taken."""
-    print("$ " + shlex.join(command), flush=True)
-    env = dict(os.environ)
-    # nerfstudio 1.1.5 checkpoints hold optimiser state that torch >= 2.6's weights-only loader refuses.
-    env.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+def _run(command: List[str], log_path: Path, threads: int = 0, progress: Optional[Path] = None) -> float:
+    """Run one step, echoing the command; its output goes to `log_path`. Returns seconds taken.
+
+    Args:
+        threads: OMP_NUM_THREADS of the step (0: chosen from the idle cores); the OpenMP wait policy is passive.
+        progress: a training progress log (`utils.progress`) to show live while the step runs.
+    """
+    env = thread_env(threads or None)
+    print(f"$ {shlex.join(command)}    # {env['OMP_NUM_THREADS']} thread(s), log: {log_path}", flush=True)
     start = time.perf_counter()
     with open(log_path, "w", encoding="utf8") as log:
-        result = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False)
-    if result.returncode != 0:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+        try:
+            if progress is not None:
+                _show_progress(progress, process)
+            returncode = process.wait()
+        except BaseException:  # Ctrl-C: stop the step too
+            process.terminate()
+            process.wait()
+            raise
+    if returncode != 0:
         tail = log_path.read_text(encoding="utf8", errors="replace").strip().splitlines()[-15:]
         print("\n".join(tail), file=sys.stderr)
-        raise SystemExit(f"error: step failed (exit {result.returncode}); full log: {log_path}")
+        raise SystemExit(f"error: step failed (exit {returncode}); full log: {log_path}")
     return time.perf_counter() - start
 
 
+def _show_progress(path: Path, process: subprocess.Popen) -> None:
+    """One live progress line per training step (rewritten in place on a terminal; every 10 % otherwise)."""
+    live = sys.stdout.isatty()
+    last_decile = -1
+    record = None
+    for record in follow_progress(path, process):
+        line = format_progress(record)
+        if live:
+            print("\r  " + line + "\033[K", end="", flush=True)
+        else:
+            decile = (10 * (record["step"] + 1)) // max(1, record["end_step"])
+            if decile != last_decile:
+                print("  " + line, flush=True)
+                last_decile = decile
+    if live and record is not None:
+        print(flush=True)
+
+
 def run_demo(config: DemoConfig) -> Dict:
+    apply_thread_policy(config.threads or None)  # this process generates the scene and its cache
     out = config.output_dir.resolve()
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
@@ -90,6 +129,7 @@ def run_demo(config: DemoConfig) -> Dict:
         timings["oracle_cache_s"] = time.perf_counter() - start
 
     run_dir = out / "runs" / "synthetic" / "ilov3splat" / "run"
+    progress = run_dir / PROGRESS_FILE
     checkpoints = run_dir / "nerfstudio_models"
     last_checkpoint = checkpoints / f"step-{config.max_num_iterations - 1:09d}.ckpt"
     if config.overwrite or not last_checkpoint.exists():
@@ -100,6 +140,7 @@ def run_demo(config: DemoConfig) -> Dict:
         done = int(saved[-1].stem.split("-")[1]) + 1 if saved else 0
         train += ["--max-num-iterations", str(config.max_num_iterations - done), "--steps-per-save", "200"]
         train += ["--vis", "tensorboard", "--viewer.quit-on-train-completion", "True"]
+        train += ["--logging.steps-per-log", "1"]  # a progress line (RUN/progress.jsonl) every step
         train += ["--pipeline.model.semantic-start-step", str(config.semantic_start_step)]
         train += ["--pipeline.model.instance-ramp-steps", "100"]
         # A small scene: smaller hash tables (2^15) and pixel sample keep a CPU iteration short.
@@ -113,42 +154,44 @@ def run_demo(config: DemoConfig) -> Dict:
         if saved:
             train += ["--load-dir", str(checkpoints)]  # an interrupted run continues from its last checkpoint
         train += ["nerfstudio-data", "--data", str(scene_dir)]
-        timings["train_s"] = _run(train, logs / "train.log")
+        timings["train_s"] = _run(train, logs / "train.log", config.threads, progress=progress)
 
     eval_json = out / "eval.json"
     evaluate = [sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(run_dir / "config.yml")]
     evaluate += ["--output-path", str(eval_json), "--render-output-path", str(out / "renders")]
-    timings["eval_s"] = _run(evaluate, logs / "eval.log")
+    timings["eval_s"] = _run(evaluate, logs / "eval.log", config.threads)
 
     metrics = json.loads(eval_json.read_text(encoding="utf8"))["results"]
 
-    # Instances and a text query: the two "red ball"s must come back as two instances.
+    # Instances and the text queries: "red ball" and "ball" must both come back as the two red balls.
     config_yml = str(run_dir / "config.yml")
     tools = [sys.executable, "-m", "ilov3splat_ns.query.cli"]
-    query = tools + ["query", "--load-config", config_yml, "--output-dir", str(out / "query"), config.query]
-    timings["query_s"] = _run(query, logs / "query.log")
+    query = tools + ["query", "--load-config", config_yml, "--output-dir", str(out / "query"), *config.queries]
+    timings["query_s"] = _run(query, logs / "query.log", config.threads)
     timings["eval_instances_s"] = _run(tools + ["eval-instances", "--load-config", config_yml,
                                                 "--output-path", str(out / "eval_instances.json")],
-                                       logs / "eval_instances.log")  # fmt: skip
+                                       logs / "eval_instances.log", config.threads)  # fmt: skip
     timings["eval_selection_s"] = _run(tools + ["eval-selection", "--load-config", config_yml,
                                                 "--output-path", str(out / "eval_selection.json")],
-                                       logs / "eval_selection.log")  # fmt: skip
-    query_summary = json.loads((out / "query" / "summary.json").read_text(encoding="utf8"))["queries"][0]
+                                       logs / "eval_selection.log", config.threads)  # fmt: skip
+    query_summaries = json.loads((out / "query" / "summary.json").read_text(encoding="utf8"))["queries"]
     instances = json.loads((out / "eval_instances.json").read_text(encoding="utf8"))
     selection = json.loads((out / "eval_selection.json").read_text(encoding="utf8"))
     summary = {
         "scene": str(scene_dir),
         "config": str(run_dir / "config.yml"),
         "iterations": config.max_num_iterations,
+        "threads": int(thread_env(config.threads or None)["OMP_NUM_THREADS"]),
         "renders": str(out / "renders"),
         "metrics": metrics,
-        "query": query_summary,
-        "instance_segmentation": {"miou": instances["miou"], "macc": instances["macc"]},
+        "queries": query_summaries,
+        "instance_segmentation": {k: instances[k] for k in ("miou", "macc", "num_predicted", "num_gt")},
         "text_selection": {
             "miou": selection["miou"],
             "macc": selection["macc"],
             "per_category": selection["per_category"],
         },
+        "logs": {path.stem: str(path) for path in sorted(logs.glob("*.log"))} | {"progress": str(progress)},
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
@@ -158,24 +201,26 @@ def run_demo(config: DemoConfig) -> Dict:
         f"- scene: `{scene_dir}` (synthetic, seed {config.seed})",
         f"- run: `{run_dir / 'config.yml'}`, {config.max_num_iterations} iterations",
         f"- renders (ground truth | render): `{out / 'renders'}`",
+        f"- logs: `{logs}` (one per step), training progress `{progress}`",
         "",
         "| metric | value |",
         "| --- | --- |",
     ]
     lines += [f"| {name} | {metrics[name]:.4g} |" for name in ("psnr", "ssim") if name in metrics]
     lines += [
-        f"| instance segmentation mIoU / mAcc@0.25 (3D, vs gt_points) | {instances['miou']:.3f} / "
-        f"{instances['macc']:.3f} |",
-        f"| text selection mIoU / mAcc@0.25 (eval views, one query per category) | {selection['miou']:.3f} / "
-        f"{selection['macc']:.3f} |",
+        f"| instance segmentation mIoU / mAcc@0.25 (3D, vs gt_points; {instances['num_predicted']} predicted, "
+        f"{instances['num_gt']} GT instances) | {format_score(instances['miou'])} / {format_score(instances['macc'])} |",
+        f"| text selection mIoU / mAcc@0.25 (eval views, one query per category) | {format_score(selection['miou'])} "
+        f"/ {format_score(selection['macc'])} |",
         "",
-        f"Query {config.query!r}: {len(query_summary['instances'])} instance(s)"
-        + "".join(
-            f"\n- #{i['id']}: {i['num_gaussians']} Gaussians, score {i['score']:.3f}, centroid {i['centroid']}"
-            for i in query_summary["instances"]
-        )
-        + f"\n  masks of the eval views: `{out / 'query'}`, Gaussians: `{query_summary.get('ply', '-')}`",
+        "Text queries (SYNTHETIC oracle text encoder: words and synonyms hashed, not CLIP); masks of the eval views "
+        f"and the selected Gaussians (PLY) in `{out / 'query'}`:",
     ]
+    for entry in query_summaries:
+        lines.append(f"- {entry['query']!r}: {len(entry['instances'])} instance(s)" if entry["instances"] else
+                     f"- {entry['query']!r}: no match")  # fmt: skip
+        lines += [f"  - #{i['id']}: {i['num_gaussians']} Gaussians, score {format_score(i['score'])}, centroid "
+                  f"{i['centroid']}" for i in entry["instances"]]  # fmt: skip
     lines += ["", "Timings: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items())]
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -26,6 +26,7 @@ import tyro
 from ilov3splat_ns.encoders.base import TextEncoder
 from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.query.clustering import ClusteringConfig
+from ilov3splat_ns.query.metrics import format_score
 from ilov3splat_ns.query.scene_query import (
     DEFAULT_MIN_SCORE,
     QueryError,
@@ -132,7 +133,7 @@ def run_query(config: QueryConfig) -> Dict:
                     write_mask_png(out / name / f"{stem}.png", mask)
                 entry["masks"] = str(out / name)
         summary["queries"].append(entry)
-        found = ", ".join(f"#{i['id']} ({i['num_gaussians']} Gaussians, score {i['score']:.3f})"
+        found = ", ".join(f"#{i['id']} ({i['num_gaussians']} Gaussians, score {format_score(i['score'])})"
                           for i in entry["instances"])  # fmt: skip
         print(f"{result.text!r}: " + (f"{len(entry['instances'])} instance(s): {found}" if found else "no match"))
     write_json(out / "summary.json", summary)
@@ -178,7 +179,8 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
     nearest = map_gt_points_to_gaussians(points, run.gaussians_in_scene_frame())
     scores = instance_segmentation_scores(labels_at_points(labels, nearest), instance, config.iou_threshold)
     results = {"config": str(config.load_config), "gt": str(gt_path), "miou": scores.miou, "macc": scores.macc,
-               "iou_threshold": config.iou_threshold, "num_instances": int(labels.max() + 1),
+               "iou_threshold": config.iou_threshold, "num_predicted": int(labels.max() + 1),
+               "num_gt": len(scores.gt_ids),
                "per_instance": {int(g): {"iou": float(i), "matched": int(m)}
                                 for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip
     write_json(config.output_path or config.load_config.parent / "eval_instances.json", results)
@@ -186,7 +188,8 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
         for stem, image in render_instances(run, labels).items():
             with atomic_open(config.load_config.parent / "instances" / f"{stem}.png") as f:
                 Image.fromarray(image).save(f, format="PNG")
-    print(f"instance segmentation: mIoU {scores.miou:.4f}, mAcc@{config.iou_threshold} {scores.macc:.4f} over "
+    print(f"instance segmentation: mIoU {format_score(scores.miou, 4)}, mAcc@{config.iou_threshold} "
+          f"{format_score(scores.macc, 4)} over "
           f"{len(scores.gt_ids)} GT instances ({int(labels.max() + 1)} predicted)")  # fmt: skip
     return results
 
@@ -236,8 +239,9 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     output = {"config": str(config.load_config), "miou": scores.miou, "macc": scores.macc, "pairs": pairs,
               "per_category": per_category}  # fmt: skip
     write_json(config.output_path or config.load_config.parent / "eval_selection.json", output)
-    print(f"text selection: mIoU {scores.miou:.4f}, mAcc@0.25 {scores.macc:.4f} over {scores.count} "
-          f"(view, category) pairs; " + ", ".join(f"{c} {v:.3f}" for c, v in per_category.items()))  # fmt: skip
+    print(f"text selection: mIoU {format_score(scores.miou, 4)}, mAcc@0.25 {format_score(scores.macc, 4)} over "
+          f"{scores.count} (view, category) pairs; "
+          + ", ".join(f"{c} {format_score(v)}" for c, v in per_category.items()))  # fmt: skip
     return output
 
 

@@ -200,3 +200,12 @@ def mean_over_scenes(per_scene: Mapping[str, SelectionScores]) -> SelectionScore
         float(np.mean([s.macc for s in scores])),
         int(sum(s.count for s in scores)),
     )
+
+
+def format_score(value: float, decimals: int = 3) -> str:
+    """A score in [0, 1] as text with `decimals` decimals, or more where fewer would round it to 0 or 1 (0.9998
+    reads "0.9998", not "1.000"); at most 6."""
+    value = float(value)
+    while decimals < 6 and 0.0 < value < 1.0 and round(value, decimals) in (0.0, 1.0):
+        decimals += 1
+    return f"{value:.{decimals}f}"

@@ -68,10 +68,14 @@ def run_cli(
     args: Optional[Sequence[str]] = None,
     tyro_config: Tuple[Any, ...] = (),
 ) -> None:
-    """Parse `config_type` with tyro (a bad flag exits 2 with tyro's usage message), then run `main`."""
+    """Parse `config_type` with tyro (a bad flag exits 2 with tyro's usage message), then run `main` with torch's
+    threads chosen for a possibly busy CPU (`utils.threads`; OMP_NUM_THREADS wins)."""
     import tyro
 
+    from ilov3splat_ns.utils.threads import apply_thread_policy
+
     config = tyro.cli(config_type, args=args, config=tyro_config or None)
+    apply_thread_policy()
     with one_line_errors():
         main(config)
 
