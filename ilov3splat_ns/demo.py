@@ -107,6 +107,32 @@ def _show_progress(path: Path, process: subprocess.Popen) -> None:
         print(flush=True)
 
 
+def train_command(config: DemoConfig, out: Path, scene_dir: Path, checkpoints: Path) -> List[str]:
+    """The demo's `ns-train ilov3splat` command line (continuing from the last checkpoint in `checkpoints`)."""
+    train = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat"]
+    train += ["--output-dir", str(out / "runs"), "--experiment-name", "synthetic", "--timestamp", "run"]
+    saved = sorted(checkpoints.glob("step-*.ckpt")) if not config.overwrite else []
+    # nerfstudio resumes at the saved step + 1 and then runs --max-num-iterations more steps.
+    done = int(saved[-1].stem.split("-")[1]) + 1 if saved else 0
+    train += ["--max-num-iterations", str(config.max_num_iterations - done), "--steps-per-save", "200"]
+    train += ["--vis", "tensorboard", "--viewer.quit-on-train-completion", "True"]
+    train += ["--logging.steps-per-log", "1"]  # a progress line (RUN/progress.jsonl) every step
+    train += ["--pipeline.model.semantic-start-step", str(config.semantic_start_step)]
+    train += ["--pipeline.model.instance-ramp-steps", "100"]
+    # A small scene: smaller hash tables (2^15) and pixel sample keep a CPU iteration short.
+    for grid in (0, 1):
+        train += [f"--pipeline.model.language-field.grids.grids.{grid}.log2-hashmap-size", "15"]
+    train += ["--pipeline.model.semantic-pixels", "2048"]
+    # Few iterations: full resolution from the start and densification from step 100 (splatfacto's schedule
+    # is tuned for 30k iterations).
+    train += ["--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "100"]
+    train += ["--pipeline.model.refine-every", "50"]
+    if saved:
+        train += ["--load-dir", str(checkpoints)]  # an interrupted run continues from its last checkpoint
+    train += ["nerfstudio-data", "--data", str(scene_dir)]
+    return train
+
+
 def run_demo(config: DemoConfig) -> Dict:
     apply_thread_policy(config.threads or None)  # this process generates the scene and its cache
     out = config.output_dir.resolve()
@@ -133,27 +159,7 @@ def run_demo(config: DemoConfig) -> Dict:
     checkpoints = run_dir / "nerfstudio_models"
     last_checkpoint = checkpoints / f"step-{config.max_num_iterations - 1:09d}.ckpt"
     if config.overwrite or not last_checkpoint.exists():
-        train = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat"]
-        train += ["--output-dir", str(out / "runs"), "--experiment-name", "synthetic", "--timestamp", "run"]
-        saved = sorted(checkpoints.glob("step-*.ckpt")) if not config.overwrite else []
-        # nerfstudio resumes at the saved step + 1 and then runs --max-num-iterations more steps.
-        done = int(saved[-1].stem.split("-")[1]) + 1 if saved else 0
-        train += ["--max-num-iterations", str(config.max_num_iterations - done), "--steps-per-save", "200"]
-        train += ["--vis", "tensorboard", "--viewer.quit-on-train-completion", "True"]
-        train += ["--logging.steps-per-log", "1"]  # a progress line (RUN/progress.jsonl) every step
-        train += ["--pipeline.model.semantic-start-step", str(config.semantic_start_step)]
-        train += ["--pipeline.model.instance-ramp-steps", "100"]
-        # A small scene: smaller hash tables (2^15) and pixel sample keep a CPU iteration short.
-        for grid in (0, 1):
-            train += [f"--pipeline.model.language-field.grids.grids.{grid}.log2-hashmap-size", "15"]
-        train += ["--pipeline.model.semantic-pixels", "2048"]
-        # Few iterations: full resolution from the start and densification from step 100 (splatfacto's schedule
-        # is tuned for 30k iterations).
-        train += ["--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "100"]
-        train += ["--pipeline.model.refine-every", "50"]
-        if saved:
-            train += ["--load-dir", str(checkpoints)]  # an interrupted run continues from its last checkpoint
-        train += ["nerfstudio-data", "--data", str(scene_dir)]
+        train = train_command(config, out, scene_dir, checkpoints)
         timings["train_s"] = _run(train, logs / "train.log", config.threads, progress=progress)
 
     eval_json = out / "eval.json"
