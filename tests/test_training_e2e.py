@@ -59,7 +59,9 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
     eval_json = tmp_path / "eval.json"
     result = _ns("eval", "--load-config", str(run_dir / "config.yml"), "--output-path", str(eval_json))
     results = json.loads(eval_json.read_text())["results"]
-    assert "FutureWarning" not in result.stderr and "No CUDA runtime" not in result.stderr
+    # ns-eval imports nerfstudio's modules (and their FutureWarnings) before any plugin; none of ours, no CUDA notice.
+    future = [line for line in result.stderr.splitlines() if "FutureWarning" in line]
+    assert not [line for line in future if "ilov3splat_ns" in line] and "No CUDA runtime" not in result.stderr
     # 20 iterations at 1/4 resolution from the coloured point cloud reproduce the scene coarsely (an untrained
     # model, opacity 0.1 everywhere, scores below 9 dB here).
     assert results["psnr"] > 12.0
@@ -74,6 +76,12 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
     resumed = _train(small_scene, tmp_path / "resumed", 10, "--load-dir", str(run_dir / "nerfstudio_models"))
     names = sorted(p.name for p in (resumed / "nerfstudio_models").glob("step-*.ckpt"))
     assert names == ["step-000000029.ckpt"]  # 10 steps ending at 29: it started at 20
+    # The progress log: a line per logged step (nerfstudio logs every 10 steps by default), end step included.
+    first = [json.loads(line) for line in (run_dir / "progress.jsonl").read_text().splitlines()]
+    again = [json.loads(line) for line in (resumed / "progress.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["end_step"]) for r in first] == [(0, 20), (10, 20)]
+    assert [(r["step"], r["end_step"]) for r in again] == [(20, 30)]
+    assert all(r["loss"] > 0 and r["iter_s"] > 0 for r in first + again)
     assert num_saved != 800  # the scene's 800 seed points: densification ran before the save
 
 
