@@ -7,8 +7,9 @@ the steps after --skip. Cases (each with and without one `python -c "while True:
 
     old:     OMP_NUM_THREADS = all available cores, OMP_WAIT_POLICY unset (torch's default, spinning waits)
     policy:  the thread policy of ilov3splat_ns.utils.threads (passive waiting, threads from the idle cores)
+    passive-all: all cores with passive waiting (what the policy picked on an idle machine before a competitor came)
 
-    python benchmarks/busy_cpu_training.py [--iterations 30] [--skip 12] [--cases old,policy] [--out /tmp/busy]
+    python benchmarks/busy_cpu_training.py [--iterations 30] [--skip 12] [--cases old,policy,passive-all] [--out /tmp/busy]
 
 Keep it short on a shared machine: every case trains once; the competitor runs only during its case.
 """
@@ -39,6 +40,8 @@ def case_env(case: str) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
     if case == "old":
         return dict(env, OMP_NUM_THREADS=str(available_cores()))
+    if case == "passive-all":  # the policy's choice on an idle machine when a competitor starts later
+        return dict(env, OMP_NUM_THREADS=str(available_cores()), OMP_WAIT_POLICY="PASSIVE")
     return thread_env(None, env)
 
 
