@@ -50,7 +50,7 @@ class DemoConfig:
     """Training iterations (the CPU default trains in a few minutes)."""
     semantic_start_step: int = 200
     """Step at which the language, instance and DINO losses start."""
-    queries: Tuple[str, ...] = ("red ball", "ball", "tabletop", "a banana")
+    queries: Tuple[str, ...] = ("red ball", "ball", "table", "a banana")
     """Text queries run on the trained scene (two red balls, no other ball, a table, no banana). Any text works: the
     synthetic scene's oracle text encoder embeds words and their synonyms compositionally (not CLIP)."""
     threads: int = 0
