@@ -33,6 +33,8 @@ from ilov3splat_ns.formats.instances import (
     load_clustering,
     save_clustering,
 )
+from ilov3splat_ns.utils.checkpoints import register_safe_globals
+from ilov3splat_ns.utils.progress import status
 
 METHOD_NAME = "ilov3splat"
 
@@ -84,11 +86,9 @@ class TrainedRun:
         if method != METHOD_NAME:
             raise RunError(f"--load-config {config_path}: a {method!r} run has no instance or language features; "
                            f"train with `ns-train {METHOD_NAME}`")  # fmt: skip
-        import os
-
         from nerfstudio.utils.eval_utils import eval_setup
 
-        os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # nerfstudio 1.1.5 checkpoints
+        register_safe_globals()  # nerfstudio's checkpoints hold numpy scalars (weights-only loading)
 
         def locate(config):
             return _resolve_run_paths(config, config_path)
@@ -230,8 +230,9 @@ class TrainedRun:
             except CorruptClusteringError as err:
                 print(f"notice: {err}", file=sys.stderr)  # a derived file: rebuilt, never a dead end
             except ClusteringFileError:
-                pass  # another checkpoint or setting: rebuilt below
-        result = cluster_instances(self.instance_features.cpu(), self.means.cpu(), self.opacities.cpu(), config)
+                pass  # another checkpoint or setting, rebuilt below
+        with status(f"Clustering {self.num_gaussians} Gaussians into instances (once per checkpoint)"):
+            result = cluster_instances(self.instance_features.cpu(), self.means.cpu(), self.opacities.cpu(), config)
         result.parameters, result.source = asdict(config), source
         if path is not None:
             try:

@@ -12,8 +12,10 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "ilov3splat_ns"
 
 
-def _imports(path: Path) -> Iterator[str]:
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf8"))):
+def _imports(path: Path, module_level: bool = False) -> Iterator[str]:
+    """Imported module names (only those at module level: an import inside a function runs when it is called)."""
+    tree = ast.parse(path.read_text(encoding="utf8"))
+    for node in tree.body if module_level else ast.walk(tree):
         if isinstance(node, ast.Import):
             yield from (alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -35,10 +37,11 @@ ALLOWED = {
 def test_low_level_folders_import_only_what_docs_allow(folder: str) -> None:
     bad = []
     for path in _modules(folder):
-        for name in _imports(path):
+        for name in _imports(path, module_level=True):
             if name.startswith("nerfstudio"):
                 bad.append(f"{path.name}: {name}")
-            elif name.startswith("ilov3splat_ns") and not name.startswith(ALLOWED[folder]):
+        for name in _imports(path):
+            if name.startswith("ilov3splat_ns") and not name.startswith(ALLOWED[folder]):
                 bad.append(f"{path.name}: {name}")
     assert not bad, f"{folder}/ imports outside its layer: {bad}"
 

@@ -98,5 +98,5 @@ def test_ns_eval_in_scannet_layout(small_scene: Path, tmp_path: Path) -> None:
     assert results["instance_count"] == standalone["count"] == len(np.unique(expected[expected > 0]))
     assert results["instance_miou"] == standalone["miou"] and results["instance_macc"] == standalone["macc"]
     print(f"ScanNet layout: instance mIoU {results['instance_miou']:.4f}, mAcc {results['instance_macc']:.4f} over "
-          f"{results['instance_count']} GT instances ({standalone['num_instances']} predicted)")  # fmt: skip
+          f"{results['instance_count']} GT instances ({standalone['num_predicted']} predicted)")  # fmt: skip
     assert 0.0 < results["instance_miou"] < 1.0

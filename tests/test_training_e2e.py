@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +16,9 @@ pytestmark = pytest.mark.slow
 
 def _ns(script: str, *args: str) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", f"nerfstudio.scripts.{script}", *args]
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    # As a user runs them: no switch to unsafe checkpoint loading (the plugin registers what the loader needs).
+    env = {k: v for k, v in os.environ.items() if k != "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD"}
+    result = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
     assert result.returncode == 0, f"{' '.join(command)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
     return result
 
@@ -54,8 +57,11 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
     assert checkpoints and checkpoints[-1].name == "step-000000019.ckpt"
 
     eval_json = tmp_path / "eval.json"
-    _ns("eval", "--load-config", str(run_dir / "config.yml"), "--output-path", str(eval_json))
+    result = _ns("eval", "--load-config", str(run_dir / "config.yml"), "--output-path", str(eval_json))
     results = json.loads(eval_json.read_text())["results"]
+    # ns-eval imports nerfstudio's modules (and their FutureWarnings) before any plugin; none of ours, no CUDA notice.
+    future = [line for line in result.stderr.splitlines() if "FutureWarning" in line]
+    assert not [line for line in future if "ilov3splat_ns" in line] and "No CUDA runtime" not in result.stderr
     # 20 iterations at 1/4 resolution from the coloured point cloud reproduce the scene coarsely (an untrained
     # model, opacity 0.1 everywhere, scores below 9 dB here).
     assert results["psnr"] > 12.0
@@ -63,11 +69,19 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
 
     # Resume: nerfstudio continues at the saved step + 1 and runs --max-num-iterations more steps (20..29), with
     # the saved Gaussians (densification changed their count, so loading resizes the parameters).
-    state = torch.load(checkpoints[-1], map_location="cpu", weights_only=False)
+    import ilov3splat_ns.ilov3splat_config  # noqa: F401  (the entry point registers the safe globals)
+
+    state = torch.load(checkpoints[-1], map_location="cpu", weights_only=True)
     num_saved = state["pipeline"]["_model.gauss_params.means"].shape[0]
     resumed = _train(small_scene, tmp_path / "resumed", 10, "--load-dir", str(run_dir / "nerfstudio_models"))
     names = sorted(p.name for p in (resumed / "nerfstudio_models").glob("step-*.ckpt"))
     assert names == ["step-000000029.ckpt"]  # 10 steps ending at 29: it started at 20
+    # The progress log: a line per logged step (nerfstudio logs every 10 steps by default), end step included.
+    first = [json.loads(line) for line in (run_dir / "progress.jsonl").read_text().splitlines()]
+    again = [json.loads(line) for line in (resumed / "progress.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["end_step"]) for r in first] == [(0, 20), (10, 20)]
+    assert [(r["step"], r["end_step"]) for r in again] == [(20, 30)]
+    assert all(r["loss"] > 0 and r["iter_s"] > 0 for r in first + again)
     assert num_saved != 800  # the scene's 800 seed points: densification ran before the save
 
 

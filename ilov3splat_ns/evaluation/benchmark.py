@@ -101,7 +101,6 @@ def _status(folder: Path, stage: str) -> None:
 
 def _run_logged(command: List[str], log: Path) -> None:
     env = dict(os.environ)
-    env.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # nerfstudio 1.1.5 checkpoints, torch >= 2.6
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w", encoding="utf8") as f:
         f.write("$ " + shlex.join(command) + "\n")

@@ -66,7 +66,7 @@ def semantic_metrics(pipeline, config: SemanticEvalConfig, output_path: Optional
         result = evaluate_instances(run, points, config)
         metrics.update(instance_miou=result["miou"], instance_macc=result["macc"], instance_count=result["count"])
         CONSOLE.print(f"class-agnostic instances ({result['source']}, {result['count']} GT instances, "
-                      f"{result['num_instances']} predicted): mIoU {result['miou']:.4f}, "
+                      f"{result['num_predicted']} predicted): mIoU {result['miou']:.4f}, "
                       f"mAcc@{config.iou_threshold} {result['macc']:.4f}")  # fmt: skip
     return metrics
 

@@ -139,6 +139,6 @@ def evaluate_instances(run: TrainedRun, points: PointLabels, config: SemanticEva
     scores = instance_segmentation_scores(labels_at_points(labels, nearest), points.instance, config.iou_threshold)
     return {"source": points.source, "gt": str(points.location), "miou": scores.miou, "macc": scores.macc,
             "count": int(len(scores.gt_ids)), "iou_threshold": config.iou_threshold,
-            "num_instances": int(labels.max() + 1), "excluded_classes": list(points.excluded_classes),
+            "num_gt": int(len(scores.gt_ids)), "num_predicted": int(labels.max() + 1), "excluded_classes": list(points.excluded_classes),
             "per_instance": {int(g): {"iou": float(i), "matched": int(m)}
                              for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip

@@ -26,6 +26,7 @@ import tyro
 from ilov3splat_ns.encoders.base import TextEncoder
 from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
 from ilov3splat_ns.query.clustering import ClusteringConfig
+from ilov3splat_ns.query.metrics import format_score
 from ilov3splat_ns.query.scene_query import (
     DEFAULT_MIN_SCORE,
     QueryError,
@@ -139,7 +140,7 @@ def run_query(config: QueryConfig) -> Dict:
                     write_mask_png(out / name / f"{stem}.png", mask)
                 entry["masks"] = str(out / name)
         summary["queries"].append(entry)
-        found = ", ".join(f"#{i['id']} ({i['num_gaussians']} Gaussians, score {i['score']:.3f})"
+        found = ", ".join(f"#{i['id']} ({i['num_gaussians']} Gaussians, score {format_score(i['score'])})"
                           for i in entry["instances"])  # fmt: skip
         answer = f"{len(entry['instances'])} instance(s): {found}" if found else "no match"
         if instances.num_instances == 0:
@@ -228,8 +229,9 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
         for stem, image in render_instances(run, labels).items():
             with atomic_open(config.load_config.parent / "instances" / f"{stem}.png") as f:
                 Image.fromarray(image).save(f, format="PNG")
-    print(f"instance segmentation: mIoU {results['miou']:.4f}, mAcc@{config.iou_threshold} {results['macc']:.4f} "
-          f"over {results['count']} GT instances ({results['num_instances']} predicted)")  # fmt: skip
+    print(f"instance segmentation: mIoU {format_score(results['miou'], 4)}, mAcc@{config.iou_threshold} "
+          f"{format_score(results['macc'], 4)} over {results['num_gt']} GT instances ({results['num_predicted']} "
+          f"predicted)")  # fmt: skip
     return results
 
 
@@ -276,9 +278,9 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     result = evaluate_selection(run, labels, settings, _encoder(run, config.text), config.masks_dir)
     output = {"config": str(config.load_config), **result}
     write_json(config.output_path or config.load_config.parent / "eval_selection.json", output)
-    print(f"text selection: mIoU {result['miou']:.4f}, mAcc@{config.iou_threshold} {result['macc']:.4f} over "
-          f"{result['count']} (view, category) pairs; "
-          + ", ".join(f"{c} {v:.3f}" for c, v in result["per_category"].items()))  # fmt: skip
+    print(f"text selection: mIoU {format_score(result['miou'], 4)}, mAcc@{config.iou_threshold} "
+          f"{format_score(result['macc'], 4)} over {result['count']} (view, category) pairs; "
+          + ", ".join(f"{c} {format_score(v)}" for c, v in result["per_category"].items()))  # fmt: skip
     return output
 
 
