@@ -245,6 +245,36 @@ def test_resume_after_interruption_is_bitwise_identical(built, scene):
     assert again.computed == {s: 0 for s in STAGES} and again.models_loaded == []
 
 
+def test_shards_in_parallel_equal_one_run(built, base_scene, tmp_path_factory):
+    """--jobs 2 (two spawned --shard processes, then finalize) writes bitwise the files of one sequential run; a
+    finalize before every shard is done says what is missing, and a shard alone writes no manifest."""
+    from tiny_models import register
+
+    reference, _ = built
+    scene = Path(shutil.copytree(base_scene, tmp_path_factory.mktemp("sharded") / "scene"))
+    report = preprocess_scene(tiny_config(scene, jobs=2), shard_initializer=register)
+    assert report.cache is not None and report.computed == {s: 0 for s in STAGES}  # the shards computed them
+    assert cache_files(scene) == cache_files(reference)
+
+    scene = Path(shutil.copytree(base_scene, tmp_path_factory.mktemp("by_hand") / "scene"))
+    first = preprocess_scene(tiny_config(scene, shard="0/2"))
+    assert first.cache is None and first.computed["masks"] == 5
+    assert not (scene / "ilov3splat_cache" / "manifest.json").exists()
+    with pytest.raises(
+        PreprocessError, match=r"--finalize-only: 20 \(view, stage\) files are missing \(masks 5, clip 5"
+    ):
+        preprocess_scene(tiny_config(scene, finalize_only=True))
+    preprocess_scene(tiny_config(scene, shard="1/2"))
+    assert preprocess_scene(tiny_config(scene, finalize_only=True)).cache.stems == reference_stems(reference)
+    assert cache_files(scene) == cache_files(reference)
+    with pytest.raises(PreprocessError, match=r"--shard '2/x': use i/n"):
+        preprocess_scene(tiny_config(scene, shard="2/x"))
+
+
+def reference_stems(scene: Path) -> list:
+    return SemanticCache.open(scene).stems
+
+
 def test_changed_clip_setting_recomputes_clip_and_pyramid_only(built, scene):
     shutil.copytree(built[0] / "ilov3splat_cache", scene / "ilov3splat_cache")
     root = scene / "ilov3splat_cache"

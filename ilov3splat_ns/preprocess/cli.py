@@ -97,6 +97,13 @@ class PreprocessConfig:
     overwrite: bool = False
     """Replace a cache folder that holds another producer's cache, or a finished cache of other settings or images
     (without it such a cache is kept and the run stops with one line)."""
+    shard: Optional[str] = None
+    """"i/n": compute only views i, i+n, i+2n, ... (0-based) and leave the manifest to a finalize run; for n
+    parallel jobs on one scene (same settings in every job)."""
+    finalize_only: bool = False
+    """After all --shard jobs: compute nothing, check that every view of every stage is on disk, write the manifest."""
+    jobs: int = 1
+    """Run this many --shard jobs in parallel on this machine (local executor), then finalize."""
 
     sam_model_type: str = "vit_h"
     """SAM image encoder: vit_h, vit_l, vit_b or mobile_sam (needs the mobile_sam package)."""
@@ -195,8 +202,8 @@ class PreprocessConfig:
 class PreprocessReport:
     """What a run did."""
 
-    cache: SemanticCache
-    """The finished cache, opened for reading."""
+    cache: Optional[SemanticCache]
+    """The finished cache, opened for reading (None after a --shard job: the finalize run writes the manifest)."""
     computed: Dict[str, int]
     """Stage -> views computed in this run."""
     reused: Dict[str, int]
@@ -211,6 +218,44 @@ class PreprocessReport:
 
 # --------------------------------------------------------------------------------------------------------------
 # Inputs
+
+
+def shard_of(text: str) -> Tuple[int, int]:
+    """(i, n) of "--shard i/n", 0 <= i < n."""
+    try:
+        index, count = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise PreprocessError(f"--shard {text!r}: use i/n with integers, e.g. 0/4 ... 3/4") from None
+    if not 0 <= index < count:
+        raise PreprocessError(f"--shard {text}: need 0 <= i < n")
+    return index, count
+
+
+def _run_shard(config: PreprocessConfig) -> Dict[str, int]:
+    return preprocess_scene(config).computed
+
+
+def run_shards(config: PreprocessConfig, count: int, initializer: Optional[Callable[[], None]] = None) -> None:
+    """Run `count` --shard jobs of `config` in parallel processes with the standard library's executor
+    (concurrent.futures, spawned processes). On a cluster, submit the same `--shard i/n` commands as an array job and
+    finalize with `--finalize-only` (docs/preprocessing.md).
+
+    Args:
+        initializer: run first in every shard process (e.g. to register extra architectures).
+    """
+    import dataclasses
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    shards = [dataclasses.replace(config, shard=f"{i}/{count}", jobs=1, progress=False) for i in range(count)]
+    context = multiprocessing.get_context("spawn")  # no fork of a process that may hold CUDA or OpenMP state
+    with ProcessPoolExecutor(max_workers=count, mp_context=context, initializer=initializer) as pool:
+        futures = [pool.submit(_run_shard, shard) for shard in shards]
+        for shard, future in zip(shards, futures):
+            error = future.exception()
+            if error is not None:
+                raise PreprocessError(f"--jobs {count}: shard {shard.shard} failed ({error}); finished views are "
+                                      f"kept, rerun the same command to resume") from None  # fmt: skip
 
 
 def validate_config(config: PreprocessConfig) -> None:
@@ -228,6 +273,11 @@ def validate_config(config: PreprocessConfig) -> None:
     need(config.mask_min_visible_pixels >= 0, "--mask-min-visible-pixels", "must be >= 0")
 
     need(config.max_height >= 8, "--max-height", "must be at least 8")
+    need(config.jobs >= 1, "--jobs", "must be at least 1")
+    if config.shard is not None:
+        shard_of(config.shard)
+        need(config.jobs == 1, "--jobs", "runs the shards itself; drop --shard")
+        need(not config.finalize_only, "--finalize-only", "finalizes after the shards; drop --shard")
     need(config.sam_points_per_side >= 1, "--sam-points-per-side", "must be at least 1")
     need(config.sam_points_per_batch >= 1, "--sam-points-per-batch", "must be at least 1")
     need(config.sam_crop_n_layers >= 0, "--sam-crop-n-layers", "must be >= 0")
@@ -501,6 +551,7 @@ def _progress(enabled: bool):
 def preprocess_scene(
     config: PreprocessConfig,
     after_view: Optional[Callable[[int, str], None]] = None,
+    shard_initializer: Optional[Callable[[], None]] = None,
 ) -> PreprocessReport:
     """Build (or resume) the semantic cache of `config.data`.
 
@@ -508,6 +559,7 @@ def preprocess_scene(
         config: the settings.
         after_view: called as after_view(index, stem) once every stage of a view is on disk (tests use it to
             simulate an interruption).
+        shard_initializer: with --jobs > 1, run first in every shard process (e.g. to register architectures).
 
     Returns:
         What was computed and reused, and the opened cache.
@@ -519,6 +571,9 @@ def preprocess_scene(
     scene_dir = Path(config.data)
     views = scene_views(scene_dir)
     stems = [stem for stem, _ in views]
+    shard = shard_of(config.shard) if config.shard is not None else None
+    if config.jobs > 1:
+        run_shards(config, min(config.jobs, len(views)), shard_initializer)  # then finalize: every view is on disk
     device = resolve_device(config.device)
     configs = stage_configs(config)
     extra: Dict[str, Any] = {
@@ -559,10 +614,19 @@ def preprocess_scene(
     scene_pca: Optional[DinoPca] = None
     if "dino" in configs and config.dino_pca == "scene":
         scene_pca = DinoPca.load(writer.root / "dino" / PCA_FILE_NAME, writer.stage_hashes["dino"])
-        if scene_pca is None:  # files projected with a basis that is gone cannot be mixed with a new fit
+        # Files projected with a basis that is gone cannot be mixed with a new fit. Shards fit the same basis from
+        # the same views (deterministic), and one shard's files may already be on disk while another starts.
+        if scene_pca is None and shard is None:
             for path in (writer.root / "dino").glob("*.npy"):
                 path.unlink()
-    pending = {stage: {s for s in stems if not writer.has_view(stage, s)} for stage in configs}
+    mine = set(stems[shard[0] :: shard[1]]) if shard is not None else set(stems)
+    pending = {stage: {s for s in stems if s in mine and not writer.has_view(stage, s)} for stage in configs}
+    if config.finalize_only:
+        missing = {stage: len(todo) for stage, todo in pending.items() if todo}
+        if missing:
+            raise PreprocessError(f"--finalize-only: {sum(missing.values())} (view, stage) files are missing "
+                                  f"({', '.join(f'{s} {n}' for s, n in missing.items())}); run the --shard jobs "
+                                  f"that own them (or rerun without --finalize-only to compute them here)")  # fmt: skip
     reused = {stage: len(stems) - len(todo) for stage, todo in pending.items()}
     computed = {stage: 0 for stage in configs}
     stages_with_work = [s for s, todo in pending.items() if todo]
@@ -656,7 +720,7 @@ def preprocess_scene(
             if after_view is not None:
                 after_view(index, stem)
 
-    cache = writer.finalize(expected_stems=stems)
+    cache = writer.finalize(expected_stems=stems) if shard is None else None
     return PreprocessReport(
         cache=cache,
         computed=computed,
@@ -698,6 +762,10 @@ def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
     cache = report.cache
     done = ", ".join(f"{s} {report.computed[s]} new / {report.reused[s]} kept" for s in report.computed)
     label = " (RANDOM WEIGHTS: for tests/timing only)" if config.random_weights else ""
+    if cache is None:
+        print(f"shard {config.shard}{label}: {done}; after every shard, run the same command with --finalize-only "
+              f"instead of --shard")  # fmt: skip
+        return
     print(f"wrote the semantic cache{label} of {len(cache.views)} views to {cache.root}: {done}")
 
 
