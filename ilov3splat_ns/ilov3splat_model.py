@@ -451,7 +451,12 @@ class Ilov3SplatModel(SplatfactoModel):
         assert self.semantic_heads is not None
         H, W = feature_map.shape[:2]
         count = min(self.config.semantic_pixels, H * W)
-        pixels = torch.randperm(H * W, device=self.device)[:count]
+        if 8 * count <= H * W:
+            # With replacement, O(count) on the device; repeats are rare (expected count² / 2HW: 11 of 4096 at
+            # 1000x750) and harmless for these means.
+            pixels = torch.randint(H * W, (count,), device=self.device)
+        else:
+            pixels = torch.randperm(H * W, device=self.device)[:count]
         rows, cols = pixels // W, pixels % W
         low, high = self.config.train_scale_range
         scale = low + (high - low) * torch.rand(count, device=self.device)
@@ -467,6 +472,7 @@ class Ilov3SplatModel(SplatfactoModel):
             scale,
             self.loss_weights,
             instance_factor=self.instance_schedule.factor(self.step),
+            num_masks=getattr(semantics, "num_masks", None),
         )
 
     def get_image_metrics_and_images(

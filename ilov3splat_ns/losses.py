@@ -68,12 +68,12 @@ def language_huber_loss(pred: Tensor, target: Tensor, valid: Tensor, delta: floa
     _check_valid(valid, pred.shape[0])
     if delta <= 0:
         raise LossInputError(f"Huber `delta` must be > 0, got {delta}.")
-    # Index rather than mask-multiply so that NaN/inf targets on invalid pixels cannot leak into the loss.
-    pred_valid = pred[valid]
-    if pred_valid.shape[0] == 0:
-        return _zero_like_graph(pred)
-    per_channel = F.huber_loss(pred_valid, target[valid].to(pred.dtype), reduction="none", delta=delta)
-    return per_channel.sum(dim=-1).mean()
+    # A weighted mean instead of indexing by `valid`, whose size the host would wait for (a GPU sync). Invalid
+    # pixels are compared with themselves (loss and gradient 0), so NaN/inf targets there cannot leak in.
+    target = torch.where(valid[:, None], target.to(pred.dtype), pred.detach())
+    per_pixel = F.huber_loss(pred, target, reduction="none", delta=delta).sum(dim=-1)  # [P]
+    weight = valid.to(pred.dtype)
+    return (per_pixel * weight).sum() / weight.sum().clamp_min(1.0)
 
 
 class InstanceLossTerms(NamedTuple):
@@ -93,6 +93,7 @@ def instance_contrastive_loss(
     gamma: float = 1.0,
     neg_weight: float = 0.1,
     reduction: Literal["paper", "mean"] = "paper",
+    num_masks: Optional[int] = None,
 ) -> InstanceLossTerms:
     """Prototype contrastive loss on the rendered instance map (docs/method.md §4).
 
@@ -111,10 +112,12 @@ def instance_contrastive_loss(
 
     Args:
         instance_features: [P, Di] rendered instance features.
-        mask_ids: [P] int64 SAM mask id per pixel, −1 for no mask. Ids need not be contiguous.
+        mask_ids: [P] int64 SAM mask id per pixel, −1 for no mask. Ids need not be contiguous (each id is a slot).
         gamma: hinge margin on the squared prototype distance.
         neg_weight: weight of L_neg in ``total``.
         reduction: "paper" (sums) or "mean" (means over masks / pairs).
+        num_masks: K, an upper bound on the ids (the view's mask count); None: max(mask_ids) + 1, which makes
+            the host wait for the GPU once.
 
     Returns:
         InstanceLossTerms(total, positive, negative), each 0-d; zeros (still on the graph) if no pixel has a mask.
@@ -127,38 +130,39 @@ def instance_contrastive_loss(
     if reduction not in ("paper", "mean"):
         raise LossInputError(f"`reduction` must be 'paper' or 'mean', got {reduction!r}.")
 
+    # Masks sit in fixed slots 0..K-1 (their ids) plus a slot K for no-mask pixels, so no step needs the number of
+    # masks present (torch.unique, boolean indexing) and the host never waits for the GPU; absent masks weigh 0.
+    if num_masks is None:
+        num_masks = int(mask_ids.max()) + 1 if mask_ids.numel() else 0  # one sync; callers that know K pass it
+    features = instance_features
     in_mask = mask_ids >= 0
-    features = instance_features[in_mask]  # [Q, Di]
-    zero = _zero_like_graph(instance_features)
-    if features.shape[0] == 0:
-        return InstanceLossTerms(total=zero, positive=zero, negative=zero)
+    slot = torch.where(in_mask, mask_ids.long(), num_masks)  # [P]
+    counts = torch.zeros(num_masks + 1, dtype=features.dtype, device=features.device)
+    counts = counts.index_add(0, slot, torch.ones_like(slot, dtype=features.dtype))[:num_masks]  # [K]
+    present = counts > 0
+    safe_counts = counts.clamp_min(1.0)
+    sums = torch.zeros(num_masks + 1, features.shape[1], dtype=features.dtype, device=features.device)
+    prototypes = sums.index_add(0, slot, features)[:num_masks] / safe_counts[:, None]  # [K, Di]
 
-    # Compact the ids present among these pixels to 0..K-1; absent masks never get a slot.
-    present_ids, compact_ids, counts = torch.unique(mask_ids[in_mask], return_inverse=True, return_counts=True)
-    num_masks = present_ids.shape[0]  # present_ids [K], compact_ids [Q], counts [K]
-    feature_dim = features.shape[1]
-
-    counts = counts.to(features.dtype)
-    sums = torch.zeros(num_masks, feature_dim, dtype=features.dtype, device=features.device)
-    sums = sums.index_add(0, compact_ids, features)
-    prototypes = sums / counts[:, None]  # [K, Di]
-
-    sq_to_prototype = (features - prototypes[compact_ids]).pow(2).sum(dim=-1)  # [Q]
-    per_mask_spread = torch.zeros(num_masks, dtype=features.dtype, device=features.device)
-    per_mask_spread = per_mask_spread.index_add(0, compact_ids, sq_to_prototype) / counts  # [K]
+    padded = torch.cat([prototypes, prototypes.new_zeros(1, prototypes.shape[1])])  # slot K: no-mask pixels
+    sq_to_prototype = (features - padded[slot]).pow(2).sum(dim=-1) * in_mask  # [P]
+    spread = torch.zeros(num_masks + 1, dtype=features.dtype, device=features.device)
+    per_mask_spread = spread.index_add(0, slot, sq_to_prototype)[:num_masks] / safe_counts  # [K], 0 where absent
 
     # Squared distances by explicit differences: exact zeros on the diagonal and a finite gradient everywhere
     # (cdist's sqrt has none at 0).
     sq_between = (prototypes[:, None, :] - prototypes[None, :, :]).pow(2).sum(dim=-1)  # [K, K]
-    off_diagonal = ~torch.eye(num_masks, dtype=torch.bool, device=features.device)
-    hinge = F.relu(gamma - sq_between[off_diagonal])  # [K(K-1)]
+    eye = torch.eye(num_masks, dtype=torch.bool, device=features.device)
+    pairs = present[:, None] & present[None, :] & ~eye  # ordered pairs of distinct present masks
+    hinge = F.relu(gamma - sq_between) * pairs
 
     if reduction == "paper":
         positive = per_mask_spread.sum()
-        negative = hinge.sum() if hinge.numel() > 0 else zero
+        negative = hinge.sum()
     else:
-        positive = per_mask_spread.mean()
-        negative = hinge.mean() if hinge.numel() > 0 else zero
+        num_present = present.sum().to(features.dtype)
+        positive = per_mask_spread.sum() / num_present.clamp_min(1.0)
+        negative = hinge.sum() / (num_present * (num_present - 1)).clamp_min(1.0)
     return InstanceLossTerms(total=positive + neg_weight * negative, positive=positive, negative=negative)
 
 

@@ -2,8 +2,9 @@
 
 Splatfacto's `FullImageDatamanager` with one extra batch entry, `batch["semantics"]`: a `ViewSemantics` of the
 batch image, matched by image file-name stem to the scene's semantic cache (SCENE/ilov3splat_cache/, or
-LangSplat's SCENE/language_features/). It is built per batch from memory-mapped files, so no view's semantics
-stay in RAM between steps. Views without a cache (when `require_semantics` is off) get no "semantics" entry and
+LangSplat's SCENE/language_features/). It is built per batch; its targets are sampled on the training device from the
+view read once into a bounded host-memory cache (`ilov3splat_ns.data.view_tensors`), or, with
+`targets_on_device` off, from the memory-mapped files at every step. Views without a cache (when `require_semantics` is off) get no "semantics" entry and
 train RGB only.
 """
 
@@ -41,6 +42,7 @@ from ilov3splat_ns.data.targets import (
     pixel_centers_uv,
     sample_view_targets,
 )
+from ilov3splat_ns.data.view_tensors import ViewTensorCache, ViewTensors, sample_view_tensors
 
 
 def open_semantic_source(
@@ -73,11 +75,15 @@ class ViewSemantics:
         image_width: W of the batch image.
         device: where returned tensors live.
         mask_weight: w of the hybrid CLIP target (see `ilov3splat_ns.data.targets`).
+        tensor_cache: where the view's tensors are kept in host memory; given, `sample` runs on `device` from them
+            (`ilov3splat_ns.data.view_tensors`), else from numpy reads of the memory-mapped files.
     """
 
     def __init__(self, view: ViewCache, image_height: int, image_width: int,
-                 device: Union[torch.device, str] = "cpu", mask_weight: float = DEFAULT_MASK_WEIGHT):
+                 device: Union[torch.device, str] = "cpu", mask_weight: float = DEFAULT_MASK_WEIGHT,
+                 tensor_cache: Optional[ViewTensorCache] = None):
         self.view = view
+        self.tensor_cache = tensor_cache
         self.image_height = int(image_height)
         self.image_width = int(image_width)
         self.device = torch.device(device)
@@ -114,8 +120,16 @@ class ViewSemantics:
         """Normalised coordinates [P, 2] of image pixels (rows [P], cols [P])."""
         return pixel_centers_uv(rows, cols, self.image_height, self.image_width).to(self.device)
 
+    @cached_property
+    def tensors(self) -> ViewTensors:
+        """The view on `device`, copied asynchronously from the host cache (requires `tensor_cache`)."""
+        assert self.tensor_cache is not None
+        return self.tensor_cache.get(self.stem, self.view).to(self.device, non_blocking=True)
+
     def sample(self, pixel_uv: Tensor, scale: Optional[Tensor] = None) -> SampledTargets:
         """Hybrid CLIP target, validity, mask ids and DINO target at pixel_uv [P, 2] and tile scale [P] (or None)."""
+        if self.tensor_cache is not None and pixel_uv.device == self.device:
+            return sample_view_tensors(self.tensors, pixel_uv, scale, self.mask_weight)
         return sample_view_targets(self.view, pixel_uv, scale, self.mask_weight, self.mask_embeddings)
 
     def __repr__(self) -> str:
@@ -136,6 +150,11 @@ class Ilov3SplatDataManagerConfig(FullImageDatamanagerConfig):
     """Read LangSplat's SCENE/language_features/ (its "l" level) instead of our cache when that folder exists."""
     hybrid_mask_weight: float = DEFAULT_MASK_WEIGHT
     """w of the hybrid CLIP target normalize(w·mask + (1−w)·tile); 1 = mask embeddings only."""
+    targets_on_device: bool = True
+    """Sample each step's semantic targets on the training device, from views read once into (pinned) host memory;
+    off: numpy reads of the memory-mapped cache at every step (host work and a GPU sync per step)."""
+    host_cache_mb: float = 4096.0
+    """Host memory for the views that targets_on_device reads (least recently used dropped beyond it)."""
 
 
 class Ilov3SplatDataManager(FullImageDatamanager):
@@ -186,6 +205,10 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         )
         for dataset in (self.train_dataset, self.eval_dataset):
             dataset.metadata[SEMANTICS_METADATA_KEY] = self.semantics_record
+        self.view_tensor_cache: Optional[ViewTensorCache] = None
+        if config.targets_on_device and self.semantic_source is not None:
+            on_cuda = torch.device(self.device).type == "cuda"
+            self.view_tensor_cache = ViewTensorCache(int(config.host_cache_mb * 2**20), pin_memory=on_cuda)
 
     def _match_views(self, dataset, split: str) -> List[Optional[str]]:
         """Key each image of a split to its cache view, checking presence, size and headers up front."""
@@ -239,7 +262,7 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         if key is None or self.semantic_source is None:
             return None
         return ViewSemantics(self.semantic_source.view(key), image.shape[0], image.shape[1], self.device,
-                             self.config.hybrid_mask_weight)
+                             self.config.hybrid_mask_weight, self.view_tensor_cache)
 
     def _attach(self, split: Literal["train", "eval"], data: Dict) -> Dict:
         semantics = self.semantics_for(split, int(data["image_idx"]), data["image"])

@@ -111,6 +111,7 @@ class SemanticHeads(nn.Module):
         scale: Tensor,
         weights: SemanticLossWeights,
         instance_factor: float,
+        num_masks: Optional[int] = None,
     ) -> Dict[str, Tensor]:
         """Weighted semantic losses at P sampled pixels.
 
@@ -123,6 +124,7 @@ class SemanticHeads(nn.Module):
             scale: [P] tile fraction the targets were taken at (the decoder is conditioned on it).
             weights: loss weights.
             instance_factor: ramp factor in [0, 1] of the instance loss.
+            num_masks: K of the view (mask ids < K); lets the instance loss run without a GPU sync.
         """
         parts = self.split(pixel_features)
         language = self.language_decoder(parts.language_code, scale[:, None]).embedding
@@ -133,7 +135,7 @@ class SemanticHeads(nn.Module):
         if instance_factor > 0:
             terms = instance_contrastive_loss(
                 parts.instance, mask_ids, gamma=weights.margin, neg_weight=weights.neg_weight,
-                reduction=weights.reduction,  # type: ignore[arg-type]
+                reduction=weights.reduction, num_masks=num_masks,  # type: ignore[arg-type]
             )  # fmt: skip
             out["instance_loss"] = weights.instance * instance_factor * terms.total
         if dino_target is not None and weights.dino > 0:
