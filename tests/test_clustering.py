@@ -231,3 +231,32 @@ def test_small_spatial_pieces_become_noise(blobs):
     assert (dropped[sliver] == -1).all()
     # Everything else keeps its partition (labels renumbered, same grouping).
     assert adjusted_rand_score(kept[: len(feats)], dropped[: len(feats)]) == 1.0
+
+
+def test_stage1_on_an_opacity_weighted_sample_finds_the_same_clusters():
+    feats, pos, gt = make_blobs(per_object=1500, num_noise=300, seed=4)
+    rng = np.random.default_rng(5)
+    opacities = rng.uniform(0.0, 1.0, size=gt.shape[0])
+    full = cluster_instances(feats, pos, opacities, ClusteringConfig(stage1_points=0))
+    config = ClusteringConfig(stage1_points=1500, seed=3)
+    sampled = cluster_instances(feats, pos, opacities, config)
+    assert full.num_clustered == sampled.num_clustered == gt.shape[0]  # stage 2 still sees every Gaussian
+    assert "assign_features" in sampled.timings and "assign_features" not in full.timings
+    assert sampled.num_semantic == full.num_semantic == 5 and sampled.num_instances == full.num_instances == 6
+    objects = gt >= 0
+    # every object Gaussian gets the stage-1 cluster and the instance it gets from HDBSCAN over all of them
+    assert adjusted_rand_score(full.semantic_labels.numpy()[objects], sampled.semantic_labels.numpy()[objects]) == 1.0
+    assert adjusted_rand_score(gt[objects], sampled.labels.numpy()[objects]) > 0.99
+    assert adjusted_rand_score(full.labels.numpy(), sampled.labels.numpy()) > 0.97
+    again = cluster_instances(feats, pos, opacities, config)
+    assert torch.equal(sampled.labels, again.labels)
+
+
+def test_stage1_sample_prefers_opaque_gaussians():
+    from ilov3splat_ns.query.clustering import _stage1_indices
+
+    opacities = np.where(np.arange(20000) < 10000, 0.02, 0.98)
+    picked = _stage1_indices(np.arange(20000), opacities, ClusteringConfig(stage1_points=2000), "hdbscan")
+    assert picked.shape == (2000,) and np.all(np.diff(picked) > 0)
+    # P(transparent) per draw is 0.02 / (0.02 + 0.98) while both halves last: about 2 % of the sample
+    assert (picked < 10000).mean() < 0.05

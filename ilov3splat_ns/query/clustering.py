@@ -49,6 +49,10 @@ class ClusteringConfig:
     """Above this many Gaussians, both stages run on a subsample this big; the rest is assigned by nearest neighbour."""
     min_opacity: float = 0.05
     """Reduction: Gaussians below this opacity stay out of the subsample (they are still assigned a label)."""
+    stage1_points: int = 20_000
+    """Stage-1 HDBSCAN runs on an opacity-weighted sample this big of the Gaussians kept for stage 2 (without cuML);
+    every other Gaussian takes the cluster of its nearest sampled one in feature space (on the GPU for CUDA input).
+    HDBSCAN's cost grows faster than linearly, so this bounds it (100k: ~11 s, 20k: ~1 s); 0 = no sampling."""
     assign_references: int = 25_000
     """Reduction on CPU: subsample Gaussians the rest is matched against (KD-tree cost; CUDA uses all of them)."""
     seed: int = 0
@@ -261,6 +265,38 @@ def _reduction_indices(num_points: int, opacities: Optional[np.ndarray], config:
     return np.sort(rng.choice(candidates, size=config.max_points, replace=False))
 
 
+def _stage1_indices(sample: np.ndarray, opacities: Optional[np.ndarray], config: ClusteringConfig,
+                    backend: str) -> np.ndarray:  # fmt: skip
+    """Sorted indices [C] of the Gaussians stage-1 HDBSCAN sees: ``stage1_points`` of ``sample``, drawn without
+    replacement with probability proportional to opacity (opaque Gaussians are the visible, well-trained ones),
+    by Efraimidis-Spirakis keys -log(u) / w; all of ``sample`` when it is small enough or cuML runs stage 1."""
+    if backend == "cuml" or config.stage1_points <= 0 or sample.shape[0] <= config.stage1_points:
+        return sample
+    rng = np.random.default_rng(config.seed + 2)
+    weights = np.ones(sample.shape[0]) if opacities is None else np.maximum(opacities[sample], 1e-6)
+    keys = -np.log(rng.random(sample.shape[0])) / weights
+    return np.sort(sample[np.argpartition(keys, config.stage1_points)[: config.stage1_points]])
+
+
+def _assign_features(features_np: np.ndarray, features: ArrayLike, core: np.ndarray, core_labels: np.ndarray,
+                     rest: np.ndarray, config: ClusteringConfig) -> np.ndarray:  # fmt: skip
+    """Stage-1 label of each Gaussian ``rest``: that of its nearest ``core`` Gaussian in feature space (exact on
+    CUDA; on the CPU against at most ``assign_references`` of them)."""
+    if isinstance(features, Tensor) and features.is_cuda:
+        feats_t = features.detach()
+        nearest, _ = nearest_neighbors(
+            feats_t[torch.from_numpy(rest).to(feats_t.device)], feats_t[torch.from_numpy(core).to(feats_t.device)],
+            chunk_elements=config.gpu_chunk_elements,
+        )  # fmt: skip
+        return core_labels[nearest]
+    references = np.arange(core.shape[0])
+    if core.shape[0] > config.assign_references:
+        rng = np.random.default_rng(config.seed + 1)
+        references = np.sort(rng.choice(core.shape[0], size=config.assign_references, replace=False))
+    nearest, _ = nearest_neighbors(features_np[rest], features_np[core[references]], num_jobs=config.num_jobs)
+    return core_labels[references][nearest]
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Stage 2
 
@@ -469,33 +505,20 @@ def cluster_instances(
 
     sample = _reduction_indices(num_points, opacities_np, config)
     reduced = sample.shape[0] < num_points
-    sample_semantic = relabel_by_first_index(_run_hdbscan(features_np[sample], config, backend))
+    core = _stage1_indices(sample, opacities_np, config, backend)
+    core_semantic = relabel_by_first_index(_run_hdbscan(features_np[core], config, backend))
     lap("hdbscan")
 
-    rest = None
-    if reduced:
-        rest = np.setdiff1d(np.arange(num_points), sample, assume_unique=True)
+    rest = np.setdiff1d(np.arange(num_points), sample, assume_unique=True) if reduced else None
+    if core.shape[0] < num_points:
         semantic = np.empty(num_points, dtype=np.int64)
-        semantic[sample] = sample_semantic
-        if on_cuda:
-            feats_t = instance_features.detach()
-            idx_rest = torch.from_numpy(rest).to(device)
-            idx_sample = torch.from_numpy(sample).to(device)
-            nearest, _ = nearest_neighbors(
-                feats_t[idx_rest], feats_t[idx_sample], chunk_elements=config.gpu_chunk_elements
-            )
-            reference_labels = sample_semantic
-        else:
-            references = np.arange(sample.shape[0])
-            if sample.shape[0] > config.assign_references:
-                rng = np.random.default_rng(config.seed + 1)
-                references = np.sort(rng.choice(sample.shape[0], size=config.assign_references, replace=False))
-            nearest, _ = nearest_neighbors(features_np[rest], features_np[sample[references]], num_jobs=config.num_jobs)
-            reference_labels = sample_semantic[references]
-        semantic[rest] = reference_labels[nearest]
+        semantic[core] = core_semantic
+        others = np.setdiff1d(np.arange(num_points), core, assume_unique=True)
+        semantic[others] = _assign_features(features_np, instance_features, core, core_semantic, others, config)
         lap("assign_features")
     else:
-        semantic = sample_semantic
+        semantic = core_semantic
+    sample_semantic = semantic[sample]
 
     eps: Optional[np.ndarray] = None
     if config.spatial_refine:
