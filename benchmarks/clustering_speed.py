@@ -7,7 +7,7 @@ CLIP-like 512-d embedding. Opacities: 20 % below 0.05 (left out of the subsample
 
     python benchmarks/clustering_speed.py                          # 100k and 1M, CPU
     python benchmarks/clustering_speed.py --device cuda --sizes 1000000
-    python benchmarks/clustering_speed.py --sweep                  # also time the 20-scale sweep
+    python benchmarks/clustering_speed.py --sweep                  # the query with the 20-scale sweep
 
 Prints seconds per stage. On CUDA: cuML HDBSCAN / DBSCAN when importable, else CPU clustering with the
 nearest-neighbour assignment on the GPU.
@@ -28,7 +28,6 @@ from ilov3splat_ns.query.clustering import ClusteringConfig, cluster_instances
 from ilov3splat_ns.query.relevancy import (
     CANONICAL_NEGATIVES,
     best_scale_relevancy,
-    lerf_relevancy,
     representative_indices,
     select_instances,
 )
@@ -76,7 +75,9 @@ def run(num_points: int, args) -> None:
     opa_t = torch.from_numpy(opacities).to(device)
     gen_s = time.perf_counter() - t0
 
-    config = ClusteringConfig(backend=args.backend, max_points=args.max_points, num_jobs=args.jobs)
+    config = ClusteringConfig(
+        backend=args.backend, max_points=args.max_points, stage1_points=args.stage1_points, num_jobs=args.jobs
+    )
     if device.type == "cuda":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
@@ -85,54 +86,49 @@ def run(num_points: int, args) -> None:
         torch.cuda.synchronize()
     cluster_s = time.perf_counter() - t0
 
-    # Query: CLIP-like per-object embeddings, the query is object 0's embedding plus noise.
+    # Query as `answer_queries(decode="representatives")` runs it: CLIP-like per-object embeddings decoded only
+    # at <= 256 representatives per instance, the 20-scale sweep and the selection there, the kept instances
+    # expanded to all their Gaussians by label. The query is object 0's embedding plus noise.
     gen = torch.Generator().manual_seed(0)
     dim = args.embed_dim
-    object_emb = F.normalize(torch.randn(args.regions, dim, generator=gen), dim=-1)
+    object_emb = F.normalize(torch.randn(args.regions, dim, generator=gen), dim=-1).to(device)
+    other_emb = torch.roll(object_emb, 1, dims=0)
     region_t = torch.from_numpy(region).to(device)
-    noise = torch.randn(num_points, dim, generator=gen).to(device)
-    embeddings = F.normalize(object_emb.to(device)[region_t] + 0.02 * noise, dim=-1)
-    del noise
-    query = F.normalize(object_emb[0] + 0.5 * F.normalize(torch.randn(dim, generator=gen), dim=0), dim=-1).to(device)
+    query = F.normalize(object_emb[0].cpu() + 0.5 * F.normalize(torch.randn(dim, generator=gen), dim=0), dim=-1)
+    query = query.to(device)
     negatives = F.normalize(torch.randn(len(CANONICAL_NEGATIVES), dim, generator=gen), dim=-1).to(device)
     if device.type == "cuda":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
-    relevancy = lerf_relevancy(embeddings, query, negatives)
-    selection = select_instances(relevancy, result.labels, positions=pos_t)
+    labels = result.labels
+    idx = representative_indices(labels)
+    noise = 0.02 * torch.randn(idx.shape[0], dim, device=device)
+
+    def embed_fn(scale: float) -> torch.Tensor:
+        # Stand-in for the scale-conditioned decoder: blends towards another object's embedding with scale.
+        rep_region = region_t[idx]
+        return F.normalize(object_emb[rep_region] + noise + (scale - 0.05) * other_emb[rep_region], dim=-1)
+
+    scales = None if args.sweep else [0.05]
+    sweep = best_scale_relevancy(embed_fn, scales, query, negatives, labels[idx])
+    selection = select_instances(sweep.relevancy, labels[idx])
+    kept = torch.tensor([inst.id for inst in selection.instances], device=device, dtype=labels.dtype)
+    mask = torch.isin(labels, kept)
     if device.type == "cuda":
         torch.cuda.synchronize()
     query_s = time.perf_counter() - t0
 
-    hit = region[selection.gaussian_indices.cpu().numpy()]
+    hit = region[mask.cpu().numpy()]
     precision = float((hit == 0).mean()) if hit.size else 0.0
     line = (
         f"N={num_points:>8d} device={device.type} backend={result.backend} clustered={result.num_clustered} "
-        f"| cluster {cluster_s:6.2f} s | query {query_s:5.2f} s | (scene generation {gen_s:5.1f} s) "
+        f"| cluster {cluster_s:6.2f} s | query ({'20 scales' if args.sweep else '1 scale'}, {idx.numel()} "
+        f"representatives) {query_s * 1e3:7.1f} ms | (scene generation {gen_s:5.1f} s) "
         f"| {result.num_semantic} stage-1 clusters, {result.num_instances} instances, "
         f"noise {float((result.labels < 0).float().mean()):.3f}, "
         f"query kept {len(selection.instances)} instance(s), precision vs object 0 {precision:.3f}"
     )
     line += " | steps " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items())
-    if args.sweep:
-        other_emb = F.normalize(torch.roll(object_emb, 1, dims=0), dim=-1).to(device)
-
-        def embed_fn_at(indices):
-            def embed_fn(scale: float) -> torch.Tensor:
-                # Stand-in for the scale-conditioned decoder: blends towards another object's embedding with scale.
-                return F.normalize(embeddings[indices] + (scale - 0.05) * other_emb[region_t[indices]], dim=-1)
-
-            return embed_fn
-
-        t0 = time.perf_counter()
-        # The recipe of docs/instances.md: sweep on ≤ 256 Gaussians per instance, one full decode at the best scale.
-        idx = representative_indices(result.labels)
-        sweep = best_scale_relevancy(embed_fn_at(idx), None, query, negatives, result.labels[idx])
-        full = embed_fn_at(slice(None))(float(sweep.best_scale))
-        select_instances(lerf_relevancy(full, query, negatives), result.labels)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        line += f" | 20-scale sweep on {idx.numel()} representatives + full query {time.perf_counter() - t0:5.2f} s"
     print(line, flush=True)
 
 
@@ -142,11 +138,12 @@ def main(argv=None) -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--backend", default="auto", choices=["auto", "cuml", "hdbscan", "sklearn"])
     parser.add_argument("--max-points", type=int, default=100_000)
+    parser.add_argument("--stage1-points", type=int, default=20_000)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--regions", type=int, default=60, help="objects in the synthetic scene")
     parser.add_argument("--blobs", type=int, default=40, help="distinct instance-feature blobs (≤ regions)")
     parser.add_argument("--embed-dim", type=int, default=512)
-    parser.add_argument("--sweep", action="store_true", help="also time best_scale_relevancy over 20 scales")
+    parser.add_argument("--sweep", action="store_true", help="query with the 20-scale sweep (else one scale)")
     parser.add_argument("--fixture", type=Path, default=DEFAULT_FIXTURE)
     args = parser.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():

@@ -10,6 +10,9 @@
 #     (reference / batched / Triton at 300k and 1M points), one joint step's time and peak memory at the authors'
 #     capacity, garden, then splatfacto / ilov3splat RGB / ilov3splat joint at ITERS in one lego run
 #     (for a short device budget)
+#   SPEED=1: the host-side work of the joint step (CUDA tests of the device-side targets, syncs and ms of the
+#     semantic part of a step), splatfacto vs ilov3splat joint at ITERS in one lego run, then clustering and query
+#     at 100k / 1M / 3M Gaussians (each size bounded by CLUSTER_TIMEOUT, default 100 s)
 #   JOINT_TIMEOUT (default 420): seconds before the joint run is stopped; its logs and events still come back
 set -uo pipefail
 . .gpu/prelude.sh || exit 1
@@ -24,6 +27,33 @@ cat "$OUT/gpu.txt"
 PART=${PART:-all}
 lego=/tmp/lego-400; rm -rf $lego; cp -r .gpu/data/lego-400 $lego
 # Most decisive measurements first; every step writes its log under $OUT, so a stopped call still reports.
+
+clustering_sizes() {  # clustering and query time at 100k, 1M, 3M Gaussians, one process per size (bounded)
+    for n in 100000 1000000 3000000; do
+        timeout ${CLUSTER_TIMEOUT:-100} python benchmarks/clustering_speed.py --device cuda --jobs 16 --sweep \
+            --fixture .gpu/data/gsplat_test_garden.npz --sizes $n >> "$OUT/clustering.log" 2>&1 \
+            || echo "N=$n: stopped or failed (rc $?)" >> "$OUT/clustering.log"
+    done
+    grep -E "^N=|stopped" "$OUT/clustering.log"
+}
+
+if [ -n "${SPEED:-}" ]; then
+    echo "== CUDA tests: device-side semantic targets"
+    timeout 90 python -m pytest -q -m gpu tests/test_view_tensors.py tests/test_visible_language.py -p no:cacheprovider \
+        > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log"
+    echo "== semantic part of a joint step: numpy reads vs device sampling, host-GPU syncs"
+    timeout 90 python benchmarks/semantic_step_host.py --device cuda > "$OUT/semantic_step.log" 2>&1
+    tail -3 "$OUT/semantic_step.log"
+    echo "== lego: splatfacto vs ilov3splat joint (random cache of realistic size)"
+    python benchmarks/random_cache.py --data $lego > "$OUT/random_cache.log" 2>&1; tail -1 "$OUT/random_cache.log"
+    timeout "${JOINT_TIMEOUT:-420}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$ITERS" \
+        --methods splatfacto ilov3splat:joint --output-dir /tmp/bench_speed \
+        --extra-args ilov3splat:joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
+        --out "$OUT/lego_speed.json" > "$OUT/lego_speed.log" 2>&1; tail -6 "$OUT/lego_speed.log"
+    echo "== clustering and query"
+    clustering_sizes
+    exit 0
+fi
 
 if [ -n "${MINIMAL:-}" ]; then
     echo "== CUDA tests: Triton hash grid, visible-only language field"
@@ -45,6 +75,8 @@ if [ -n "${MINIMAL:-}" ]; then
         --extra-args ilov3splat:rgb="--pipeline.model.semantics False --pipeline.datamanager.require-semantics False" \
         ilov3splat:joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
         --out "$OUT/lego_min.json" > "$OUT/lego_min.log" 2>&1; tail -7 "$OUT/lego_min.log"
+    echo "== clustering and query"
+    clustering_sizes
     exit 0
 fi
 
@@ -80,7 +112,7 @@ for d in /tmp/bench_joint/bench/*/*; do
 done
 
 echo "== clustering and query time vs number of Gaussians"
-timeout 60 python benchmarks/clustering_speed.py --device cuda --jobs 16 > "$OUT/clustering.log" 2>&1; tail -8 "$OUT/clustering.log"
+clustering_sizes
 
 # Preprocessing needs open_clip_torch and segment-anything, which the GPU machine lacks: run
 # benchmarks/gpu_wheels.sh here first and carry .whl (and .gpu) with the command.

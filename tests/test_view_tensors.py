@@ -91,3 +91,18 @@ def test_corrupt_mask_ids_are_caught_when_the_view_is_read():
     view.masks[0, 0] = 6  # only 6 masks: ids 0..5
     with pytest.raises(CacheError, match="mask id 6 of view 'frame_0' outside -1..5"):
         load_view_tensors(view)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_sampling_from_pinned_memory_equals_the_numpy_path():
+    view = make_view(seed=5)
+    uv, scale = _pixels(4096, seed=6)
+    cache = ViewTensorCache(max_bytes=1 << 24, pin_memory=True)
+    semantics = ViewSemantics(view, 60, 80, "cuda", 0.5, cache)
+    new = semantics.sample(uv.cuda(), scale.cuda())
+    old = sample_view_targets(view, uv, scale, 0.5)
+    assert cache.get("frame_0", view).masks.is_pinned() and new.clip_target.is_cuda
+    assert torch.equal(new.mask_ids.cpu(), old.mask_ids) and torch.equal(new.clip_valid.cpu(), old.clip_valid)
+    torch.testing.assert_close(new.clip_target.cpu(), old.clip_target, rtol=0, atol=2e-6)
+    torch.testing.assert_close(new.dino_target.cpu(), old.dino_target, rtol=0, atol=2e-6)

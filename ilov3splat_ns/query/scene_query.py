@@ -11,7 +11,7 @@ Reads the run only through `TrainedRun` (its text encoder, saved clustering, cod
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Sequence
 
@@ -26,6 +26,7 @@ from ilov3splat_ns.query.relevancy import (
     CANONICAL_NEGATIVES,
     Selection,
     best_scale_relevancy,
+    cluster_mean_relevancy,
     lerf_relevancy,
     representative_indices,
     select_instances,
@@ -85,6 +86,7 @@ def answer_queries(
     clustering: Optional[ClusteringConfig] = None,
     min_score: float = DEFAULT_MIN_SCORE,
     score_level: Literal["instance", "semantic"] = "instance",
+    decode: Literal["representatives", "all"] = "representatives",
 ) -> List[QueryResult]:
     """Answer text queries: LERF relevancy of every Gaussian at the best scale, kept instances (docs/method.md §6).
 
@@ -100,6 +102,11 @@ def answer_queries(
         min_score: clusters below this mean relevancy never match.
         score_level: score instances directly, or stage-1 clusters and return all their instances (the paper's
             order: score, keep, then split spatially).
+        decode: "representatives" decodes only up to 256 Gaussians per cluster (`representative_indices`; at
+            score_level "semantic" also 256 per stage-1 cluster) and scores clusters by their mean relevancy there:
+            no per-Gaussian decode, so a query costs about the same at 100k or 3M Gaussians. "all"
+            decodes every Gaussian once per chosen scale (exact cluster means; clusters of ≤ 256 Gaussians score
+            the same either way).
     """
     texts = [t.strip() for t in texts]
     if not texts or any(not t for t in texts):
@@ -111,6 +118,10 @@ def answer_queries(
     positives = encoder.encode_text(texts).to(device)
     canonical = encoder.encode_text(list(CANONICAL_NEGATIVES)).to(device)
     prompts = encoder.encode_text(list(negatives)).to(device) if negatives else None
+    if decode == "representatives":
+        semantic = instances.semantic_labels.to(device) if score_level == "semantic" else None
+        return _answer_on_representatives(run, texts, instances, labels, semantic, positives, canonical, prompts,
+                                          threshold, threshold_mode, scales, min_score)  # fmt: skip
     codes = run.language_codes()
 
     # The sweep scores scales by cluster means, which a few hundred Gaussians per cluster estimate well: the
@@ -140,6 +151,74 @@ def answer_queries(
         min_score=min_score, instance_boxes=boxes,
     )  # fmt: skip
     return [QueryResult(text, float(sweep.best_scale[i]), selections[i]) for i, text in enumerate(texts)]
+
+
+def _answer_on_representatives(
+    run,
+    texts,
+    instances,
+    labels,
+    semantic,
+    positives,
+    canonical,
+    prompts,
+    threshold,
+    threshold_mode,
+    scales,
+    min_score,
+) -> List[QueryResult]:
+    """`answer_queries` with decode="representatives": the sweep, negatives and selection on representatives,
+    then the kept instances expanded to all their Gaussians by label (no decode over all Gaussians)."""
+    device = labels.device
+    reps = representative_indices(labels)  # the sweep's, as with decode="all"
+    rep_codes = run.language_codes(reps)
+    sweep = best_scale_relevancy(
+        lambda scale: run.decode_language(rep_codes, float(scale)), scales, positives, canonical, labels[reps],
+        negative_prompts=prompts,
+    )  # fmt: skip
+    boxes = (instances.centroids.to(device), instances.bbox_min.to(device), instances.bbox_max.to(device))
+    select = dict(threshold=threshold, mode=threshold_mode, min_score=min_score, instance_boxes=boxes)
+    if semantic is None:
+        selections = select_instances(sweep.relevancy, labels[reps], negative_relevancy=sweep.negative_relevancy,
+                                      **select)  # fmt: skip
+    else:
+        # Stage-1 clusters are scored on their own representatives (their mean weighs instances by size, as over
+        # all Gaussians), plus one Gaussian of every instance so that each instance of a kept cluster is returned.
+        group_reps = torch.unique(torch.cat([representative_indices(semantic), representative_indices(labels, 1)]))
+        group_codes = run.language_codes(group_reps)
+        relevancy = torch.empty(len(texts), group_reps.shape[0], device=device)
+        negative = None if prompts is None else torch.empty(len(texts), prompts.shape[0], group_reps.shape[0],
+                                                            device=device)  # fmt: skip
+        best_scales = sweep.best_scale.tolist()
+        for scale in sorted(set(best_scales)):
+            at_scale = [q for q, s in enumerate(best_scales) if s == scale]
+            embeddings = run.decode_language(group_codes, float(scale))
+            relevancy[at_scale] = lerf_relevancy(embeddings, positives[at_scale], canonical)
+            if negative is not None:
+                negative[at_scale] = lerf_relevancy(embeddings, prompts, canonical)[None]
+        selections = select_instances(relevancy, labels[group_reps], negative_relevancy=negative,
+                                      semantic_labels=semantic[group_reps], **select)  # fmt: skip
+        # Each instance's own score (it orders the answer) from the sweep's per-instance representatives.
+        instance_ids, instance_means = cluster_mean_relevancy(sweep.relevancy, labels[reps])
+        for q, selection in enumerate(selections):
+            for inst in selection.instances:
+                inst.score = float(instance_means[q, int(torch.searchsorted(instance_ids, inst.id))])
+            selection.instances.sort(key=lambda inst: -inst.score)
+    # Members of every instance, ascending, from one sort of the labels (noise -1 sorts first).
+    order = torch.argsort(labels, stable=True)
+    num_instances = int(labels.max()) + 1 if labels.numel() else 0
+    counts = torch.bincount(labels[labels >= 0], minlength=num_instances).tolist()
+    starts = (int((labels < 0).sum()) + torch.cumsum(torch.tensor([0] + counts[:-1]), 0)).tolist()
+    results = []
+    for i, (text, selection) in enumerate(zip(texts, selections)):
+        mask = torch.zeros(labels.shape[0], dtype=torch.bool, device=device)
+        kept = []
+        for inst in selection.instances:
+            indices = order[starts[inst.id] : starts[inst.id] + counts[inst.id]]
+            mask[indices] = True
+            kept.append(replace(inst, gaussian_indices=indices))
+        results.append(QueryResult(text, float(sweep.best_scale[i]), replace(selection, instances=kept, mask=mask)))
+    return results
 
 
 @torch.no_grad()
