@@ -45,11 +45,15 @@ if [ -n "${SPEED:-}" ]; then
     timeout 90 python benchmarks/semantic_step_host.py --device cuda > "$OUT/semantic_step.log" 2>&1
     tail -3 "$OUT/semantic_step.log"
     echo "== lego: splatfacto vs ilov3splat joint (random cache of realistic size)"
-    python benchmarks/random_cache.py --data $lego > "$OUT/random_cache.log" 2>&1; tail -1 "$OUT/random_cache.log"
+    # the per-method train/eval logs stay in /tmp/speed: the device tool returns at most 8 files
+    mkdir -p /tmp/speed; python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
+    tail -1 /tmp/speed/random_cache.log
     timeout "${JOINT_TIMEOUT:-420}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$ITERS" \
         --methods splatfacto ilov3splat:joint --output-dir /tmp/bench_speed \
         --extra-args ilov3splat:joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
-        --out "$OUT/lego_speed.json" > "$OUT/lego_speed.log" 2>&1; tail -6 "$OUT/lego_speed.log"
+        --out /tmp/speed/lego_speed.json > "$OUT/lego_speed.log" 2>&1; tail -6 "$OUT/lego_speed.log"
+    cp /tmp/speed/lego_speed.json "$OUT/" 2>/dev/null
+    for f in /tmp/speed/train_*.log; do echo "--- $f" >> "$OUT/lego_speed.log"; tail -25 "$f" >> "$OUT/lego_speed.log"; done
     echo "== clustering and query"
     clustering_sizes
     exit 0
