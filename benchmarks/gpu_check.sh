@@ -12,7 +12,8 @@
 #     (for a short device budget)
 #   SPEED=1: the host-side work of the joint step (CUDA tests of the device-side targets, syncs and ms of the
 #     semantic part of a step), splatfacto vs ilov3splat joint at ITERS in one lego run, then clustering and query
-#     at 100k / 1M / 3M Gaussians (each size bounded by CLUSTER_TIMEOUT, default 100 s)
+#     at 100k / 1M / 3M Gaussians (CLUSTER_SIZES; each size bounded by CLUSTER_TIMEOUT, default 100 s);
+#     SPEED_TESTS=0 skips the CUDA tests
 #   JOINT_TIMEOUT (default 420): seconds before the joint run is stopped; its logs and events still come back
 set -uo pipefail
 . .gpu/prelude.sh || exit 1
@@ -29,7 +30,7 @@ lego=/tmp/lego-400; rm -rf $lego; cp -r .gpu/data/lego-400 $lego
 # Most decisive measurements first; every step writes its log under $OUT, so a stopped call still reports.
 
 clustering_sizes() {  # clustering and query time at 100k, 1M, 3M Gaussians, one process per size (bounded)
-    for n in 100000 1000000 3000000; do
+    for n in ${CLUSTER_SIZES:-100000 1000000 3000000}; do
         timeout ${CLUSTER_TIMEOUT:-100} python benchmarks/clustering_speed.py --device cuda --jobs 16 --sweep \
             --fixture .gpu/data/gsplat_test_garden.npz --sizes $n >> "$OUT/clustering.log" 2>&1 \
             || echo "N=$n: stopped or failed (rc $?)" >> "$OUT/clustering.log"
@@ -38,9 +39,11 @@ clustering_sizes() {  # clustering and query time at 100k, 1M, 3M Gaussians, one
 }
 
 if [ -n "${SPEED:-}" ]; then
-    echo "== CUDA tests: device-side semantic targets"
-    timeout 90 python -m pytest -q -m gpu tests/test_view_tensors.py tests/test_visible_language.py -p no:cacheprovider \
-        > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log"
+    if [ "${SPEED_TESTS:-1}" != 0 ]; then
+        echo "== CUDA tests: device-side semantic targets"
+        timeout 90 python -m pytest -q -m gpu tests/test_view_tensors.py tests/test_visible_language.py \
+            -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log"
+    fi
     echo "== semantic part of a joint step: numpy reads vs device sampling, host-GPU syncs"
     timeout 90 python benchmarks/semantic_step_host.py --device cuda > "$OUT/semantic_step.log" 2>&1
     tail -3 "$OUT/semantic_step.log"
