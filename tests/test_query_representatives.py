@@ -49,7 +49,8 @@ class StubRun:
     def clustering(self, config=None):
         k = len(SIZES)
         return SimpleNamespace(
-            labels=self.labels, semantic_labels=self.semantic, centroids=torch.arange(k * 3.0).reshape(k, 3),
+            labels=self.labels, semantic_labels=self.semantic, num_instances=k,
+            centroids=torch.arange(k * 3.0).reshape(k, 3),
             bbox_min=torch.zeros(k, 3), bbox_max=torch.ones(k, 3),
         )  # fmt: skip
 

@@ -236,6 +236,16 @@ def _answer_on_representatives(
 
 
 @torch.no_grad()
+def gaussian_relevancy(run: TrainedRun, text: str, scale: float, text_encoder: Optional[TextEncoder] = None) -> Tensor:
+    """[N] LERF relevancy of every Gaussian to `text` at `scale`: one full decode (the viewer's heat map; queries
+    decoded on cluster representatives do not compute it)."""
+    encoder = text_encoder if text_encoder is not None else run.text_encoder()
+    positive = encoder.encode_text([text]).to(run.device)
+    canonical = encoder.encode_text(list(CANONICAL_NEGATIVES)).to(run.device)
+    return lerf_relevancy(run.decode_language(run.language_codes(), float(scale)), positive, canonical)[0]
+
+
+@torch.no_grad()
 def render_selection(run: TrainedRun, gaussian_mask: Tensor, threshold: float = 0.5) -> Dict[str, np.ndarray]:
     """Per eval view, bool [H, W]: pixels where the selected Gaussians make up at least `threshold` of the
     accumulated opacity (the rendered silhouette of the selection). A [N, Q] mask renders Q selections in one pass

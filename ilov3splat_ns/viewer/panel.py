@@ -39,7 +39,13 @@ from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.query.clustering import ClusteringConfig
 from ilov3splat_ns.query.export import instance_colors, write_mask_png
 from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, default_scales, lerf_relevancy, representative_indices
-from ilov3splat_ns.query.scene_query import DEFAULT_MIN_SCORE, QueryResult, answer_queries, write_json
+from ilov3splat_ns.query.scene_query import (
+    DEFAULT_MIN_SCORE,
+    QueryResult,
+    answer_queries,
+    gaussian_relevancy,
+    write_json,
+)
 from ilov3splat_ns.trained_run import RunError, TrainedRun
 from ilov3splat_ns.viewer.outputs import (
     compose_outputs,
@@ -281,6 +287,9 @@ class QueryPanel(torch.nn.Module):
             selected |= result.selection.mask.cpu()
         if self._clicked >= 0:
             selected |= labels == self._clicked
+        for result in self._results:
+            if result.relevancy is None:  # answered on cluster representatives: decode all once for the heat map
+                result.relevancy = gaussian_relevancy(run, result.text, result.scale)
         heat = normalised_relevancy([r.relevancy for r in self._results]) if self._results else None
         self._values = gaussian_values(heat, selected, instance_colors(labels), labels.shape[0], run.device)
 
