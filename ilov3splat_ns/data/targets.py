@@ -140,6 +140,21 @@ def pyramid_tile_embedding(
     return F.normalize(tile, dim=-1, eps=_EPS)
 
 
+def hybrid_clip_target(
+    mask_target: Tensor, has_mask: Tensor, tile: Optional[Tensor], has_tile: Tensor, mask_weight: float
+) -> "tuple[Tensor, Tensor]":
+    """The hybrid CLIP target and its validity at P pixels: normalize(w·m + (1 − w)·t) where both the mask
+    embedding m [P, D] and the tile embedding t [P, D] exist, m or t alone where one does (has_mask, has_tile [P])."""
+    mask_coef = torch.where(has_mask, torch.where(has_tile, mask_weight, 1.0), 0.0)
+    combined = mask_target * mask_coef[:, None]
+    if tile is not None:
+        tile_coef = torch.where(has_tile, torch.where(has_mask, 1.0 - mask_weight, 1.0), 0.0)
+        combined = combined + tile * tile_coef[:, None]
+    norm = combined.norm(dim=-1)
+    clip_valid = (has_mask | has_tile) & (norm > _EPS)
+    return combined * (clip_valid / norm.clamp_min(_EPS))[:, None], clip_valid
+
+
 def sample_view_targets(
     view: ViewCache,
     pixel_uv: Tensor,
@@ -194,15 +209,7 @@ def sample_view_targets(
         tile = pyramid_tile_embedding(view.pyramid, np.asarray(view.pyramid_scales, np.float32), uv, scale_np, device)
         has_tile = tile.norm(dim=-1) > 0.5  # unit where a tile embedding exists, zero where none
 
-    # normalize(w·m + (1 − w)·t) where both exist, m or t alone where one does.
-    mask_coef = torch.where(has_mask, torch.where(has_tile, mask_weight, 1.0), 0.0)
-    combined = mask_target * mask_coef[:, None]
-    if tile is not None:
-        tile_coef = torch.where(has_tile, torch.where(has_mask, 1.0 - mask_weight, 1.0), 0.0)
-        combined = combined + tile * tile_coef[:, None]
-    norm = combined.norm(dim=-1)
-    clip_valid = (has_mask | has_tile) & (norm > _EPS)
-    clip_target = combined * (clip_valid / norm.clamp_min(_EPS))[:, None]
+    clip_target, clip_valid = hybrid_clip_target(mask_target, has_mask, tile, has_tile, mask_weight)
 
     dino_target = None
     if view.dino is not None:

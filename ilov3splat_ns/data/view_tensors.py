@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ilov3splat_ns.data.targets import DEFAULT_MASK_WEIGHT, SampledTargets, _EPS
+from ilov3splat_ns.data.targets import DEFAULT_MASK_WEIGHT, SampledTargets, _EPS, hybrid_clip_target
 from ilov3splat_ns.formats.cache import CacheError, ViewCache
 
 
@@ -202,14 +202,7 @@ def sample_view_tensors(
         tile = _pyramid_tiles(view.pyramid, view.pyramid_scales, uv, None if scale is None else scale.detach().float())
         has_tile = tile.norm(dim=-1) > 0.5
 
-    mask_coef = torch.where(has_mask, torch.where(has_tile, mask_weight, 1.0), 0.0)
-    combined = mask_target * mask_coef[:, None]
-    if tile is not None:
-        tile_coef = torch.where(has_tile, torch.where(has_mask, 1.0 - mask_weight, 1.0), 0.0)
-        combined = combined + tile * tile_coef[:, None]
-    norm = combined.norm(dim=-1)
-    clip_valid = (has_mask | has_tile) & (norm > _EPS)
-    clip_target = combined * (clip_valid / norm.clamp_min(_EPS))[:, None]
+    clip_target, clip_valid = hybrid_clip_target(mask_target, has_mask, tile, has_tile, mask_weight)
 
     dino_target = None
     if view.dino is not None:
