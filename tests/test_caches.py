@@ -438,7 +438,7 @@ def test_oracle_masks_and_embeddings(oracle_scene):
     np.testing.assert_array_equal(category_embedding("Mug ", 32, 5), encoder.encode_text(["mug"])[0].numpy())
     # Unknown strings are orthogonal to every category, deterministic, and distinct from each other.
     known = encoder.encode_text(["mug", "book", "lamp"])
-    unknown = encoder.encode_text(["object", "stuff", "object"])
+    unknown = encoder.encode_text(["zebra", "banana", "zebra"])
     assert float((unknown @ known.T).abs().max()) < 1e-5
     torch.testing.assert_close(unknown.norm(dim=-1), torch.ones(3))
     torch.testing.assert_close(unknown[0], unknown[2])

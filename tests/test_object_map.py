@@ -53,17 +53,17 @@ def _write_map(folder: Path, embeddings: np.ndarray, semantic=None, counts=None)
 
 
 def test_query_on_known_embeddings(tmp_path: Path) -> None:
-    # Objects 0..3 carry exactly the oracle's category embeddings (the oracle's unknown words are orthogonal to them).
+    # Objects 0..3 carry exactly the oracle's category embeddings (the oracle's unknown words are orthogonal to them, its generic ones not).
     rows = [category_embedding(c, DIM) for c in CATEGORIES]
     scene = _write_map(tmp_path / "map", np.stack(rows), semantic=[0, 1, 2, 2])
     mug = scene.query("red mug")
     assert mug.ids == [0]
-    # Relevancy of an exact match: sigmoid((1 - max_n n·e) / 0.1) with the negatives near-orthogonal in 64-d.
+    # Relevancy of an exact match: sigmoid((1 - max_n n·e) / 0.1) (the oracle's generic negatives).
     canonical = scene.canonical_negatives()
     expected = 1 / (1 + math.exp(-(1.0 - float((canonical @ rows[0]).max())) / 0.1))
     assert mug.matches[0].score == pytest.approx(expected, abs=2e-3)  # float16 storage
     assert mug.matches[0].score > 0.99
-    assert scene.query("purple elephant").is_empty  # unrelated: 0.5 +- a little, under min_score 0.55
+    assert scene.query("purple elephant").is_empty  # unrelated: far below min_score 0.55
     many = scene.query(["blue plate", "green chair"])
     assert [r.ids for r in many] == [[1], [2]]
     # A query between chair and armchair matches both; the negative "armchair" drops the armchair.

@@ -7,15 +7,18 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from ilov3splat_ns.encoders.oracle import (
     COLOUR_WEIGHT,
+    GENERIC_WEIGHT,
     MIN_SIMILARITY,
     OracleTextEncoder,
     category_embedding,
     concept_vector,
     text_concepts,
 )
+from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, lerf_relevancy
 
 CATEGORIES = ["background", "blue box", "green cylinder", "red ball", "yellow cone"]  # the demo scene's
 
@@ -54,11 +57,39 @@ def test_table_words_are_the_background(encoder, text) -> None:
     assert max(abs(_cos(encoder, text, c)) for c in CATEGORIES[1:]) < 0.1
 
 
-@pytest.mark.parametrize("text", ["a banana", "object", "stuff", "purple elephant", "zebra crossing"])
+@pytest.mark.parametrize("text", ["a banana", "purple elephant", "zebra crossing", "red object"])
 def test_unrelated_text_is_orthogonal_to_every_category(encoder, text) -> None:
     assert encoder.category_similarities(text) == {}
     assert max(abs(_cos(encoder, text, c)) for c in CATEGORIES) < 1e-5
     assert np.linalg.norm(encoder.embed(text)) == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("text", CANONICAL_NEGATIVES + ("an item", "Objects"))
+def test_generic_words_are_a_little_like_every_category(encoder, text) -> None:
+    # GENERIC_WEIGHT times the normalised mean of the category embeddings, plus a part orthogonal to all of them.
+    embeddings = np.stack([category_embedding(c, 512, 0).astype(np.float64) for c in CATEGORIES])
+    mean = embeddings.sum(axis=0) / np.linalg.norm(embeddings.sum(axis=0))
+    for name, row in zip(CATEGORIES, embeddings):
+        assert _cos(encoder, text, name) == pytest.approx(GENERIC_WEIGHT * float(row @ mean), abs=1e-5)
+        assert 0.25 < _cos(encoder, text, name) < 0.5  # ~0.8 / sqrt(5) for 5 near-orthogonal categories
+    assert np.linalg.norm(encoder.embed(text)) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_relevancy_does_not_saturate_on_a_mixed_embedding(encoder) -> None:
+    # A small cone's decoded embedding holds some table (its tiles contain table): cosine 0.27 to "table", 0.95 to
+    # "yellow cone". Against generic negatives LERF relevancy ranks it far below the table itself, so the relative
+    # threshold (0.85 x best) keeps only the table; with negatives orthogonal to the scene it would score
+    # sigmoid(2.7) = 0.94.
+    table, cone = category_embedding("background", 512, 0), category_embedding("yellow cone", 512, 0)
+    mixed = 0.95 * cone + 0.27 * table
+    phi = torch.from_numpy(np.stack([table, mixed / np.linalg.norm(mixed)]))
+    negatives = encoder.encode_text(list(CANONICAL_NEGATIVES))
+    to_table = lerf_relevancy(phi, encoder.encode_text(["table"])[0], negatives)
+    assert float(to_table[0]) > 0.99
+    assert float(to_table[1]) < 0.85 * float(to_table[0]) - 0.5
+    # The cone itself still matches "yellow cone" clearly, and unrelated text nothing.
+    assert float(lerf_relevancy(phi[1:], encoder.encode_text(["yellow cone"])[0], negatives)[0]) > 0.95
+    assert float(lerf_relevancy(phi, encoder.encode_text(["a banana"])[0], negatives).max()) < 0.1
 
 
 def test_concepts_fold_plurals_synonyms_and_articles() -> None:

@@ -195,21 +195,11 @@ def test_open_vocabulary_queries(trained: TrainedRun) -> None:
     red_ids = {i.id for i in red_ball.selection.instances if i.gaussian_indices.numel() >= 100}
     assert {i.id for i in big} == red_ids  # the scene's only balls are the red ones
     assert banana.selection.is_empty, "'a banana' finds nothing"
-    # "table" ranks the table first (its largest instance scores highest) ...
+    # "table" keeps the table alone (the oracle's canonical negatives are generic, so the relevancy of objects whose
+    # decoded embedding holds some table does not saturate).
     gt = load_ground_truth(trained.scene_dir)
-    top = max(table.selection.instances, key=lambda i: i.score)
+    assert len(table.selection.instances) == 1, [(i.id, round(i.score, 3)) for i in table.selection.instances]
+    top = table.selection.instances[0]
     means = trained.gaussians_in_scene_frame()[top.gaussian_indices.cpu().numpy()]
     nearest = np.argmin(((means[:, None, :] - gt.points[None, ::20, :]) ** 2).sum(-1), axis=1)
     assert float(np.mean(gt.point_instance[::20][nearest] == 0)) >= 0.9, "the best 'table' instance is the table"
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="known limitation: at the scale the sweep picks for 'table' every object's "
-    "decoded embedding is table-like, so all instances pass the relative threshold (issue 15)",
-)
-def test_table_query_keeps_only_the_table(trained: TrainedRun) -> None:
-    red_ball, table = answer_queries(trained, ["red ball", "table"])
-    red_ids = {i.id for i in red_ball.selection.instances}
-    print("table:", [(i.id, int(i.gaussian_indices.numel()), round(i.score, 3)) for i in table.selection.instances])
-    assert not {i.id for i in table.selection.instances} & red_ids, "'table' does not pick a ball"

@@ -12,6 +12,13 @@ into a concept vector; its cosine `s` with each category's concept vector, where
 that category's embedding, and the rest of the unit vector points away from every category. So "ball" lies at
 cosine 0.86 to "red ball" and near 0 to "blue box"; "tabletop" is "background"; "a banana" shares no word with any
 category and is orthogonal to all of them (it finds nothing).
+
+Generic words ("object", "things", "stuff", "texture", "item": LERF's canonical negatives) are like every object a
+little, as CLIP's are: their embedding is GENERIC_WEIGHT times the normalised mean of the category embeddings plus
+an orthogonal remainder. Without this the negatives would be orthogonal to the whole scene, and LERF's relevancy
+sigmoid((q·φ - n·φ)/0.1) would saturate near 1 for any embedding with cosine >= 0.3 to the query: a small yellow
+cone whose decoded embedding holds a quarter "table" (its tiles contain table) would score 0.94 for "table", as
+high as the table's 1.0 under the relative threshold. With the generic negatives it scores ~0.1 and the table ~1.
 """
 
 from __future__ import annotations
@@ -44,6 +51,9 @@ def category_embedding(name: str, dim: int = 512, seed: int = 0) -> np.ndarray:
     return (vector / np.linalg.norm(vector)).astype(np.float32)
 
 
+GENERIC_CONCEPT = "generic"
+"""The concept of generic words (LERF's canonical negatives), which are a little like every category."""
+
 CONCEPT_SYNONYMS: Dict[str, str] = {
     **dict.fromkeys(("ball", "sphere", "orb", "globe"), "ball"),
     **dict.fromkeys(("box", "cube", "block", "crate", "cuboid", "brick"), "box"),
@@ -57,11 +67,16 @@ CONCEPT_SYNONYMS: Dict[str, str] = {
     **dict.fromkeys(("yellow", "golden"), "yellow"),
     **dict.fromkeys(("purple", "violet"), "purple"),
     **dict.fromkeys(("white",), "white"),
+    **dict.fromkeys(("object", "thing", "stuff", "texture", "item"), GENERIC_CONCEPT),
 }
 """Known words -> their concept. Words not listed are concepts of their own (any category's words count)."""
 
 COLOUR_CONCEPTS = frozenset(("red", "blue", "green", "yellow", "purple", "white"))
 """Concepts weighted COLOUR_WEIGHT: the object matters more than its colour ("ball" is nearer "red ball" than "red")."""
+
+GENERIC_WEIGHT = 0.8
+"""Cosine of a generic text's embedding with the normalised mean of the category embeddings (module docstring): a
+pure category embedding then sits at cosine 0.8 / sqrt(K) to the generic texts, below its 1.0 to its own name."""
 
 COLOUR_WEIGHT = 0.6
 STOP_WORDS = frozenset(("a", "an", "the", "of", "some", "this", "that", "with", "on", "in", "and"))
@@ -107,9 +122,9 @@ class OracleTextEncoder:
     """Text encoder of oracle caches: a category name gives exactly its cached embedding, other text a
     compositional one (module docstring).
 
-    Text sharing no concept with any category (canonical negatives "object", "stuff", ..., unknown words) gets a
-    deterministic embedding orthogonal to every category's (when D exceeds the number of categories), so it is
-    far from all objects.
+    Text sharing no concept with any category (unknown words) gets a deterministic embedding orthogonal to every
+    category's (when D exceeds the number of categories), so it is far from all objects; generic words (the
+    canonical negatives "object", "stuff", ...) lie at cosine GENERIC_WEIGHT / sqrt(K) to each of the K categories.
 
     Args:
         categories: the scene's category names.
@@ -125,6 +140,8 @@ class OracleTextEncoder:
         basis = np.stack(list(self._known.values()), axis=1) if self._known else np.zeros((self._dim, 0))
         # Orthonormal basis of the categories' span, to project unknown strings out of it.
         self._basis = np.linalg.qr(basis)[0] if basis.shape[1] < self._dim else None
+        mean = basis.sum(axis=1) if self._known else np.zeros(self._dim)
+        self._generic = mean / np.linalg.norm(mean) if np.linalg.norm(mean) > 0 else None
         self._concepts = np.stack([concept_vector(c, self.seed) for c in self.categories], axis=0) if (
             self.categories) else np.zeros((0, CONCEPT_DIM))  # fmt: skip
 
@@ -146,6 +163,10 @@ class OracleTextEncoder:
         if self._basis is not None:
             vector = vector - self._basis @ (self._basis.T @ vector)
         vector = vector / np.linalg.norm(vector)
+        if self._generic is not None and set(text_concepts(key)) == {GENERIC_CONCEPT}:
+            # "object", "things", ...: a little like every category (module docstring).
+            vector = GENERIC_WEIGHT * self._generic + np.sqrt(1.0 - GENERIC_WEIGHT**2) * vector
+            return (vector / np.linalg.norm(vector)).astype(np.float32)
         related = self.category_similarities(key)
         if related:
             # Cosine s with each related category's embedding; the remainder of the unit norm stays orthogonal.

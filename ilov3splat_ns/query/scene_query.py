@@ -37,8 +37,8 @@ from ilov3splat_ns.utils.progress import track
 
 DEFAULT_MIN_SCORE = 0.55
 """A cluster must be clearly closer to the query than to the canonical negatives on average (relevancy 0.5 is a
-tie; unrelated queries score 0.5 +- 0.01 on the oracle), so a query about something absent returns nothing instead
-of the least bad cluster."""
+tie; on the oracle, unrelated queries score below 0.1 against its generic negatives), so a query about something
+absent returns nothing instead of the least bad cluster."""
 
 
 class QueryError(Ilov3SplatError):
