@@ -17,11 +17,14 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from ilov3splat_ns.data.targets import pixel_centers_uv
+from ilov3splat_ns.data.view_tensors import sample_view_tensors
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
-from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
+from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights, weighted_losses
 from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics, visible_gaussians
+from ilov3splat_ns.kernels.compiled import CompiledFunction
+from ilov3splat_ns.kernels.lattice import PixelLattice, auto_stride, random_lattice
 from ilov3splat_ns.losses import SemanticLossSchedule
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
 from ilov3splat_ns.utils.progress import progress_callbacks
@@ -110,6 +113,88 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     visible_only_language: bool = True
     """Evaluate the language field only at Gaussians the view's projection keeps (radii > 0), zeros elsewhere: the
     same render, losses and gradients, at a cost that scales with the visible Gaussians instead of all."""
+    semantic_render_stride: int = 0
+    """Render the semantic channels only on a lattice of every s-th pixel (a random offset per step) and sample the
+    `semantic_pixels` there: one small rasterisation of exactly the image's values at those pixels
+    (`kernels/lattice.py`) next to splatfacto's own RGB render. 0 = auto, the largest s whose lattice still holds
+    `semantic_pixels` pixels (lego-400 with 4096 pixels: 6); 1 = every pixel, RGB and features in one fused
+    rasterisation (before this option)."""
+    semantic_compile: Literal["auto", "off", "default", "reduce-overhead"] = "auto"
+    """torch.compile the per-pixel decoders and semantic losses (forward and backward) into a few fused kernels:
+    "default" or "reduce-overhead" (CUDA graphs) as torch.compile's mode; auto = "default" on CUDA, off
+    elsewhere. Falls back to eager, with one warning, where compiling fails."""
+
+
+def compile_bucket(num_masks: int) -> int:
+    """The mask-slot count the compiled instance loss runs with: K rounded up to 16, 32, 64, then to a multiple of
+    64 (a few graph shapes for any view; the extra slots are empty masks, which weigh nothing)."""
+    for size in (16, 32, 64):
+        if num_masks <= size:
+            return size
+    return -(-num_masks // 64) * 64
+
+
+def _semantic_terms(heads, weights, pixel_features, scale, clip_target, clip_valid, mask_ids, dino_target, num_masks,
+                    with_instance):  # fmt: skip
+    """Unweighted semantic loss terms at the sampled pixels, targets given (`SemanticHeads.loss_terms`)."""
+    return heads.loss_terms(pixel_features, clip_target, clip_valid, mask_ids, dino_target, scale, weights, num_masks,
+                            with_instance)  # fmt: skip
+
+
+def _sampled_semantic_terms(heads, weights, pixel_features, rows, cols, H, W, scale, view, mask_weight, num_masks,
+                            with_instance, with_dino):  # fmt: skip
+    """`_semantic_terms` with the targets sampled from the view's tensors on the device (`sample_view_tensors`)."""
+    targets = sample_view_tensors(view, pixel_centers_uv(rows, cols, H, W), scale, mask_weight)
+    return heads.loss_terms(
+        pixel_features, targets.clip_target, targets.clip_valid, targets.mask_ids,
+        targets.dino_target if with_dino else None, scale, weights, num_masks, with_instance,
+    )  # fmt: skip
+
+
+def _same_device(a: torch.device, b: torch.device) -> bool:
+    """Whether two devices are one ("cuda" is the current CUDA device)."""
+    if a.type != b.type:
+        return False
+    if a.type != "cuda":
+        return True
+    return (a.index if a.index is not None else torch.cuda.current_device()) == (
+        b.index if b.index is not None else torch.cuda.current_device()
+    )
+
+
+def semantic_losses_at_pixels(
+    heads: SemanticHeads, weights: SemanticLossWeights, functions: Tuple[CompiledFunction, CompiledFunction],
+    pixel_features: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, H: int, W: int, scale: torch.Tensor,
+    semantics, instance_factor: float,
+) -> Dict[str, torch.Tensor]:  # fmt: skip
+    """Weighted semantic losses of the rendered features [P, C] at image pixels (rows, cols) [P] of an H x W view.
+
+    `semantics` samples the targets (the data manager's `ViewSemantics`, or anything with `sample`). `functions`:
+    (`_semantic_terms`, `_sampled_semantic_terms`), compiled or eager. Compiled, and where the view's tensors are
+    on the device, target sampling, decoders and losses run as one compiled graph.
+    """
+    terms, sampled = functions
+    num_masks = getattr(semantics, "num_masks", None)
+    if terms.compiled and num_masks is not None:
+        num_masks = compile_bucket(num_masks)  # a few graph shapes; empty mask slots weigh nothing
+    view = getattr(semantics, "tensors", None) if getattr(semantics, "tensor_cache", None) is not None else None
+    if sampled.compiled and view is not None and _same_device(semantics.device, pixel_features.device) and num_masks:
+        # the view's mask embeddings padded to the bucket, so that views with different mask counts share a graph
+        view = view._replace(clip=torch.nn.functional.pad(view.clip, (0, 0, 0, num_masks - view.clip.shape[0])))
+        language, instance, dino = sampled(
+            heads, weights, pixel_features, rows, cols, H, W, scale, view, semantics.mask_weight, num_masks,
+            instance_factor > 0, view.dino is not None and weights.dino > 0,
+        )  # fmt: skip
+    else:
+        # Normalised pixel centres: the cache is sampled at the render's resolution, whatever the downscale.
+        # targets come back on the device of the pixel coordinates, i.e. the model's
+        targets = semantics.sample(pixel_centers_uv(rows, cols, H, W), scale)
+        dino_target = targets.dino_target if weights.dino > 0 else None
+        language, instance, dino = terms(
+            heads, weights, pixel_features, scale, targets.clip_target, targets.clip_valid, targets.mask_ids,
+            dino_target, num_masks, instance_factor > 0,
+        )  # fmt: skip
+    return weighted_losses(language, instance, dino, weights, instance_factor)
 
 
 class Ilov3SplatModel(SplatfactoModel):
@@ -379,7 +464,10 @@ class Ilov3SplatModel(SplatfactoModel):
         backend = resolve_backend(self.config.rasterizer_backend, self.device)  # the model moves after setup
 
         render_semantics = self.semantics_active()
+        lattice = None
         if render_semantics:
+            lattice = self._semantic_lattice(H, W)
+        if render_semantics and lattice is None:
             # One rasterisation for colour and features: evaluate the view's SH colours first (as gsplat does
             # inside `rasterization`), then render them as plain channels next to the semantic features.
             if sh_degree is not None:
@@ -387,17 +475,7 @@ class Ilov3SplatModel(SplatfactoModel):
                 colors = spherical_harmonics(sh_degree, params["means"] - camera_center, colors, backend=backend)
                 colors = torch.clamp_min(colors + 0.5, 0.0)
                 sh_degree = None
-            assert self.semantic_heads is not None
-            visible = None
-            if self.config.visible_only_language:
-                # the render's own projection (same arguments), without tiles or pixels
-                visible = visible_gaussians(
-                    params["means"], params["quats"], torch.exp(params["scales"]), viewmat, K, W, H,
-                    near_plane=0.01, far_plane=1e10, rasterize_mode=self.config.rasterize_mode, backend=backend,
-                )  # fmt: skip
-            features = self.semantic_heads.gaussian_features(
-                params["means"], params["instance_features"], params["dino_features"], self.scene_box.aabb, visible
-            )
+            features = self._gaussian_features(params, viewmat, K, W, H, backend)
             colors = torch.cat([colors, features], dim=-1)
 
         render, alpha, self.info = rasterize(
@@ -445,9 +523,51 @@ class Ilov3SplatModel(SplatfactoModel):
             "accumulation": alpha.squeeze(0),
             "background": background,
         }
-        if render_semantics:
+        if render_semantics and lattice is None:
             outputs["semantic_features"] = render[0, ..., 3 : 3 + self.semantic_heads.feature_dim]  # [H, W, C]
+        elif render_semantics:
+            outputs["semantic_features"] = self._render_semantic_lattice(params, viewmat, K, lattice, backend)
+            outputs["semantic_lattice"] = lattice  # type: ignore[assignment]
         return outputs
+
+    def _semantic_lattice(self, H: int, W: int) -> Optional[PixelLattice]:
+        """This step's pixel lattice of the semantic render, or None to render the features at every pixel."""
+        stride = self.config.semantic_render_stride
+        if stride == 0:
+            stride = auto_stride(H, W, self.config.semantic_pixels)
+        stride = min(stride, H, W)
+        return random_lattice(H, W, stride) if stride > 1 else None
+
+    def _gaussian_features(self, params, viewmat, K, W: int, H: int, backend, eps2d: float = 0.3) -> torch.Tensor:
+        """[N, feature_dim] per-Gaussian semantic features for a render of this camera (language code only where the
+        render's projection keeps the Gaussian, when `visible_only_language`)."""
+        assert self.semantic_heads is not None
+        visible = None
+        if self.config.visible_only_language:
+            # the render's own projection (same arguments), without tiles or pixels
+            visible = visible_gaussians(
+                params["means"], params["quats"], torch.exp(params["scales"]), viewmat, K, W, H, eps2d=eps2d,
+                near_plane=0.01, far_plane=1e10, rasterize_mode=self.config.rasterize_mode, backend=backend,
+            )  # fmt: skip
+        return self.semantic_heads.gaussian_features(
+            params["means"], params["instance_features"], params["dino_features"], self.scene_box.aabb, visible
+        )
+
+    def _render_semantic_lattice(self, params, viewmat, K, lattice: PixelLattice, backend) -> torch.Tensor:
+        """[h_l, w_l, feature_dim] semantic features rendered at the lattice's pixels only (`kernels/lattice.py`):
+        the same values as the full render there, from a rasterisation of 1/s² of the pixels. Its projection is not
+        handed to the densification strategy, which sees the RGB render's, as in splatfacto."""
+        K_lattice, eps2d = lattice.intrinsics(K), lattice.eps2d(0.3)
+        w_l, h_l = lattice.lattice_width, lattice.lattice_height
+        features = self._gaussian_features(params, viewmat, K_lattice, w_l, h_l, backend, eps2d=eps2d)
+        render, _, _ = rasterize(
+            means=params["means"], quats=params["quats"], scales=torch.exp(params["scales"]),
+            opacities=torch.sigmoid(params["opacities"]).squeeze(-1), colors=features, viewmats=viewmat,
+            Ks=K_lattice, width=w_l, height=h_l, packed=False, near_plane=0.01, far_plane=1e10, eps2d=eps2d,
+            render_mode="RGB", sparse_grad=False, absgrad=False, rasterize_mode=self.config.rasterize_mode,
+            backend=backend,
+        )  # fmt: skip
+        return render[0]
 
     def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, torch.Tensor]:
         """Splatfacto's render of one camera, plus the query panel's `relevancy`, `selection` and `instances` while
@@ -459,37 +579,59 @@ class Ilov3SplatModel(SplatfactoModel):
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
         if "semantic_features" in outputs and "semantics" in batch:
-            loss_dict.update(self._semantic_losses(outputs["semantic_features"], batch["semantics"]))
+            loss_dict.update(
+                self._semantic_losses(outputs["semantic_features"], batch["semantics"], outputs.get("semantic_lattice"))
+            )
         return loss_dict
 
-    def _semantic_losses(self, feature_map: torch.Tensor, semantics) -> Dict[str, torch.Tensor]:
-        """Semantic losses at `semantic_pixels` random pixels of the rendered [H, W, C] feature map."""
+    def _semantic_losses(
+        self, feature_map: torch.Tensor, semantics, lattice: Optional[PixelLattice] = None
+    ) -> Dict[str, torch.Tensor]:
+        """Semantic losses at `semantic_pixels` random pixels of the rendered [H, W, C] feature map (or of the
+        [h_l, w_l, C] map rendered on `lattice`)."""
         assert self.semantic_heads is not None
-        H, W = feature_map.shape[:2]
-        count = min(self.config.semantic_pixels, H * W)
-        if 8 * count <= H * W:
+        h, w = feature_map.shape[:2]
+        count = min(self.config.semantic_pixels, h * w)
+        if 8 * count <= h * w:
             # With replacement, O(count) on the device; repeats are rare (expected count² / 2HW: 11 of 4096 at
             # 1000x750) and harmless for these means.
-            pixels = torch.randint(H * W, (count,), device=self.device)
+            pixels = torch.randint(h * w, (count,), device=self.device)
         else:
-            pixels = torch.randperm(H * W, device=self.device)[:count]
-        rows, cols = pixels // W, pixels % W
+            pixels = torch.randperm(h * w, device=self.device)[:count]
+        map_rows, map_cols = pixels // w, pixels % w
+        if lattice is None:
+            rows, cols, H, W = map_rows, map_cols, h, w
+        else:
+            rows, cols = lattice.image_pixels(map_rows, map_cols)
+            H, W = lattice.height, lattice.width
         low, high = self.config.train_scale_range
         scale = low + (high - low) * torch.rand(count, device=self.device)
-        # Normalised pixel centres: the cache is sampled at the render's resolution, whatever the downscale.
-        # targets come back on the device of the pixel coordinates, i.e. the model's
-        targets = semantics.sample(pixel_centers_uv(rows, cols, H, W), scale)
-        return self.semantic_heads.losses(
-            feature_map[rows, cols],
-            targets.clip_target,
-            targets.clip_valid,
-            targets.mask_ids,
-            targets.dino_target,
-            scale,
-            self.loss_weights,
-            instance_factor=self.instance_schedule.factor(self.step),
-            num_masks=getattr(semantics, "num_masks", None),
-        )
+        # gathered outside the compiled graphs: the lattice's size varies with its offset, the gathered [P, C] not
+        pixel_features = feature_map[map_rows, map_cols]
+        return semantic_losses_at_pixels(
+            self.semantic_heads, self.loss_weights, self._semantic_terms_functions(), pixel_features, rows, cols, H, W,
+            scale, semantics, self.instance_schedule.factor(self.step),
+        )  # fmt: skip
+
+    def _semantic_terms_functions(self) -> Tuple[CompiledFunction, CompiledFunction]:
+        """The two functions of the semantic losses (targets given / sampled from the view's tensors), compiled or
+        eager by `semantic_compile`, made once on the device training runs on."""
+        functions = getattr(self, "_semantic_functions", None)
+        if functions is None:
+            mode = self._semantic_compile_mode()
+            functions = (
+                CompiledFunction(_semantic_terms, mode, name="the semantic losses"),
+                CompiledFunction(_sampled_semantic_terms, mode, name="the semantic targets and losses"),
+            )
+            self._semantic_functions = functions
+        return functions
+
+    def _semantic_compile_mode(self) -> Optional[str]:
+        """torch.compile mode of the semantic losses on this model's device (None: eager)."""
+        mode = self.config.semantic_compile
+        if mode == "auto":
+            return "default" if self.device.type == "cuda" else None
+        return None if mode == "off" else mode
 
     def get_image_metrics_and_images(
         self, outputs: Dict[str, torch.Tensor], batch: Dict[str, torch.Tensor]

@@ -79,7 +79,9 @@ def step(model):
     """Semantic losses of one render and the gradients of their sum w.r.t. every parameter."""
     torch.manual_seed(4)  # the sampled pixels and scales
     outputs = model.get_outputs(camera().to(model.device))
-    losses = model._semantic_losses(outputs["semantic_features"], FixedTargets(device=str(model.device)))
+    losses = model._semantic_losses(
+        outputs["semantic_features"], FixedTargets(device=str(model.device)), outputs.get("semantic_lattice")
+    )
     total = sum(losses.values())
     params = {name: p for name, p in model.named_parameters() if p.requires_grad}  # not LPIPS's frozen AlexNet
     grads = torch.autograd.grad(total, list(params.values()), allow_unused=True)

@@ -10,7 +10,7 @@ with the view's cached supervision.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, NamedTuple, Optional
+from typing import Dict, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -126,18 +126,53 @@ class SemanticHeads(nn.Module):
             instance_factor: ramp factor in [0, 1] of the instance loss.
             num_masks: K of the view (mask ids < K); lets the instance loss run without a GPU sync.
         """
+        with_dino = dino_target is not None and weights.dino > 0
+        language, instance, dino = self.loss_terms(
+            pixel_features, clip_target, clip_valid, mask_ids, dino_target if with_dino else None, scale, weights,
+            num_masks, instance_factor > 0,
+        )  # fmt: skip
+        return weighted_losses(language, instance, dino, weights, instance_factor)
+
+    def loss_terms(
+        self,
+        pixel_features: Tensor,
+        clip_target: Tensor,
+        clip_valid: Tensor,
+        mask_ids: Tensor,
+        dino_target: Optional[Tensor],
+        scale: Tensor,
+        weights: SemanticLossWeights,
+        num_masks: Optional[int],
+        with_instance: bool,
+    ) -> Tuple[Tensor, Optional[Tensor], Optional[Tensor]]:
+        """Unweighted (language Huber, instance total or None, DINO MSE or None): the decoders and losses that
+        `losses` weights, as one function of tensors (what the model runs through torch.compile on CUDA)."""
         parts = self.split(pixel_features)
         language = self.language_decoder(parts.language_code, scale[:, None]).embedding
-        out = {
-            "language_loss": weights.language
-            * language_huber_loss(language, clip_target, clip_valid, delta=weights.huber_delta)
-        }
-        if instance_factor > 0:
-            terms = instance_contrastive_loss(
+        language_loss = language_huber_loss(language, clip_target, clip_valid, delta=weights.huber_delta)
+        instance_loss = None
+        if with_instance:
+            instance_loss = instance_contrastive_loss(
                 parts.instance, mask_ids, gamma=weights.margin, neg_weight=weights.neg_weight,
                 reduction=weights.reduction, num_masks=num_masks,  # type: ignore[arg-type]
-            )  # fmt: skip
-            out["instance_loss"] = weights.instance * instance_factor * terms.total
-        if dino_target is not None and weights.dino > 0:
-            out["dino_loss"] = weights.dino * dino_loss(self.dino_decoder(parts.dino), dino_target)
-        return out
+            ).total  # fmt: skip
+        dino = None
+        if dino_target is not None:
+            dino = dino_loss(self.dino_decoder(parts.dino), dino_target)
+        return language_loss, instance_loss, dino
+
+
+def weighted_losses(
+    language: Tensor,
+    instance: Optional[Tensor],
+    dino: Optional[Tensor],
+    weights: SemanticLossWeights,
+    instance_factor: float,
+) -> Dict[str, Tensor]:
+    """The loss dict of `SemanticHeads.losses` from the unweighted terms of `SemanticHeads.loss_terms`."""
+    out = {"language_loss": weights.language * language}
+    if instance is not None:
+        out["instance_loss"] = weights.instance * instance_factor * instance
+    if dino is not None:
+        out["dino_loss"] = weights.dino * dino
+    return out

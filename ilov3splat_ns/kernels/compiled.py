@@ -1,0 +1,62 @@
+"""torch.compile with a clean fallback: a function that runs compiled where the compiler works, eagerly elsewhere.
+
+Many small tensor ops on a GPU are bound by their launches on the host (~10–30 µs each, forward and backward),
+not by the GPU. torch.compile (Inductor) fuses them into a few generated Triton kernels and runs the backward as
+one compiled graph too. Compiling needs Triton and a C compiler at run time; where either is missing, or the
+compiler rejects the function, `CompiledFunction` warns once and runs the same function eagerly from then on.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Callable, Optional
+
+import torch
+
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune-no-cudagraphs")
+
+
+class CompiledFunction:
+    """`fn`, through torch.compile in `mode` (None: eager), falling back to eager if compiling fails.
+
+    Args:
+        fn: the function; its eager result is the reference (tests hold the compiled one to it).
+        mode: torch.compile's mode ("default", "reduce-overhead" = with CUDA graphs, ...) or None for eager.
+        backend: torch.compile's backend ("inductor"; "aot_eager" traces and partitions without generating code).
+        name: what the warning calls it.
+
+    Shapes are static (`dynamic=False`): callers pad what varies to a few sizes. A failure can only be caught where
+    it is raised, in the call (tracing, and compiling the forward); a failure compiling the backward surfaces in
+    `backward()`.
+    """
+
+    def __init__(self, fn: Callable, mode: Optional[str], backend: str = "inductor", name: str = "") -> None:
+        self.fn = fn
+        self.name = name or getattr(fn, "__name__", "function")
+        self.mode = mode
+        self._compiled: Optional[Callable] = None
+        if mode is not None:
+            if mode not in COMPILE_MODES:
+                raise ValueError(f"compile mode {mode!r} is unknown; use one of {', '.join(COMPILE_MODES)} or None")
+            options = {} if mode == "default" else {"mode": mode}
+            self._compiled = torch.compile(fn, backend=backend, dynamic=False, **options)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether calls still go through the compiled function."""
+        return self._compiled is not None
+
+    def __call__(self, *args, **kwargs):
+        if self._compiled is None:
+            return self.fn(*args, **kwargs)
+        try:
+            return self._compiled(*args, **kwargs)
+        except Exception as error:  # noqa: BLE001 - any compiler failure: the eager function is the same function
+            result = self.fn(*args, **kwargs)  # an error of the function itself is raised here, as without compile
+            warnings.warn(
+                f"torch.compile of {self.name} failed ({type(error).__name__}: {str(error)[:300]}); running it "
+                "eagerly from now on",
+                stacklevel=2,
+            )
+            self._compiled, self.mode = None, None
+            return result

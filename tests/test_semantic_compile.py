@@ -1,0 +1,158 @@
+"""The compiled semantic losses (torch.compile of target sampling, decoders and losses) equal the eager ones in
+values and gradients. On the CPU the graphs are traced and partitioned as on a GPU but run by the "aot_eager"
+backend (no code generation); the GPU group runs Inductor's generated kernels."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.data.scene_box import SceneBox
+from test_view_tensors import make_view
+from test_visible_language import FixedTargets
+
+from ilov3splat_ns.data.datamanager import ViewSemantics
+from ilov3splat_ns.data.view_tensors import ViewTensorCache
+from ilov3splat_ns.fields.encoding import MultiGridConfig
+from ilov3splat_ns.fields.language_field import LanguageFieldConfig
+from ilov3splat_ns.ilov3splat_model import (
+    Ilov3SplatModelConfig,
+    _sampled_semantic_terms,
+    _semantic_terms,
+    compile_bucket,
+)
+from ilov3splat_ns.kernels.compiled import CompiledFunction
+from ilov3splat_ns.kernels.hash_grid import HashGridConfig
+
+CUDA_MARKS = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
+
+
+def make_model(device: str, compile_backend=None, stride: int = 0, clip_dim: int = 24):
+    """A small joint model whose heads fit `make_view` (24-d CLIP, 5-d DINO) or `FixedTargets` (clip_dim 12);
+    compiled with `compile_backend`."""
+    grid = HashGridConfig(
+        num_levels=4, features_per_level=2, log2_hashmap_size=12, base_resolution=4, max_resolution=32
+    )
+    generator = torch.Generator().manual_seed(0)
+    points = (torch.rand(150, 3, generator=generator) - 0.5) * 0.8
+    colors = torch.randint(0, 256, (150, 3), generator=generator).float()
+    config = Ilov3SplatModelConfig(
+        language_field=LanguageFieldConfig(grids=MultiGridConfig(grids=(grid,)), code_dim=6, hidden_dim=16),
+        clip_dim=clip_dim, dino_dim=5, dino_code_dim=3, decoder_hidden_dim=16, decoder_hidden_layers=1,
+        semantic_start_step=0, instance_ramp_steps=0, sh_degree=1, background_color="black", semantic_pixels=300,
+        semantic_render_stride=stride, semantic_compile="off",
+    )  # fmt: skip
+    torch.manual_seed(1)
+    model = config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4,
+                         seed_points=(points, colors))  # fmt: skip
+    model = model.to(device)
+    model.semantic_supervision = True
+    model.train()
+    model.step = 6000
+    model.optimizers = {}
+    model.strategy.step_pre_backward = lambda *args, **kwargs: None
+    if compile_backend is not None:
+        model._semantic_functions = (
+            CountingFunction(_semantic_terms, "default", backend=compile_backend),
+            CountingFunction(_sampled_semantic_terms, "default", backend=compile_backend),
+        )
+    return model
+
+
+class CountingFunction(CompiledFunction):
+    calls = 0
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        return super().__call__(*args, **kwargs)
+
+
+def camera(width: int = 43, height: int = 33) -> Cameras:
+    c2w = torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2.0]])[None]
+    return Cameras(camera_to_worlds=c2w, fx=42.0, fy=42.0, cx=width / 2, cy=height / 2, width=width, height=height,
+                   camera_type=CameraType.PERSPECTIVE)  # fmt: skip
+
+
+def step(model, semantics, steps: int = 2):
+    """Losses and gradients of the last of `steps` steps (the compiled function runs compiled from the first)."""
+    for i in range(steps):
+        torch.manual_seed(4 + i)
+        outputs = model.get_outputs(camera().to(model.device))
+        losses = model._semantic_losses(outputs["semantic_features"], semantics, outputs.get("semantic_lattice"))
+        params = {name: p for name, p in model.named_parameters() if p.requires_grad}
+        grads = torch.autograd.grad(sum(losses.values()), list(params.values()), allow_unused=True)
+    return {k: v.detach() for k, v in losses.items()}, dict(zip(params, grads))
+
+
+def _view_semantics(device: str) -> ViewSemantics:
+    return ViewSemantics(make_view(), 33, 43, device, 0.5, ViewTensorCache(1 << 24))
+
+
+def _assert_same(got, expected, rtol, atol):
+    (got_losses, got_grads), (losses, grads) = got, expected
+    assert set(got_losses) == set(losses) == {"language_loss", "instance_loss", "dino_loss"}
+    for name, value in losses.items():
+        torch.testing.assert_close(got_losses[name], value, rtol=rtol, atol=atol, msg=name)
+        assert value > 0
+    for name, grad in grads.items():
+        if grad is None:
+            assert got_grads[name] is None, name
+            continue
+        torch.testing.assert_close(got_grads[name], grad, rtol=rtol, atol=atol + 1e-5 * float(grad.abs().max()),
+                                   msg=name)  # fmt: skip
+
+
+@pytest.mark.parametrize("device,backend", [("cpu", "aot_eager"), pytest.param("cuda", "inductor", marks=CUDA_MARKS)])
+@pytest.mark.parametrize("targets", ["sampled on the device", "given"])
+def test_compiled_semantic_losses_equal_eager(device, backend, targets):
+    sampled = targets == "sampled on the device"
+    semantics = _view_semantics(device) if sampled else FixedTargets(device=device)
+    clip_dim = 24 if sampled else 12
+    eager = step(make_model(device, clip_dim=clip_dim), semantics)
+    compiled_model = make_model(device, compile_backend=backend, clip_dim=clip_dim)
+    compiled = step(compiled_model, semantics)
+    functions = compiled_model._semantic_functions
+    assert all(f.compiled for f in functions)  # no fallback happened
+    assert [f.calls for f in functions] == ([0, 2] if sampled else [2, 0])
+    rtol, atol = (1e-5, 1e-6) if device == "cpu" else (1e-4, 1e-5)
+    _assert_same(compiled, eager, rtol, atol)
+
+
+def test_mask_slot_buckets_leave_the_instance_loss_unchanged():
+    from ilov3splat_ns.losses import instance_contrastive_loss
+
+    assert [compile_bucket(k) for k in (0, 1, 16, 17, 33, 64, 65, 200)] == [16, 16, 16, 32, 64, 64, 128, 256]
+    g = torch.Generator().manual_seed(0)
+    features = torch.randn(500, 8, generator=g, dtype=torch.float64, requires_grad=True)
+    ids = torch.randint(-1, 11, (500,), generator=g)
+    ids[ids == 4] = 7  # a mask id without pixels
+    for reduction in ("mean", "paper"):
+        exact = instance_contrastive_loss(features, ids, neg_weight=0.5, reduction=reduction, num_masks=11).total
+        padded = instance_contrastive_loss(features, ids, neg_weight=0.5, reduction=reduction, num_masks=16).total
+        torch.testing.assert_close(padded, exact, rtol=1e-12, atol=1e-12)
+        grads = [torch.autograd.grad(t, features)[0] for t in (exact, padded)]
+        torch.testing.assert_close(grads[1], grads[0], rtol=1e-12, atol=1e-12)
+
+
+def test_a_failing_compiler_falls_back_to_eager_with_one_warning():
+    def broken_backend(graph, example_inputs):
+        raise RuntimeError("no compiler here")
+
+    calls = []
+
+    def fn(x):
+        calls.append(1)
+        return (x * 2).sum()
+
+    compiled = CompiledFunction(fn, "default", backend=broken_backend, name="the test function")
+    x = torch.arange(4.0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert compiled(x) == 12.0
+        assert compiled(x) == 12.0
+    assert not compiled.compiled
+    assert sum("the test function" in str(w.message) for w in caught) == 1
+    with pytest.raises(ValueError):
+        CompiledFunction(fn, "fastest")
