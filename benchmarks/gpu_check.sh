@@ -10,10 +10,11 @@
 #     (reference / batched / Triton at 300k and 1M points), one joint step's time and peak memory at the authors'
 #     capacity, garden, then splatfacto / ilov3splat RGB / ilov3splat joint at ITERS in one lego run
 #     (for a short device budget)
-#   SPEED=1: the host-side work of the joint step (CUDA tests of the device-side targets, syncs and ms of the
-#     semantic part of a step), splatfacto vs ilov3splat joint at ITERS in one lego run, then clustering and query
-#     at 100k / 1M / 3M Gaussians (CLUSTER_SIZES; each size bounded by CLUSTER_TIMEOUT, default 100 s);
-#     SPEED_TESTS=0 skips the CUDA tests
+#   SPEED=1: issue 13's joint-step speed: CUDA tests (lattice render, compiled losses, device targets), the
+#     semantic part of a step eager vs compiled, one joint step at the authors' capacity, splatfacto vs the joint
+#     model before / now on lego at ITERS and at full resolution (FULL_ITERS), then clustering and query at
+#     100k / 1M / 3M Gaussians (CLUSTER_SIZES; each size bounded by CLUSTER_TIMEOUT, default 100 s);
+#     SPEED_PARTS="tests step lego full cluster" picks parts (all of them take two device calls)
 #   JOINT_TIMEOUT (default 420): seconds before the joint run is stopped; its logs and events still come back
 set -uo pipefail
 . .gpu/prelude.sh || exit 1
@@ -38,27 +39,62 @@ clustering_sizes() {  # clustering and query time at 100k, 1M, 3M Gaussians, one
     grep -E "^N=|stopped" "$OUT/clustering.log"
 }
 
+lego_compare() {  # lego_compare TAG ITERATIONS COMMON_ARGS: splatfacto, the joint model before the lattice render
+    # and the compiled losses ("before": stride 1, compile off) and the joint model's defaults, in one run each
+    local tag=$1 iters=$2 common=$3 joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0"
+    local before="$joint --pipeline.model.semantic-render-stride 1 --pipeline.model.semantic-compile off"
+    local methods="splatfacto ilov3splat:before ilov3splat:joint"
+    [ -n "${SKIP_BEFORE:-}" ] && methods="splatfacto ilov3splat:joint"
+    mkdir -p /tmp/speed
+    [ -f /tmp/speed/random_cache.log ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
+    timeout "${JOINT_TIMEOUT:-420}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$iters" \
+        --methods $methods --output-dir /tmp/bench_$tag \
+        --extra-args splatfacto="$common" ilov3splat:before="$common $before" ilov3splat:joint="$common $joint" \
+        --out /tmp/speed/$tag/lego.json > "$OUT/$tag.log" 2>&1; tail -6 "$OUT/$tag.log"
+    cp /tmp/speed/$tag/lego.json "$OUT/$tag.json" 2>/dev/null
+    # the per-method train logs' tails (compile warnings, errors) go into the same log: at most 8 files come back
+    for f in /tmp/speed/$tag/train_*.log; do
+        echo "--- $f" >> "$OUT/$tag.log"; grep -ih "compile\|warn" "$f" | head -8 >> "$OUT/$tag.log"
+        tail -12 "$f" >> "$OUT/$tag.log"
+    done
+}
+
 if [ -n "${SPEED:-}" ]; then
-    if [ "${SPEED_TESTS:-1}" != 0 ]; then
-        echo "== CUDA tests: device-side semantic targets"
-        timeout 90 python -m pytest -q -m gpu tests/test_view_tensors.py tests/test_visible_language.py \
+    # SPEED_PARTS picks parts, in this order (default all; ~15 min, so two calls of the device tool):
+    #   tests  CUDA tests of the lattice render, the compiled losses, the visible-only field, device targets
+    #   step   the semantic part of a step (eager vs compiled) and one joint step at the authors' capacity
+    #   lego   lego-400 at ITERS (default resolution schedule: 1/4 resolution for the first 3000 steps)
+    #   full   lego-400 at full resolution (--pipeline.model.num-downscales 0), FULL_ITERS (default 1000)
+    #   cluster  clustering and query at CLUSTER_SIZES
+    parts=" ${SPEED_PARTS:-tests step lego full cluster} "
+    python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
+    if [[ $parts == *" tests "* ]]; then
+        echo "== CUDA tests: lattice render, compiled losses, visible-only field, device-side targets"
+        timeout ${TESTS_TIMEOUT:-180} python -m pytest -q -m gpu tests/test_lattice_render.py \
+            tests/test_semantic_compile.py tests/test_visible_language.py tests/test_view_tensors.py \
             -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log"
     fi
-    echo "== semantic part of a joint step: numpy reads vs device sampling, host-GPU syncs"
-    timeout 90 python benchmarks/semantic_step_host.py --device cuda > "$OUT/semantic_step.log" 2>&1
-    tail -3 "$OUT/semantic_step.log"
-    echo "== lego: splatfacto vs ilov3splat joint (random cache of realistic size)"
-    # the per-method train/eval logs stay in /tmp/speed: the device tool returns at most 8 files
-    mkdir -p /tmp/speed; python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
-    tail -1 /tmp/speed/random_cache.log
-    timeout "${JOINT_TIMEOUT:-420}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$ITERS" \
-        --methods splatfacto ilov3splat:joint --output-dir /tmp/bench_speed \
-        --extra-args ilov3splat:joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0" \
-        --out /tmp/speed/lego_speed.json > "$OUT/lego_speed.log" 2>&1; tail -6 "$OUT/lego_speed.log"
-    cp /tmp/speed/lego_speed.json "$OUT/" 2>/dev/null
-    for f in /tmp/speed/train_*.log; do echo "--- $f" >> "$OUT/lego_speed.log"; tail -25 "$f" >> "$OUT/lego_speed.log"; done
-    echo "== clustering and query"
-    clustering_sizes
+    if [[ $parts == *" step "* ]]; then
+        echo "== semantic part of a joint step: numpy reads, device sampling, compiled"
+        timeout ${STEP_TIMEOUT:-150} python benchmarks/semantic_step_host.py --device cuda > "$OUT/step.log" 2>&1
+        tail -4 "$OUT/step.log"
+        echo "== one joint step at the authors' capacity (300k Gaussians, 1000x750): fused, lattice, compiled"
+        echo "== joint step" >> "$OUT/step.log"
+        timeout ${JOINT_STEP_TIMEOUT:-120} python benchmarks/joint_step_memory.py --gaussians 300000 --profile \
+            >> "$OUT/step.log" 2>&1; grep -A7 "^| 300000" "$OUT/step.log"
+    fi
+    if [[ $parts == *" lego "* ]]; then
+        echo "== lego, $ITERS iterations: splatfacto vs ilov3splat joint, before and now (random cache of realistic size)"
+        lego_compare lego "$ITERS" ""
+    fi
+    if [[ $parts == *" full "* ]]; then
+        echo "== lego at full resolution, ${FULL_ITERS:-1000} iterations"
+        lego_compare full "${FULL_ITERS:-1000}" "--pipeline.model.num-downscales 0"
+    fi
+    if [[ $parts == *" cluster "* ]]; then
+        echo "== clustering and query"
+        clustering_sizes
+    fi
     exit 0
 fi
 

@@ -7,7 +7,10 @@ random, some outside the view (the visible fraction is printed), 1000x750 pixels
 
     python benchmarks/joint_step_memory.py --gaussians 300000
 
-Prints a table (ms per step, peak MB of the whole step including tables, gradients and Gaussians).
+Variants: the fused full-resolution render of RGB and features (before), the semantic channels on a pixel lattice
+(`kernels/lattice.py`), with the losses compiled (`kernels/compiled.py`), and with the language field at every
+Gaussian (no visible-set sync). Prints a table (ms per step, host ms until the step is queued, peak MB of the whole
+step including tables, gradients and Gaussians).
 """
 
 import argparse
@@ -16,9 +19,13 @@ import time
 
 import torch
 
+from ilov3splat_ns.data.targets import SampledTargets
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
+from ilov3splat_ns.ilov3splat_model import _sampled_semantic_terms, _semantic_terms, semantic_losses_at_pixels
 from ilov3splat_ns.kernels.backend import rasterize, visible_gaussians
+from ilov3splat_ns.kernels.compiled import CompiledFunction
+from ilov3splat_ns.kernels.lattice import auto_stride, random_lattice
 
 WIDTH, HEIGHT, PIXELS = 1000, 750, 4096
 WEIGHTS = SemanticLossWeights(language=0.1, instance=1.0, dino=0.1, huber_delta=1.25, margin=1.0, neg_weight=1.0,
@@ -66,21 +73,51 @@ def targets(device: torch.device) -> tuple:
     return _TARGETS[device]
 
 
-def step(p: dict, heads, aabb, variant: str, viewmat, K) -> None:
+class FixedTargets:
+    """The benchmark's targets in the data manager's shape: `sample` returns them whatever the pixels."""
+
+    num_masks = 30
+
+    def __init__(self, device: torch.device):
+        _, clip, valid, masks, dino_target, _ = targets(device)
+        self.targets = SampledTargets(clip, valid, masks, dino_target)
+
+    def sample(self, pixel_uv, scale=None):
+        return self.targets
+
+
+def step(p: dict, heads, aabb, variant: str, viewmat, K, functions=None) -> None:
     scales, opacities = torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"])
     colors = p["rgb"]
-    if heads is not None:
+    visible_only = "all" not in variant
+    lattice = None
+    if heads is not None and "lattice" in variant:
+        lattice = random_lattice(HEIGHT, WIDTH, auto_stride(HEIGHT, WIDTH, PIXELS))
+    if heads is not None and lattice is None:
         visible = None
-        if variant.startswith("visible"):
+        if visible_only:
             visible = visible_gaussians(p["means"], p["quats"], scales, viewmat, K, WIDTH, HEIGHT)
         colors = torch.cat([colors, heads.gaussian_features(p["means"], p["instance"], p["dino"], aabb, visible)], -1)
     render, _, _ = rasterize(p["means"], p["quats"], scales, opacities, colors, viewmat, K, WIDTH, HEIGHT,
                              packed=False, backend="auto")  # fmt: skip
     loss = render[..., :3].square().mean()
     if heads is not None:
-        pixels, clip, valid, masks, dino_target, scale = targets(render.device)
-        features = render[0].reshape(-1, render.shape[-1])[pixels, 3:]
-        losses = heads.losses(features, clip, valid, masks, dino_target, scale, WEIGHTS, instance_factor=1.0)
+        if lattice is None:
+            feature_map, h, w = render[0, ..., 3:], HEIGHT, WIDTH
+        else:
+            K_l, eps2d, h, w = lattice.intrinsics(K), lattice.eps2d(), lattice.lattice_height, lattice.lattice_width
+            visible = visible_gaussians(p["means"], p["quats"], scales, viewmat, K_l, w, h, eps2d=eps2d)
+            features = heads.gaussian_features(p["means"], p["instance"], p["dino"], aabb,
+                                               visible if visible_only else None)  # fmt: skip
+            feature_map = rasterize(p["means"], p["quats"], scales, opacities, features, viewmat, K_l, w, h,
+                                    eps2d=eps2d, packed=False, backend="auto")[0][0]  # fmt: skip
+        pixels = torch.randint(h * w, (PIXELS,), device=render.device) if 8 * PIXELS <= h * w else (
+            torch.randperm(h * w, device=render.device)[:PIXELS])  # fmt: skip
+        map_rows, map_cols = pixels // w, pixels % w
+        rows, cols = (map_rows, map_cols) if lattice is None else lattice.image_pixels(map_rows, map_cols)
+        scale = targets(render.device)[-1]
+        losses = semantic_losses_at_pixels(heads, WEIGHTS, functions, feature_map[map_rows, map_cols], rows, cols,
+                                           HEIGHT, WIDTH, scale, FixedTargets(render.device), 1.0)  # fmt: skip
         loss = loss + sum(losses.values())
     loss.backward()
 
@@ -90,8 +127,10 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def measure(n: int, variant: str, implementation: str, repeats: int, device: torch.device) -> tuple[float, float]:
-    """(median ms per step, peak MB or nan off CUDA) of one variant."""
+def measure(
+    n: int, variant: str, implementation: str, repeats: int, device: torch.device
+) -> tuple[float, float, float]:
+    """(median ms per step, peak MB or nan off CUDA, median host ms until the step is queued) of one variant."""
     if device.type == "cuda":
         torch.cuda.empty_cache()
     p = scene(n, device)
@@ -104,7 +143,9 @@ def measure(n: int, variant: str, implementation: str, repeats: int, device: tor
                               decoder_hidden_dim=256, decoder_hidden_layers=3).to(device)  # fmt: skip
     aabb = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
     viewmat, K = camera(device)
-    times = []
+    mode = "default" if "compiled" in variant else None
+    functions = (CompiledFunction(_semantic_terms, mode), CompiledFunction(_sampled_semantic_terms, mode))
+    times, host_times = [], []
     for i in range(repeats + 2):
         for t in p.values():
             t.grad = None
@@ -114,16 +155,18 @@ def measure(n: int, variant: str, implementation: str, repeats: int, device: tor
         if i == 2 and device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
         start = time.perf_counter()
-        step(p, heads, aabb, variant, viewmat, K)
+        step(p, heads, aabb, variant, viewmat, K, functions)
+        queued = time.perf_counter()
         _sync(device)
         if i >= 2:  # two warm-up steps: Triton compiles, gradients get allocated
             times.append(time.perf_counter() - start)
+            host_times.append(queued - start)
     peak = torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else float("nan")
     if variant == "rgb" and n > 0:
         vis = visible_gaussians(p["means"], p["quats"], torch.exp(p["log_scales"]), viewmat, K, WIDTH, HEIGHT)
         print(f"visible Gaussians: {int(vis.sum())} of {n} ({vis.float().mean():.0%})")
     del p, heads
-    return 1000 * sorted(times)[len(times) // 2], peak
+    return 1000 * sorted(times)[len(times) // 2], peak, 1000 * sorted(host_times)[len(host_times) // 2]
 
 
 def main() -> None:
@@ -133,6 +176,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed steps (median reported)")
     parser.add_argument("--device", default="cuda", help="cuda (gsplat), or cpu for a smoke test (reference)")
     parser.add_argument("--profile", action="store_true", help="profile the default joint step (CUDA)")
+    parser.add_argument("--profile-variant", default="visible+lattice+compiled", help="variant --profile profiles")
+    parser.add_argument("--all-variants", action="store_true", help="also the torch grid and recompute variants")
     parser.add_argument("--size", type=int, nargs=2, default=[WIDTH, HEIGHT], help="image width and height")
     args = parser.parse_args()
     WIDTH, HEIGHT = args.size
@@ -142,24 +187,31 @@ def main() -> None:
     # (label, variant, hash-grid implementation)
     rows = [
         ("RGB only (splatfacto's render)", "rgb", "auto"),
-        ("joint, torch grid, all Gaussians, activations kept", "all", "torch"),
-        ("joint, Triton grid, all Gaussians, activations kept", "all", "triton"),
-        ("joint, Triton grid, visible only, activations kept (default)", "visible", "triton"),
-        ("joint, Triton grid, visible only, recompute", "visible+recompute", "triton"),
+        ("joint, Triton grid, visible only, fused full-res render (before the lattice)", "visible", "triton"),
+        ("joint, lattice render", "visible+lattice", "triton"),
+        ("joint, lattice render, compiled losses (default)", "visible+lattice+compiled", "triton"),
+        ("joint, lattice render, compiled losses, field at all Gaussians (no sync)", "all+lattice+compiled", "triton"),
     ]
+    if args.all_variants:
+        rows += [
+            ("joint, torch grid, all Gaussians, fused", "all", "torch"),
+            ("joint, Triton grid, all Gaussians, fused", "all", "triton"),
+            ("joint, Triton grid, visible only, recompute, fused", "visible+recompute", "triton"),
+        ]
     if device.type != "cuda":  # the interpreter is far too slow for a smoke test; the reference takes its place
         rows = [(label.replace("Triton", "reference"), v, "reference" if i == "triton" else i) for label, v, i in rows]
+    print(f"lattice stride {auto_stride(HEIGHT, WIDTH, PIXELS)} for {PIXELS} pixels of {WIDTH}x{HEIGHT}")
     for n in args.gaussians:
-        print(f"\n| {n} Gaussians | ms / step | peak MB |\n| --- | --- | --- |")
+        print(f"\n| {n} Gaussians | ms / step | host ms / step | peak MB |\n| --- | --- | --- | --- |")
         for label, variant, impl in rows:
-            ms, peak = measure(n, variant, impl, args.repeats, device)
-            print(f"| {label} | {ms:.2f} | {peak:.0f} |", flush=True)
+            ms, peak, host = measure(n, variant, impl, args.repeats, device)
+            print(f"| {label} | {ms:.2f} | {host:.2f} | {peak:.0f} |", flush=True)
     if args.profile and device.type == "cuda":
         # where the default joint step's GPU time goes
         from torch.profiler import ProfilerActivity, profile
 
         with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
-            measure(args.gaussians[0], "visible", "triton", 2, device)
+            measure(args.gaussians[0], args.profile_variant, "triton", 2, device)
         print(prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=60))
 
 
