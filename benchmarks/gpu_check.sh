@@ -60,41 +60,38 @@ lego_compare() {  # lego_compare TAG ITERATIONS COMMON_ARGS: splatfacto, the joi
 }
 
 if [ -n "${SPEED:-}" ]; then
-    # SPEED_PARTS picks parts, in this order (default all; ~15 min, so two calls of the device tool):
+    # SPEED_PARTS picks parts and their order (default all, ~15 min: two calls of the device tool):
     #   tests  CUDA tests of the lattice render, the compiled losses, the visible-only field, device targets
     #   step   the semantic part of a step (eager vs compiled) and one joint step at the authors' capacity
     #   lego   lego-400 at ITERS (default resolution schedule: 1/4 resolution for the first 3000 steps)
     #   full   lego-400 at full resolution (--pipeline.model.num-downscales 0), FULL_ITERS (default 1000)
     #   cluster  clustering and query at CLUSTER_SIZES
-    parts=" ${SPEED_PARTS:-tests step lego full cluster} "
     python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
-    if [[ $parts == *" tests "* ]]; then
+    for part in ${SPEED_PARTS:-tests step lego full cluster}; do case $part in
+    tests)
         echo "== CUDA tests: lattice render, compiled losses, visible-only field, device-side targets"
         timeout ${TESTS_TIMEOUT:-180} python -m pytest -q -m gpu tests/test_lattice_render.py \
             tests/test_semantic_compile.py tests/test_visible_language.py tests/test_view_tensors.py \
-            -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log"
-    fi
-    if [[ $parts == *" step "* ]]; then
+            -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
+    step)
         echo "== semantic part of a joint step: numpy reads, device sampling, compiled"
         timeout ${STEP_TIMEOUT:-150} python benchmarks/semantic_step_host.py --device cuda > "$OUT/step.log" 2>&1
         tail -4 "$OUT/step.log"
         echo "== one joint step at the authors' capacity (300k Gaussians, 1000x750): fused, lattice, compiled"
         echo "== joint step" >> "$OUT/step.log"
         timeout ${JOINT_STEP_TIMEOUT:-120} python benchmarks/joint_step_memory.py --gaussians 300000 --profile \
-            >> "$OUT/step.log" 2>&1; grep -A7 "^| 300000" "$OUT/step.log"
-    fi
-    if [[ $parts == *" lego "* ]]; then
+            >> "$OUT/step.log" 2>&1; grep -A7 "^| 300000" "$OUT/step.log" ;;
+    lego)
         echo "== lego, $ITERS iterations: splatfacto vs ilov3splat joint, before and now (random cache of realistic size)"
-        lego_compare lego "$ITERS" ""
-    fi
-    if [[ $parts == *" full "* ]]; then
+        lego_compare lego "$ITERS" "" ;;
+    full)
         echo "== lego at full resolution, ${FULL_ITERS:-1000} iterations"
-        lego_compare full "${FULL_ITERS:-1000}" "--pipeline.model.num-downscales 0"
-    fi
-    if [[ $parts == *" cluster "* ]]; then
+        lego_compare full "${FULL_ITERS:-1000}" "--pipeline.model.num-downscales 0" ;;
+    cluster)
         echo "== clustering and query"
-        clustering_sizes
-    fi
+        clustering_sizes ;;
+    *) echo "unknown SPEED_PARTS entry: $part" ;;
+    esac; done
     exit 0
 fi
 
