@@ -154,3 +154,18 @@ def test_recompute_gives_the_same_codes_and_gradients(contract):
     assert results[0][1].abs().max() > 0
     for got, expected in zip(results[1], results[0]):
         torch.testing.assert_close(got, expected, rtol=0, atol=0)
+
+
+def test_the_scene_box_is_checked_and_moved_once_per_box():
+    field = LanguageField(small_language_field())
+    means = torch.rand(20, 3) * 2 - 1
+    box = torch.tensor([[-1.0, -1, -1], [1, 1, 1]])
+    first = field(means, box)
+    cached = field._aabb_cache[1]
+    torch.testing.assert_close(field(means, box.clone()), first, rtol=0, atol=0)
+    assert field._aabb_cache[1] is cached  # same values: no new copy
+    box2 = torch.tensor([[-2.0, -1, -1], [1, 1, 1]])
+    assert not torch.equal(field(means, box2), first)
+    assert field._aabb_cache[1] is not cached
+    with pytest.raises(Exception, match="aabb max must exceed min"):
+        field(means, torch.tensor([[1.0, -1, -1], [1, 1, 1]]))

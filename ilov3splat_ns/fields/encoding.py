@@ -61,7 +61,18 @@ class MultiGridEncoding(nn.Module):
         return torch.cat([grid(x) for grid in self.grids], dim=-1)
 
 
-def contract_to_unit_cube(positions: Tensor, aabb: Tensor, contract: bool = False) -> Tensor:
+def check_aabb(aabb: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
+    """`aabb` as a [2, 3] tensor of `dtype`, checked (min < max on every axis) where it lives: on the CPU (nerfstudio's
+    SceneBox stays there) the check costs no GPU sync."""
+    aabb = torch.as_tensor(aabb, dtype=dtype)
+    if aabb.shape != (2, 3):
+        raise HashGridConfigError(f"aabb must be [2, 3] (min, max), got {tuple(aabb.shape)}.")
+    if not bool((aabb[1] > aabb[0]).all()):
+        raise HashGridConfigError(f"aabb max must exceed min on every axis, got {aabb.tolist()}; check the scene box.")
+    return aabb
+
+
+def contract_to_unit_cube(positions: Tensor, aabb: Tensor, contract: bool = False, checked: bool = False) -> Tensor:
     """Maps world positions into the hash grid's domain [0, 1]^3.
 
     Without contraction the scene box maps linearly onto [0, 1]^3 and points outside are clamped to its faces
@@ -74,18 +85,17 @@ def contract_to_unit_cube(positions: Tensor, aabb: Tensor, contract: bool = Fals
         positions: [..., 3] world positions.
         aabb: [2, 3] box (min corner, max corner), as nerfstudio's ``SceneBox.aabb``.
         contract: apply the L∞ scene contraction instead of clamping.
+        checked: `aabb` already passed `check_aabb` (and is on the positions' device): skip the check, which on a
+            GPU tensor would make the host wait for the GPU.
 
     Returns:
         [..., 3] positions in [0, 1].
     """
     # Checked where the box lives (nerfstudio's SceneBox stays on the CPU), then moved: checking after the move
     # would make every training step wait for the GPU.
-    aabb = torch.as_tensor(aabb, dtype=positions.dtype)
-    if aabb.shape != (2, 3):
-        raise HashGridConfigError(f"aabb must be [2, 3] (min, max), got {tuple(aabb.shape)}.")
-    if not bool((aabb[1] > aabb[0]).all()):
-        raise HashGridConfigError(f"aabb max must exceed min on every axis, got {aabb.tolist()}; check the scene box.")
-    aabb = aabb.to(positions.device)
+    if not checked:
+        aabb = check_aabb(aabb, positions.dtype)
+    aabb = aabb.to(positions.device, positions.dtype)
     extent = aabb[1] - aabb[0]
     if not contract:
         unit = (positions - aabb[0]) / extent

@@ -14,7 +14,7 @@ from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from ilov3splat_ns.fields.encoding import MultiGridConfig, MultiGridEncoding, contract_to_unit_cube
+from ilov3splat_ns.fields.encoding import MultiGridConfig, MultiGridEncoding, check_aabb, contract_to_unit_cube
 from ilov3splat_ns.fields.mlp import make_mlp
 
 
@@ -60,11 +60,25 @@ class LanguageField(nn.Module):
 
     def forward(self, means: Tensor, aabb: Tensor) -> Tensor:
         """[N, 3] world-space means, [2, 3] scene box → [N, code_dim] codes."""
-        unit = contract_to_unit_cube(means, aabb, contract=self.config.contract)
+        unit = contract_to_unit_cube(means, self._device_aabb(aabb, means), contract=self.config.contract, checked=True)
         if self.config.recompute and torch.is_grad_enabled():
             # only `unit` [N, 3] is kept; the hash-grid kernels recompute their corners in the backward anyway
             return checkpoint(self._codes, unit, use_reentrant=False, preserve_rng_state=False)
         return self._codes(unit)
+
+    def _device_aabb(self, aabb: Tensor, means: Tensor) -> Tensor:
+        """The box checked and on the means' device, copied there once per box: a copy from pageable host memory at
+        every step would make the host wait for the GPU each time (the scene box is fixed during training)."""
+        aabb = torch.as_tensor(aabb)
+        # a host box is keyed by its values (reading 6 host floats costs nothing), a device one by its storage
+        values = tuple(aabb.flatten().tolist()) if aabb.device.type == "cpu" else (aabb.data_ptr(), aabb._version)
+        key = (aabb.device, tuple(aabb.shape), values, means.device, means.dtype)
+        cached = getattr(self, "_aabb_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        checked = check_aabb(aabb, means.dtype).to(means.device)
+        self._aabb_cache = (key, checked)
+        return checked
 
     def _codes(self, unit: Tensor) -> Tensor:
         return self.to_code(self.encoding(unit))
