@@ -43,11 +43,10 @@ lego_compare() {  # lego_compare TAG ITERATIONS COMMON_ARGS: splatfacto, the joi
     # and the compiled losses ("before": stride 1, compile off) and the joint model's defaults, in one run each
     local tag=$1 iters=$2 common=$3 joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0"
     local before="$joint --pipeline.model.semantic-render-stride 1 --pipeline.model.semantic-compile off"
-    local methods="splatfacto ilov3splat:before ilov3splat:joint"
-    [ -n "${SKIP_BEFORE:-}" ] && methods="splatfacto ilov3splat:joint"
+    local methods=${4:-"splatfacto ilov3splat:before ilov3splat:joint"}
     mkdir -p /tmp/speed
     [ -f /tmp/speed/random_cache.log ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
-    timeout "${JOINT_TIMEOUT:-420}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$iters" \
+    timeout "${5:-${JOINT_TIMEOUT:-420}}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$iters" \
         --methods $methods --output-dir /tmp/bench_$tag \
         --extra-args splatfacto="$common" ilov3splat:before="$common $before" ilov3splat:joint="$common $joint" \
         --out /tmp/speed/$tag/lego.json > "$OUT/$tag.log" 2>&1; tail -6 "$OUT/$tag.log"
@@ -74,9 +73,11 @@ if [ -n "${SPEED:-}" ]; then
             tests/test_semantic_compile.py tests/test_visible_language.py tests/test_view_tensors.py \
             -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
     step)
-        echo "== semantic part of a joint step: numpy reads, device sampling, compiled"
-        timeout ${STEP_TIMEOUT:-150} python benchmarks/semantic_step_host.py --device cuda > "$OUT/step.log" 2>&1
-        tail -4 "$OUT/step.log"
+        if [ "${STEP_HOST:-1}" != 0 ]; then
+            echo "== semantic part of a joint step: numpy reads, device sampling, compiled"
+            timeout ${STEP_TIMEOUT:-150} python benchmarks/semantic_step_host.py --device cuda > "$OUT/step.log" 2>&1
+            tail -4 "$OUT/step.log"
+        fi
         echo "== one joint step at the authors' capacity (300k Gaussians, 1000x750): fused, lattice, compiled"
         echo "== joint step" >> "$OUT/step.log"
         timeout ${JOINT_STEP_TIMEOUT:-120} python benchmarks/joint_step_memory.py --gaussians 300000 --profile \
@@ -86,7 +87,8 @@ if [ -n "${SPEED:-}" ]; then
         lego_compare lego "$ITERS" "" ;;
     full)
         echo "== lego at full resolution, ${FULL_ITERS:-1000} iterations"
-        lego_compare full "${FULL_ITERS:-1000}" "--pipeline.model.num-downscales 0" ;;
+        lego_compare full "${FULL_ITERS:-1000}" "--pipeline.model.num-downscales 0" "${FULL_METHODS:-}" \
+            "${FULL_TIMEOUT:-${JOINT_TIMEOUT:-420}}" ;;
     cluster)
         echo "== clustering and query"
         clustering_sizes ;;

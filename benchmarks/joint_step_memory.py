@@ -25,7 +25,7 @@ from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeigh
 from ilov3splat_ns.ilov3splat_model import _sampled_semantic_terms, _semantic_terms, semantic_losses_at_pixels
 from ilov3splat_ns.kernels.backend import rasterize, visible_gaussians
 from ilov3splat_ns.kernels.compiled import CompiledFunction
-from ilov3splat_ns.kernels.lattice import auto_stride, random_lattice
+from ilov3splat_ns.kernels.lattice import LATTICE_TILE_SIZE, auto_stride, random_lattice
 
 WIDTH, HEIGHT, PIXELS = 1000, 750, 4096
 WEIGHTS = SemanticLossWeights(language=0.1, instance=1.0, dino=0.1, huber_delta=1.25, margin=1.0, neg_weight=1.0,
@@ -92,7 +92,9 @@ def step(p: dict, heads, aabb, variant: str, viewmat, K, functions=None) -> None
     visible_only = "all" not in variant
     lattice = None
     if heads is not None and "lattice" in variant:
-        lattice = random_lattice(HEIGHT, WIDTH, auto_stride(HEIGHT, WIDTH, PIXELS))
+        min_pixels = 0 if "tile16" in variant else None  # the stride of the first measurement, 16x16 tiles
+        stride = auto_stride(HEIGHT, WIDTH, PIXELS) if min_pixels is None else auto_stride(HEIGHT, WIDTH, PIXELS, 0)
+        lattice = random_lattice(HEIGHT, WIDTH, stride)
     if heads is not None and lattice is None:
         visible = None
         if visible_only:
@@ -110,7 +112,8 @@ def step(p: dict, heads, aabb, variant: str, viewmat, K, functions=None) -> None
             features = heads.gaussian_features(p["means"], p["instance"], p["dino"], aabb,
                                                visible if visible_only else None)  # fmt: skip
             feature_map = rasterize(p["means"], p["quats"], scales, opacities, features, viewmat, K_l, w, h,
-                                    eps2d=eps2d, packed=False, backend="auto")[0][0]  # fmt: skip
+                                    eps2d=eps2d, packed=False, tile_size=16 if "tile16" in variant else LATTICE_TILE_SIZE,
+                                    backend="auto")[0][0]  # fmt: skip
         pixels = torch.randint(h * w, (PIXELS,), device=render.device) if 8 * PIXELS <= h * w else (
             torch.randperm(h * w, device=render.device)[:PIXELS])  # fmt: skip
         map_rows, map_cols = pixels // w, pixels % w
@@ -189,6 +192,7 @@ def main() -> None:
         ("RGB only (splatfacto's render)", "rgb", "auto"),
         ("joint, Triton grid, visible only, fused full-res render (before the lattice)", "visible", "triton"),
         ("joint, lattice render", "visible+lattice", "triton"),
+        ("joint, lattice render, 16x16 tiles", "visible+lattice+tile16", "triton"),
         ("joint, lattice render, compiled losses (default)", "visible+lattice+compiled", "triton"),
         ("joint, lattice render, compiled losses, field at all Gaussians (no sync)", "all+lattice+compiled", "triton"),
     ]

@@ -24,7 +24,7 @@ from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeigh
 from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics, visible_gaussians
 from ilov3splat_ns.kernels.compiled import CompiledFunction
-from ilov3splat_ns.kernels.lattice import PixelLattice, auto_stride, random_lattice
+from ilov3splat_ns.kernels.lattice import LATTICE_TILE_SIZE, PixelLattice, auto_stride, random_lattice
 from ilov3splat_ns.losses import SemanticLossSchedule
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
 from ilov3splat_ns.utils.progress import progress_callbacks
@@ -117,7 +117,8 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     """Render the semantic channels only on a lattice of every s-th pixel (a random offset per step) and sample the
     `semantic_pixels` there: one small rasterisation of exactly the image's values at those pixels
     (`kernels/lattice.py`) next to splatfacto's own RGB render. 0 = auto, the largest s whose lattice still holds
-    `semantic_pixels` pixels (lego-400 with 4096 pixels: 6); 1 = every pixel, RGB and features in one fused
+    `semantic_pixels` pixels and at least 16384 (so that the GPU has enough tiles to work on): lego-400 at full
+    resolution 3, 1000x750 6, views under 2x16384 pixels 1; 1 = every pixel, RGB and features in one fused
     rasterisation (before this option)."""
     semantic_compile: Literal["auto", "off", "default", "reduce-overhead"] = "auto"
     """torch.compile the per-pixel decoders and semantic losses (forward and backward) into a few fused kernels:
@@ -565,7 +566,7 @@ class Ilov3SplatModel(SplatfactoModel):
             opacities=torch.sigmoid(params["opacities"]).squeeze(-1), colors=features, viewmats=viewmat,
             Ks=K_lattice, width=w_l, height=h_l, packed=False, near_plane=0.01, far_plane=1e10, eps2d=eps2d,
             render_mode="RGB", sparse_grad=False, absgrad=False, rasterize_mode=self.config.rasterize_mode,
-            backend=backend,
+            tile_size=LATTICE_TILE_SIZE, backend=backend,
         )  # fmt: skip
         return render[0]
 

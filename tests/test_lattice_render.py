@@ -29,14 +29,16 @@ def test_lattice_geometry():
     rows, cols = lattice.image_pixels(torch.tensor([0, 2]), torch.tensor([0, 3]))
     assert rows.tolist() == [2, 8] and cols.tolist() == [1, 10]
     for height, width, pixels in [(400, 400, 4096), (750, 1000, 4096), (84, 112, 2048), (30, 40, 200), (7, 10, 50)]:
-        s = auto_stride(height, width, pixels)
+        s = auto_stride(height, width, pixels, min_pixels=0)
         assert (height // s) * (width // s) >= pixels or s == 1
         assert ((height // (s + 1)) * (width // (s + 1)) < pixels) or s == 1
         for offset_y in range(s):
             for offset_x in range(s):
                 grid = PixelLattice(s, offset_y, offset_x, height, width)
                 assert grid.lattice_height * grid.lattice_width >= min(pixels, height * width)
-    assert auto_stride(400, 400, 4096) == 6 and auto_stride(84, 112, 2048) == 2 and auto_stride(30, 40, 4096) == 1
+    assert auto_stride(400, 400, 4096, min_pixels=0) == 6 and auto_stride(84, 112, 2048, min_pixels=0) == 2
+    assert auto_stride(30, 40, 4096) == 1 and auto_stride(84, 112, 2048) == 1  # the 16384-pixel floor
+    assert auto_stride(400, 400, 4096) == 3 and auto_stride(750, 1000, 4096) == 6
     generator = torch.Generator().manual_seed(0)
     offsets = {random_lattice(20, 20, 4, generator)[1:3] for _ in range(200)}
     assert offsets == {(y, x) for y in range(4) for x in range(4)}
@@ -63,10 +65,11 @@ def _camera(device: str, width: int, height: int):
     return viewmat[None], K[None]
 
 
-def _render_and_grads(p, viewmat, K, width, height, eps2d, mode, color_weights, alpha_weights):
+def _render_and_grads(p, viewmat, K, width, height, eps2d, mode, color_weights, alpha_weights, tile_size=16):
     """Render, alpha, and the gradients of sum(color_weights · render) + sum(alpha_weights · alpha)."""
     render, alpha, _ = rasterize(p["means"], p["quats"], p["scales"], p["opacities"], p["colors"], viewmat, K, width,
-                                 height, eps2d=eps2d, packed=False, rasterize_mode=mode, backend="auto")  # fmt: skip
+                                 height, eps2d=eps2d, packed=False, rasterize_mode=mode, tile_size=tile_size,
+                                 backend="auto")  # fmt: skip
     render, alpha = render[0], alpha[0]
     loss = (color_weights * render).sum() + (alpha_weights * alpha).sum()
     grads = torch.autograd.grad(loss, list(p.values()))
@@ -75,8 +78,8 @@ def _render_and_grads(p, viewmat, K, width, height, eps2d, mode, color_weights, 
 
 @pytest.mark.parametrize("device", ["cpu", CUDA])
 @pytest.mark.parametrize("mode", ["classic", "antialiased"])
-@pytest.mark.parametrize("stride,offset_y,offset_x", [(2, 0, 1), (3, 2, 0), (5, 4, 3)])
-def test_lattice_render_equals_the_full_render_at_its_pixels(device, mode, stride, offset_y, offset_x):
+@pytest.mark.parametrize("stride,offset_y,offset_x,tile_size", [(2, 0, 1, 16), (3, 2, 0, 8), (5, 4, 3, 8)])
+def test_lattice_render_equals_the_full_render_at_its_pixels(device, mode, stride, offset_y, offset_x, tile_size):
     width, height = 53, 41  # not multiples of the strides
     p = _gaussians(device)
     viewmat, K = _camera(device, width, height)
@@ -96,7 +99,7 @@ def test_lattice_render_equals_the_full_render_at_its_pixels(device, mode, strid
         p, viewmat, K, width, height, 0.3, mode, full_color_weights, full_alpha_weights
     )  # fmt: skip
     sub, sub_alpha, sub_grads = _render_and_grads(
-        p, viewmat, lattice.intrinsics(K), w_l, h_l, lattice.eps2d(0.3), mode, color_weights, alpha_weights
+        p, viewmat, lattice.intrinsics(K), w_l, h_l, lattice.eps2d(0.3), mode, color_weights, alpha_weights, tile_size
     )  # fmt: skip
     tol = dict(rtol=1e-5, atol=1e-6) if device == "cpu" else dict(rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(sub, full[rows, cols], **tol)

@@ -29,7 +29,7 @@ from ilov3splat_ns.kernels.hash_grid import HashGridConfig
 CUDA_MARKS = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
 
 
-def make_model(device: str, compile_backend=None, stride: int = 0, clip_dim: int = 24):
+def make_model(device: str, compile_backend=None, stride: int = 2, clip_dim: int = 24):
     """A small joint model whose heads fit `make_view` (24-d CLIP, 5-d DINO) or `FixedTargets` (clip_dim 12);
     compiled with `compile_backend`."""
     grid = HashGridConfig(

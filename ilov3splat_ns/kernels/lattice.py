@@ -75,13 +75,25 @@ class PixelLattice(NamedTuple):
         return eps2d / float(self.stride) ** 2
 
 
-def auto_stride(height: int, width: int, pixels: int) -> int:
-    """The largest stride whose lattice still holds `pixels` pixels at any offset (floor(H/s)·floor(W/s) ≥ pixels);
-    1 when even every second pixel would be too few."""
-    if pixels <= 0 or height * width <= pixels:
+LATTICE_TILE_SIZE = 8
+"""Tile side of the lattice render. gsplat's cost is per (Gaussian, tile) pair times the tile's pixels, and on the
+lattice nearly every Gaussian covers a pixel or two, so it meets about one tile whatever the tile size: 8×8 tiles
+(gsplat's smallest with whole warps) cost a quarter of 16×16 ones per pair."""
+
+MIN_LATTICE_PIXELS = 256 * LATTICE_TILE_SIZE**2
+"""Fewest pixels of an automatic lattice (256 tiles): with fewer tiles than the GPU has room for thread blocks, each
+block walks through thousands of Gaussians alone (measured on an H100: a 77×58 lattice of 16×16 tiles was as slow
+as the full 1000×750 render)."""
+
+
+def auto_stride(height: int, width: int, pixels: int, min_pixels: int = MIN_LATTICE_PIXELS) -> int:
+    """The largest stride whose lattice holds at least max(`pixels`, `min_pixels`) pixels at any offset
+    (floor(H/s)·floor(W/s)); 1 when even every second pixel would be too few."""
+    needed = max(pixels, min_pixels)
+    if needed <= 0 or height * width <= needed:
         return 1
-    stride = max(int(math.sqrt(height * width / pixels)), 1)
-    while stride > 1 and (height // stride) * (width // stride) < pixels:
+    stride = max(int(math.sqrt(height * width / needed)), 1)
+    while stride > 1 and (height // stride) * (width // stride) < needed:
         stride -= 1
     return stride
 
