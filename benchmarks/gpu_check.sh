@@ -84,7 +84,7 @@ if [ -n "${SPEED:-}" ]; then
             >> "$OUT/step.log" 2>&1; grep -A7 "^| 300000" "$OUT/step.log" ;;
     lego)
         echo "== lego, $ITERS iterations: splatfacto vs ilov3splat joint, before and now (random cache of realistic size)"
-        lego_compare lego "$ITERS" "" ;;
+        lego_compare lego "$ITERS" "" "${LEGO_METHODS:-}" ;;
     full)
         echo "== lego at full resolution, ${FULL_ITERS:-1000} iterations"
         lego_compare full "${FULL_ITERS:-1000}" "--pipeline.model.num-downscales 0" "${FULL_METHODS:-}" \
