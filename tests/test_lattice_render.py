@@ -151,18 +151,16 @@ def make_model(device: str, stride: int):
     torch.manual_seed(1)
     model = config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4,
                          seed_points=(points, colors))  # fmt: skip
+    with torch.no_grad():  # on the CPU, before the move: the same values on every device
+        g = torch.Generator().manual_seed(2)
+        model.gauss_params["features_rest"].normal_(0, 0.2, generator=g)
+        model.gauss_params["scales"].add_(0.4 * torch.randn(model.gauss_params["scales"].shape, generator=g))
     model = model.to(device)
     model.semantic_supervision = True
     model.train()
     model.step = 6000
     model.optimizers = {}
     model.strategy.step_pre_backward = lambda *args, **kwargs: None
-    with torch.no_grad():
-        g = torch.Generator().manual_seed(2)
-        model.gauss_params["features_rest"].normal_(0, 0.2, generator=g)
-        model.gauss_params["scales"].add_(
-            0.4 * torch.randn(model.gauss_params["scales"].shape, generator=g)
-        )  # anisotropic
     return model
 
 
