@@ -22,6 +22,15 @@ from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatama
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
+from ilov3splat_ns.data.scene_check import check_dataparser_scene
+from ilov3splat_ns.data.targets import (
+    DEFAULT_MASK_WEIGHT,
+    SampledTargets,
+    nearest_indices,
+    pixel_centers_uv,
+    sample_view_targets,
+)
+from ilov3splat_ns.data.view_tensors import ViewTensorCache, ViewTensors, sample_view_tensors
 from ilov3splat_ns.formats.cache import (
     DEFAULT_CACHE_DIR_NAME,
     SEMANTICS_METADATA_KEY,
@@ -33,17 +42,8 @@ from ilov3splat_ns.formats.cache import (
     ViewCache,
     build_command,
 )
-from ilov3splat_ns.data.scene_check import check_dataparser_scene
 from ilov3splat_ns.formats.langsplat import LANGSPLAT_DIR_NAME, LangSplatCache
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
-from ilov3splat_ns.data.targets import (
-    DEFAULT_MASK_WEIGHT,
-    SampledTargets,
-    nearest_indices,
-    pixel_centers_uv,
-    sample_view_targets,
-)
-from ilov3splat_ns.data.view_tensors import ViewTensorCache, ViewTensors, sample_view_tensors
 
 
 def open_semantic_source(
@@ -67,6 +67,11 @@ def sizes_compatible(cache_hw: Tuple[int, int], image_hw: Tuple[int, int]) -> bo
     return abs(hc * ratio - hi) <= 1.0 + ratio
 
 
+def _same_device(a: torch.device, b: torch.device) -> bool:
+    """a and b are one device; "cuda" (the current device) matches "cuda:0" (tensors always carry an index)."""
+    return a.type == b.type and (a.index == b.index or a.index is None or b.index is None)
+
+
 class ViewSemantics:
     """Semantic supervision of one batch image, read lazily from the view's cache.
 
@@ -80,9 +85,15 @@ class ViewSemantics:
             (`ilov3splat_ns.data.view_tensors`), else from numpy reads of the memory-mapped files.
     """
 
-    def __init__(self, view: ViewCache, image_height: int, image_width: int,
-                 device: Union[torch.device, str] = "cpu", mask_weight: float = DEFAULT_MASK_WEIGHT,
-                 tensor_cache: Optional[ViewTensorCache] = None):
+    def __init__(
+        self,
+        view: ViewCache,
+        image_height: int,
+        image_width: int,
+        device: Union[torch.device, str] = "cpu",
+        mask_weight: float = DEFAULT_MASK_WEIGHT,
+        tensor_cache: Optional[ViewTensorCache] = None,
+    ):
         self.view = view
         self.tensor_cache = tensor_cache
         self.image_height = int(image_height)
@@ -108,8 +119,10 @@ class ViewSemantics:
         ids = np.asarray(self.view.masks[rows][:, cols]).astype(np.int64)
         if ids.size and (ids.max() >= self.num_masks or ids.min() < -1):
             bad = int(ids.max()) if ids.max() >= self.num_masks else int(ids.min())
-            raise CacheError(f"{self.view.location}: mask id {bad} of view '{self.stem}' outside "
-                             f"-1..{self.num_masks - 1} (corrupt cache); rebuild with {self.view.rebuild_command}")
+            raise CacheError(
+                f"{self.view.location}: mask id {bad} of view '{self.stem}' outside "
+                f"-1..{self.num_masks - 1} (corrupt cache); rebuild with {self.view.rebuild_command}"
+            )
         return torch.from_numpy(ids).to(self.device)
 
     @cached_property
@@ -129,13 +142,15 @@ class ViewSemantics:
 
     def sample(self, pixel_uv: Tensor, scale: Optional[Tensor] = None) -> SampledTargets:
         """Hybrid CLIP target, validity, mask ids and DINO target at pixel_uv [P, 2] and tile scale [P] (or None)."""
-        if self.tensor_cache is not None and pixel_uv.device == self.device:
+        if self.tensor_cache is not None and _same_device(pixel_uv.device, self.device):
             return sample_view_tensors(self.tensors, pixel_uv, scale, self.mask_weight)
         return sample_view_targets(self.view, pixel_uv, scale, self.mask_weight, self.mask_embeddings)
 
     def __repr__(self) -> str:
-        return (f"ViewSemantics('{self.stem}', image {self.image_height}x{self.image_width}, cache "
-                f"{self.view.height}x{self.view.width}, {self.num_masks} masks)")
+        return (
+            f"ViewSemantics('{self.stem}', image {self.image_height}x{self.image_width}, cache "
+            f"{self.view.height}x{self.view.width}, {self.num_masks} masks)"
+        )
 
 
 @dataclass
@@ -176,8 +191,9 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         # one line each, checked before nerfstudio's dataparser turns them into tracebacks.
         with nerfstudio_boundary():
             self._scene_images = check_dataparser_scene(config.dataparser, config.data)
-        super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
-                         **kwargs)
+        super().__init__(
+            config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs
+        )
         with nerfstudio_boundary():
             self._setup_semantics()
 
@@ -187,20 +203,26 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         self.scene_dir = data if data.is_dir() else data.parent
         self.semantic_source: Optional[SemanticSource] = None
         try:
-            self.semantic_source = open_semantic_source(self.scene_dir, config.cache_dir_name,
-                                                        config.langsplat_features)
+            self.semantic_source = open_semantic_source(
+                self.scene_dir, config.cache_dir_name, config.langsplat_features
+            )
         except CacheNotFoundError:
             if config.require_semantics:
                 raise
-            CONSOLE.print(f"No semantic cache in {self.scene_dir} (require_semantics=False): training RGB only; "
-                          f"build one with {build_command(self.scene_dir)}", style="bold yellow")
+            CONSOLE.print(
+                f"No semantic cache in {self.scene_dir} (require_semantics=False): training RGB only; "
+                f"build one with {build_command(self.scene_dir)}",
+                style="bold yellow",
+            )
         check_scene = getattr(self.semantic_source, "check_scene", None)
         if check_scene is not None and getattr(self, "_scene_images", None):
             check_scene(self._scene_images)  # a cache copied from another scene (or stale images) is refused
         if self.semantic_source is not None and self.semantic_source.synthetic:
-            CONSOLE.print(f"Semantic cache {self.semantic_source.location} is SYNTHETIC (producer "
-                          f"'{self.semantic_source.producer}', built from ground truth, not SAM/CLIP/DINO)",
-                          style="bold yellow")
+            CONSOLE.print(
+                f"Semantic cache {self.semantic_source.location} is SYNTHETIC (producer "
+                f"'{self.semantic_source.producer}', built from ground truth, not SAM/CLIP/DINO)",
+                style="bold yellow",
+            )
         # View key of each image per split, or None where that view trains RGB only.
         self.semantic_keys: Dict[str, List[Optional[str]]] = {
             "train": self._match_views(self.train_dataset, "train"),
@@ -230,8 +252,10 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         for index, filename in enumerate(filenames):
             key = source.key_for_image(filename)
             if key in seen:
-                raise CacheError(f"images {seen[key]} and {filename} share the view name '{key}'; semantic caches "
-                                 f"are keyed by image file-name stem, so rename one")
+                raise CacheError(
+                    f"images {seen[key]} and {filename} share the view name '{key}'; semantic caches "
+                    f"are keyed by image file-name stem, so rename one"
+                )
             seen[key] = Path(filename)
             try:
                 self._check_view(source, dataset.cameras[index], key, Path(filename))
@@ -243,25 +267,34 @@ class Ilov3SplatDataManager(FullImageDatamanager):
                 continue
             keys.append(key)
         if skipped:
-            CONSOLE.print(f"{len(skipped)} {split} view(s) have no semantics (e.g. '{skipped[0]}') and train RGB "
-                          f"only; rebuild with {source.rebuild_command}", style="bold yellow")
+            CONSOLE.print(
+                f"{len(skipped)} {split} view(s) have no semantics (e.g. '{skipped[0]}') and train RGB "
+                f"only; rebuild with {source.rebuild_command}",
+                style="bold yellow",
+            )
         return keys
 
     def _check_view(self, source: SemanticSource, camera: Cameras, key: str, filename: Path) -> None:
         if not source.has_view(key):
-            raise CacheNotFoundError(f"view '{key}' (image {filename}) has no entry in the semantic cache "
-                                     f"{source.location}; rebuild with {source.rebuild_command}")
+            raise CacheNotFoundError(
+                f"view '{key}' (image {filename}) has no entry in the semantic cache "
+                f"{source.location}; rebuild with {source.rebuild_command}"
+            )
         image_hw = (int(camera.height.item()), int(camera.width.item()))
         cache_hw = source.view_size(key)
         if not sizes_compatible(cache_hw, image_hw):
-            raise CacheError(f"view '{key}': semantic cache is {cache_hw[0]}x{cache_hw[1]} but image {filename} is "
-                             f"{image_hw[0]}x{image_hw[1]} (different aspect ratio, stale cache); rebuild with "
-                             f"{source.rebuild_command}")
+            raise CacheError(
+                f"view '{key}': semantic cache is {cache_hw[0]}x{cache_hw[1]} but image {filename} is "
+                f"{image_hw[0]}x{image_hw[1]} (different aspect ratio, stale cache); rebuild with "
+                f"{source.rebuild_command}"
+            )
         if camera.distortion_params is not None and bool(torch.any(camera.distortion_params != 0)):
             # The data manager undistorts the image (and crops it); the cache describes the stored image.
-            raise CacheError(f"view '{key}': camera has lens distortion, which semantic caches do not support yet; "
-                             f"undistort the scene first (e.g. COLMAP image_undistorter) and rebuild the cache with "
-                             f"{source.rebuild_command}")
+            raise CacheError(
+                f"view '{key}': camera has lens distortion, which semantic caches do not support yet; "
+                f"undistort the scene first (e.g. COLMAP image_undistorter) and rebuild the cache with "
+                f"{source.rebuild_command}"
+            )
         source.validate_view(key)
 
     def semantics_for(self, split: Literal["train", "eval"], image_idx: int, image: Tensor) -> Optional[ViewSemantics]:
@@ -269,8 +302,14 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         key = self.semantic_keys[split][image_idx]
         if key is None or self.semantic_source is None:
             return None
-        return ViewSemantics(self.semantic_source.view(key), image.shape[0], image.shape[1], self.device,
-                             self.config.hybrid_mask_weight, self.view_tensor_cache)
+        return ViewSemantics(
+            self.semantic_source.view(key),
+            image.shape[0],
+            image.shape[1],
+            self.device,
+            self.config.hybrid_mask_weight,
+            self.view_tensor_cache,
+        )
 
     def _attach(self, split: Literal["train", "eval"], data: Dict) -> Dict:
         semantics = self.semantics_for(split, int(data["image_idx"]), data["image"])

@@ -189,8 +189,10 @@ def sample_view_targets(
     cols = nearest_indices(uv[:, 0], view.width)
     mask_ids_np = np.asarray(view.masks[rows, cols]).astype(np.int64)
     if num_pixels and int(mask_ids_np.max()) >= view.num_masks:  # checked before the move: no GPU sync
-        raise CacheError(f"{view.location}: mask id {int(mask_ids_np.max())} of view '{view.stem}' has no embedding "
-                         f"({view.num_masks} masks); rebuild with {view.rebuild_command}")
+        raise CacheError(
+            f"{view.location}: mask id {int(mask_ids_np.max())} of view '{view.stem}' has no embedding "
+            f"({view.num_masks} masks); rebuild with {view.rebuild_command}"
+        )
     mask_ids = torch.from_numpy(mask_ids_np).to(device)
     has_mask = mask_ids >= 0
 

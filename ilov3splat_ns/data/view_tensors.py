@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ilov3splat_ns.data.targets import DEFAULT_MASK_WEIGHT, SampledTargets, _EPS, hybrid_clip_target
+from ilov3splat_ns.data.targets import _EPS, DEFAULT_MASK_WEIGHT, SampledTargets, hybrid_clip_target
 from ilov3splat_ns.formats.cache import CacheError, ViewCache
 
 
