@@ -1,9 +1,11 @@
 """Synthetic table-top scene generator: a nerfstudio-format scene with exact depth and instance ground truth.
 
 A square table top carries a few coloured primitives (spheres, boxes, cylinders, cones) whose categories are
-known, including two instances of one category. Views on a ring/hemisphere look at the table centre; images are
-ray cast analytically (Lambertian shading, ambient term, hard shadows, optional supersampling), so depth and
-instance maps are exact at each pixel-centre ray.
+known, including two instances of one category, and optionally small uncategorised clutter (labelled background).
+Views on a ring/hemisphere look at the table centre; images are ray cast analytically (Lambertian shading, ambient
+term, hard shadows, optional supersampling), so depth and instance maps are exact at each pixel-centre ray. The
+backdrop is transparent (RGBA, the demo) or an opaque light colour that no geometry covers
+(`open_backdrop_scene`, the held-out variant of issue 16).
 
 Output folder (see docs/ground_truth.md for the ground-truth part):
 
@@ -26,7 +28,7 @@ import math
 import os
 import shutil
 import tempfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Sequence, Tuple
 
@@ -152,6 +154,29 @@ class SyntheticSceneConfig:
     """Points in gt_points.npz (exact surface samples)."""
     table_point_fraction: float = 0.3
     """Fraction of the sparse and ground-truth points on the table; the rest are split over objects by area."""
+    clutter: int = 0
+    """Small uncategorised objects (grey-brown pebbles and blocks) scattered on the table, labelled background
+    (instance 0): no query names them, so a selection must leave them out."""
+    clutter_size: Tuple[float, float] = (0.025, 0.045)
+    """Range of the clutter objects' radius / half side."""
+
+
+CLUTTER_CATEGORY = "clutter"
+"""Category of the clutter objects in synthetic_scene.json (their instance id is 0, like the table's)."""
+
+
+def open_backdrop_scene(seed: int = 0, **overrides) -> SyntheticSceneConfig:
+    """The held-out variant of issue 16: six objects (two categories twice), three clutter objects, an opaque light
+    backdrop that no geometry covers (RGB images, no alpha), cameras from 15 to 70 degrees of elevation, 24 views
+    160x160 and 17k seed points. Keyword arguments override fields (e.g. a smaller size for tests)."""
+    fields_ = dict(
+        seed=seed, num_views=24, width=160, height=160,
+        categories=("red ball", "blue box", "green cylinder", "red ball", "yellow cone", "blue box"),
+        placement_radius=0.5, elevation_range_deg=(15.0, 70.0), transparent_backdrop=False,
+        num_sparse_points=17000, clutter=3,
+    )  # fmt: skip
+    fields_.update(overrides)
+    return SyntheticSceneConfig(**fields_)
 
 
 @dataclass(frozen=True)
@@ -228,6 +253,11 @@ def validate_config(config: SyntheticSceneConfig) -> None:
         fail("sparse_point_noise", "must be >= 0")
     if not 0.0 <= config.table_point_fraction < 1.0:
         fail("table_point_fraction", f"must lie in [0, 1), got {config.table_point_fraction}")
+    if config.clutter < 0:
+        fail("clutter", f"must be >= 0, got {config.clutter}")
+    c_lo, c_hi = config.clutter_size
+    if not 0.0 < c_lo <= c_hi:
+        fail("clutter_size", f"need 0 < min <= max, got {config.clutter_size}")
 
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
@@ -236,19 +266,16 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
 
 
 def build_layout(config: SyntheticSceneConfig) -> List[SceneObject]:
-    """The table (instance 0, first) and the objects (instances 1..K in config.categories order)."""
+    """The table (instance 0, first), the objects (instances 1..K in config.categories order), then the clutter
+    (instance 0, category "clutter")."""
     validate_config(config)
     rng = _rng(config.seed, 0)
     objects = [SceneObject(0, "table", TableTop(0.0, config.table_half_size), tuple(config.table_color))]
     placed: List[Tuple[np.ndarray, float, str]] = []  # (xy centre, footprint radius, category)
-    for instance_id, category in enumerate(config.categories, start=1):
-        spec = CATALOG[category]
-        scale = 1.0 + config.size_jitter * rng.uniform(-1.0, 1.0)
-        size = tuple(s * scale for s in spec.size)
-        yaw = float(rng.uniform(0.0, 0.5 * math.pi))
-        footprint = math.hypot(size[0], size[1]) if spec.shape == "box" else size[0]
+
+    def place(footprint: float, category: str, radius: float) -> Tuple[float, float]:
         for _ in range(2000):
-            rho = config.placement_radius * math.sqrt(rng.random())
+            rho = radius * math.sqrt(rng.random())
             phi = 2.0 * math.pi * rng.random()
             xy = np.array([rho * math.cos(phi), rho * math.sin(phi)])
             clear = all(
@@ -259,12 +286,21 @@ def build_layout(config: SyntheticSceneConfig) -> List[SceneObject]:
             if clear:
                 break
         else:
+            flag = "--clutter" if category.startswith(CLUTTER_CATEGORY) else "--categories"
             raise SyntheticSceneError(
-                f"--categories: could not place {len(config.categories)} objects apart on the table; use fewer "
-                f"objects or a larger --placement-radius / smaller --min-gap"
+                f"{flag}: could not place {len(config.categories)} objects and {config.clutter} clutter objects "
+                f"apart on the table; use fewer objects or a larger --placement-radius / smaller --min-gap"
             )
         placed.append((xy, footprint, category))
-        x, y = float(xy[0]), float(xy[1])
+        return float(xy[0]), float(xy[1])
+
+    for instance_id, category in enumerate(config.categories, start=1):
+        spec = CATALOG[category]
+        scale = 1.0 + config.size_jitter * rng.uniform(-1.0, 1.0)
+        size = tuple(s * scale for s in spec.size)
+        yaw = float(rng.uniform(0.0, 0.5 * math.pi))
+        footprint = math.hypot(size[0], size[1]) if spec.shape == "box" else size[0]
+        x, y = place(footprint, category, config.placement_radius)
         if spec.shape == "sphere":
             prim: Primitive = Sphere((x, y, size[0]), size[0])
         elif spec.shape == "box":
@@ -274,6 +310,20 @@ def build_layout(config: SyntheticSceneConfig) -> List[SceneObject]:
         else:
             prim = Cone((x, y, 0.0), size[0], size[1], include_bottom=False)
         objects.append(SceneObject(instance_id, category, prim, spec.albedo))
+    # Clutter: its own random stream, so adding clutter leaves the objects where they were.
+    rng = _rng(config.seed, 5)
+    clutter_radius = 0.5 * (config.placement_radius + config.table_half_size)
+    for k in range(config.clutter):
+        size = float(rng.uniform(*config.clutter_size))
+        grey = float(rng.uniform(0.35, 0.6))
+        albedo = (grey, 0.9 * grey, 0.75 * grey)  # grey-brown, unlike every catalogue colour
+        yaw = float(rng.uniform(0.0, 0.5 * math.pi))
+        is_box = bool(rng.random() < 0.5)
+        # a name per clutter object: same_category_min_distance does not apply between them
+        x, y = place(math.sqrt(2.0) * size if is_box else size, f"{CLUTTER_CATEGORY} {k}", clutter_radius)
+        prim = Box((x, y, size), (size, size, size), yaw=yaw, include_bottom=False) if is_box else (
+            Sphere((x, y, size), size))  # fmt: skip
+        objects.append(SceneObject(0, CLUTTER_CATEGORY, prim, albedo))
     return objects
 
 
@@ -544,7 +594,7 @@ def _write_scene(config: SyntheticSceneConfig, folder: Path) -> None:
     instance_of_object = np.asarray([o.instance_id for o in objects], dtype=np.int32)
     save_gt_points(folder / GT_POINTS_FILE, gt_points, instance_of_object[gt_index])
 
-    instance_objects = objects[1:]
+    instance_objects = [o for o in objects if o.instance_id > 0]
     categories = list(dict.fromkeys(o.category for o in instance_objects))
     write_instances_json(
         folder / INSTANCES_JSON,
@@ -634,15 +684,29 @@ class SyntheticSceneCLI:
     """Folder to write the scene to (must not exist or be empty)."""
     overwrite: bool = False
     """Replace an existing scene written by this generator."""
+    preset: Literal["demo", "open-backdrop"] = "demo"
+    """Starting point: the demo's scene, or issue 16's held-out variant (open_backdrop_scene); flags you pass with a
+    value other than the demo default override it."""
     scene: SyntheticSceneConfig = field(default_factory=SyntheticSceneConfig)
     """Scene parameters."""
+
+
+def apply_preset(preset: str, scene: SyntheticSceneConfig) -> SyntheticSceneConfig:
+    """`scene` with the preset's values wherever it still has the demo default."""
+    if preset == "demo":
+        return scene
+    base, defaults = open_backdrop_scene(scene.seed), SyntheticSceneConfig()
+    changed = {
+        f.name: getattr(scene, f.name) for f in fields(scene) if getattr(scene, f.name) != getattr(defaults, f.name)
+    }
+    return replace(base, **changed)
 
 
 def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
     """Console script ilov3splat-synthetic."""
 
     def generate(args: SyntheticSceneCLI) -> None:
-        path = generate_scene(args.scene, args.output_dir, overwrite=args.overwrite)
+        path = generate_scene(apply_preset(args.preset, args.scene), args.output_dir, overwrite=args.overwrite)
         print(f"Wrote synthetic scene: {summarize_scene(path)}")
 
     # OmitArgPrefixes: scene flags read --seed rather than --scene.seed.
