@@ -43,6 +43,8 @@ def gaussian_optimizers(max_steps: int = MAX_ITERATIONS) -> dict:
         "dino_features": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
         "language_grid": {"optimizer": AdamOptimizerConfig(lr=0.01, eps=1e-15), "scheduler": None},
         "semantic_mlps": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        # the learned background colour (logits; the model's `background`), initialised from the images' border
+        "background": {"optimizer": AdamOptimizerConfig(lr=0.01, eps=1e-15), "scheduler": None},
         "camera_opt": {
             "optimizer": AdamOptimizerConfig(lr=1e-4, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(

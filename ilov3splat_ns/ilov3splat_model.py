@@ -16,6 +16,7 @@ from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from ilov3splat_ns.data.backdrop import BACKDROP_METADATA_KEY, Backdrop
 from ilov3splat_ns.data.targets import pixel_centers_uv
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
@@ -110,6 +111,10 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     visible_only_language: bool = True
     """Evaluate the language field only at Gaussians the view's projection keeps (radii > 0), zeros elsewhere: the
     same render, losses and gradients, at a cost that scales with the visible Gaussians instead of all."""
+    background: Literal["auto", "learned", "splatfacto"] = "auto"
+    """Colour behind the Gaussians: learned (one RGB parameter, initialised to the training images' border colour,
+    used in training and evaluation: an open backdrop no geometry covers), splatfacto (background_color, random in
+    training) or auto (learned for opaque images, splatfacto for images with alpha)."""
 
 
 class Ilov3SplatModel(SplatfactoModel):
@@ -134,6 +139,7 @@ class Ilov3SplatModel(SplatfactoModel):
         if seed_colors is not None:
             self.seed_points = (self.seed_points[0], seed_colors)
             self._init_colors_from_seed(seed_colors)
+        self._populate_background(self.kwargs.get("metadata", {}).get(BACKDROP_METADATA_KEY))
         self.info: Dict = {}
         # What the data manager's semantic cache recorded (nerfstudio hands the dataset metadata to the model);
         # None without a cache. A loaded checkpoint replaces it with the record the run was trained on.
@@ -147,6 +153,23 @@ class Ilov3SplatModel(SplatfactoModel):
                 widths = self._semantic_widths()
             if widths is not None:
                 self._populate_semantic_modules(*widths)
+
+    def _populate_background(self, backdrop: Optional[Backdrop]) -> None:
+        """The background mode (`background`) and the learned colour's parameter (logits; kept in every model so
+        that checkpoints of either mode load)."""
+        mode = self.config.background
+        if mode == "auto":
+            # RGBA images say where nothing is (splatfacto's random background teaches the Gaussians to leave it
+            # empty); opaque images show a backdrop that the background colour, not Gaussians, should explain.
+            mode = "learned" if backdrop is not None and not backdrop.alpha else "splatfacto"
+        self.background_mode: str = mode
+        initial = torch.tensor(backdrop.border_rgb if backdrop is not None else (0.5, 0.5, 0.5))
+        self.background_logit = torch.nn.Parameter(torch.logit(initial.clamp(0.02, 0.98)))
+
+    def _get_background_color(self) -> torch.Tensor:
+        if self.background_mode == "learned":
+            return torch.sigmoid(self.background_logit)
+        return super()._get_background_color()
 
     def _semantic_widths(self) -> Optional[Tuple[int, int]]:
         """(clip_dim, dino_dim) of the heads: the cache's, checked against explicit flags; None = no heads."""
@@ -222,6 +245,8 @@ class Ilov3SplatModel(SplatfactoModel):
 
     def get_param_groups(self) -> Dict[str, list]:
         groups = super().get_param_groups()
+        if self.background_mode == "learned":
+            groups["background"] = [self.background_logit]
         if self.semantic_heads is not None:
             groups["language_grid"] = list(self.semantic_heads.language_field.encoding.parameters())
             groups["semantic_mlps"] = (
@@ -249,9 +274,13 @@ class Ilov3SplatModel(SplatfactoModel):
     def get_extra_state(self) -> Dict:
         """Saved in the checkpoint: the cache and text encoder this model was trained with (plain JSON types, so
         the weights-only loader reads it)."""
-        return {"semantics": self.semantics_record.to_json() if self.semantics_record is not None else None}
+        return {"semantics": self.semantics_record.to_json() if self.semantics_record is not None else None,
+                "background": self.background_mode}  # fmt: skip
 
     def set_extra_state(self, state) -> None:
+        if isinstance(state, dict):
+            # the mode the run was trained with (checkpoints from before the learned background: splatfacto's)
+            self.background_mode = state.get("background", "splatfacto")
         recorded = state.get("semantics") if isinstance(state, dict) else None
         if recorded is None:
             return

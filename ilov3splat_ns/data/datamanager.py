@@ -33,6 +33,7 @@ from ilov3splat_ns.formats.cache import (
     ViewCache,
     build_command,
 )
+from ilov3splat_ns.data.backdrop import BACKDROP_METADATA_KEY, dataset_backdrop
 from ilov3splat_ns.data.scene_check import check_dataparser_scene
 from ilov3splat_ns.formats.langsplat import LANGSPLAT_DIR_NAME, LangSplatCache
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
@@ -211,8 +212,11 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         self.semantics_record: Optional[SemanticsRecord] = (
             SemanticsRecord.of(self.semantic_source) if self.semantic_source is not None else None
         )
+        # The training images' backdrop (alpha or not, border colour) for the model's background colour.
+        backdrop = dataset_backdrop(self.train_dataset)
         for dataset in (self.train_dataset, self.eval_dataset):
             dataset.metadata[SEMANTICS_METADATA_KEY] = self.semantics_record
+            dataset.metadata[BACKDROP_METADATA_KEY] = backdrop
         self.view_tensor_cache: Optional[ViewTensorCache] = None
         if config.targets_on_device and self.semantic_source is not None:
             on_cuda = torch.device(self.device).type == "cuda"
