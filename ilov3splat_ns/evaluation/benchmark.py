@@ -178,8 +178,9 @@ def run_scene(scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Op
                  "--output-path", str(eval_json)], logs / "eval.log")  # fmt: skip
     timings["eval"] = time.perf_counter() - start
     metrics = json.loads(eval_json.read_text(encoding="utf8"))["results"]
-    keys = ("psnr", "ssim", "selection_miou", "selection_macc", "selection_pairs", "instance_miou", "instance_macc",
-            "instance_count")  # fmt: skip
+    keys = ("psnr", "ssim", "psnr_min", "psnr_min_view", "per_view", "selection_miou", "selection_macc",
+            "selection_pairs", "selection_per_view", "selection_worst_view", "selection_worst_view_miou",
+            "selection_min_iou", "instance_miou", "instance_macc", "instance_count", "instance_min_iou")  # fmt: skip
     result = {"scene": scene.scene, "suite": scene.suite, "status": "done", "config": str(run_dir / "config.yml"),
               "fingerprint": scene_fingerprint(scene, iterations), "iterations": iterations,
               **{k: metrics[k] for k in keys if k in metrics}, "eval_json": str(eval_json),

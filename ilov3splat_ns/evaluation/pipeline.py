@@ -7,6 +7,13 @@ labels (`evaluation.labels`), adds next to them
     selection_ious {frame: {category: IoU}}, selection_per_category {category: mean IoU}
     instance_miou, instance_macc, instance_count        class-agnostic instances (ScanNet or gt_points.npz)
 
+and per view, not only means (the worst view is what an open backdrop or floaters ruin):
+
+    per_view {frame: {psnr, ssim, ...}}, psnr_min, psnr_min_view          every eval image's photometric metrics
+    selection_per_view {frame: mIoU}, selection_worst_view, selection_worst_view_miou, selection_min_iou
+    instance_min_iou, instance_worst                                      the worst GT instance
+
+(`psnr_min` also at the trainer's evaluations; the per-view dictionaries and names only in `ns-eval`.)
 With `--render-output-path DIR`, each labelled frame's selection masks go to DIR/selection/<frame>/<category>.png
 (GT | selection | overlap). Without labels, or for a model without semantic heads, it is VanillaPipeline's.
 During training (the trainer passes a step) the semantic metrics are off unless asked for: clustering costs
@@ -17,7 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Optional, Type
+from typing import Dict, List, Optional, Tuple, Type
 
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils.rich_utils import CONSOLE
@@ -59,16 +66,39 @@ def semantic_metrics(pipeline, config: SemanticEvalConfig, output_path: Optional
         for pair in result["pairs"]:
             ious.setdefault(pair["view"], {})[pair["category"]] = pair["iou"]
         metrics.update(selection_miou=result["miou"], selection_macc=result["macc"], selection_pairs=result["count"],
-                       selection_ious=ious, selection_per_category=result["per_category"])  # fmt: skip
+                       selection_ious=ious, selection_per_category=result["per_category"],
+                       selection_per_view=result["per_view"])  # fmt: skip
+        if result["worst_view"] is not None:
+            metrics.update(selection_worst_view=result["worst_view"]["view"],
+                           selection_worst_view_miou=result["worst_view"]["miou"],
+                           selection_min_iou=result["worst_pair"]["iou"])  # fmt: skip
         CONSOLE.print(f"3D object selection ({result['source']}, {result['count']} (frame, category) pairs): "
                       f"mIoU {result['miou']:.4f}, mAcc@{config.iou_threshold} {result['macc']:.4f}")  # fmt: skip
     if points is not None:
         result = evaluate_instances(run, points, config)
         metrics.update(instance_miou=result["miou"], instance_macc=result["macc"], instance_count=result["count"])
+        if result["worst_instance"] is not None:
+            metrics.update(instance_min_iou=result["worst_instance"]["iou"], instance_worst=result["worst_instance"])
         CONSOLE.print(f"class-agnostic instances ({result['source']}, {result['count']} GT instances, "
                       f"{result['num_predicted']} predicted): mIoU {result['miou']:.4f}, "
                       f"mAcc@{config.iou_threshold} {result['macc']:.4f}")  # fmt: skip
     return metrics
+
+
+def per_view_photometric(dataset, per_view: List[Tuple[int, Dict[str, float]]], names: bool = True) -> Dict:
+    """{"psnr_min"} and, with names, {"per_view": {frame: metrics}, "psnr_min_view"} from (image index, metrics)
+    pairs of a dataset's images ({} without images or PSNR). Frames are the image files' stems."""
+    scored = [(idx, m) for idx, m in per_view if "psnr" in m]
+    if not scored:
+        return {}
+    idx, worst = min(scored, key=lambda item: item[1]["psnr"])
+    stem = lambda i: Path(dataset.image_filenames[i]).stem  # noqa: E731
+    out: Dict = {"psnr_min": worst["psnr"]}
+    if names:
+        keep = ("num_rays_per_sec", "fps")  # timings, not scores
+        out["per_view"] = {stem(i): {k: v for k, v in m.items() if k not in keep} for i, m in per_view}
+        out["psnr_min_view"] = stem(idx)
+    return out
 
 
 class Ilov3SplatPipeline(VanillaPipeline):
@@ -79,7 +109,21 @@ class Ilov3SplatPipeline(VanillaPipeline):
     def get_average_eval_image_metrics(
         self, step: Optional[int] = None, output_path: Optional[Path] = None, get_std: bool = False
     ):
-        metrics = super().get_average_eval_image_metrics(step=step, output_path=output_path, get_std=get_std)
+        per_view: List[Tuple[int, Dict[str, float]]] = []
+        model = self.model
+        score_image = model.get_image_metrics_and_images
+
+        def recording(outputs, batch):  # nerfstudio averages the per-image metrics away: keep them
+            image_metrics, images = score_image(outputs, batch)
+            per_view.append((int(batch["image_idx"]), {k: float(v) for k, v in image_metrics.items()}))
+            return image_metrics, images
+
+        model.get_image_metrics_and_images = recording  # type: ignore[method-assign]
+        try:
+            metrics = super().get_average_eval_image_metrics(step=step, output_path=output_path, get_std=get_std)
+        finally:
+            del model.get_image_metrics_and_images
+        metrics.update(per_view_photometric(self.datamanager.eval_dataset, per_view, names=step is None))
         if not self.config.semantic_metrics or (step is not None and not self.config.semantic_metrics_during_training):
             return metrics
         with nerfstudio_boundary():

@@ -101,7 +101,8 @@ def evaluate_selection(
     text_encoder: Optional[TextEncoder] = None,
     mask_dir: Optional[Path] = None,
 ) -> Dict:
-    """The 3D object selection protocol; returns {"miou", "macc", "count", "pairs", "per_category", ...}.
+    """The 3D object selection protocol; returns {"miou", "macc", "count", "pairs", "per_category", "per_view",
+    "worst_view", "worst_pair", ...} (`per_view_selection`).
 
     Args:
         mask_dir: when given, one PNG per (frame, category) pair, `<frame>/<category>.png`: GT | selection | overlap.
@@ -127,17 +128,34 @@ def evaluate_selection(
     per_category = {c: float(np.mean([p["iou"] for p in pairs if p["category"] == c] or [0.0])) for c in categories}
     return {"source": labels.source, "labels": str(labels.location), "miou": scores.miou, "macc": scores.macc,
             "count": scores.count, "iou_threshold": config.iou_threshold, "pairs": pairs,
-            "per_category": per_category,
+            "per_category": per_category, **per_view_selection(pairs),
             "queries": {r.text: {"scale": round(r.scale, 4), "instances": len(r.selection.instances)}
                         for r in results}}  # fmt: skip
 
 
+def per_view_selection(pairs: List[Dict]) -> Dict:
+    """The per-view side of the selection pairs: {"per_view": {view: mIoU over its categories}, "worst_view":
+    {"view", "miou"}, "worst_pair": {"view", "category", "iou"}} (None for both worst entries without pairs)."""
+    views: Dict[str, List[float]] = {}
+    for pair in pairs:
+        views.setdefault(pair["view"], []).append(pair["iou"])
+    per_view = {view: float(np.mean(ious)) for view, ious in views.items()}
+    worst_view = min(per_view, key=per_view.get) if per_view else None
+    worst_pair = min(pairs, key=lambda p: p["iou"]) if pairs else None
+    return {"per_view": per_view,
+            "worst_view": {"view": worst_view, "miou": per_view[worst_view]} if worst_view is not None else None,
+            "worst_pair": dict(worst_pair) if worst_pair is not None else None}  # fmt: skip
+
+
 def evaluate_instances(run: TrainedRun, points: PointLabels, config: SemanticEvalConfig) -> Dict:
-    """The class-agnostic instance protocol; returns {"miou", "macc", "count", "per_instance", ...}."""
+    """The class-agnostic instance protocol; returns {"miou", "macc", "count", "per_instance", "worst_instance", ...}."""
     labels = run.clustering(config.clustering).labels.numpy()
     nearest = map_gt_points_to_gaussians(points.points, run.gaussians_in_scene_frame())
     scores = instance_segmentation_scores(labels_at_points(labels, nearest), points.instance, config.iou_threshold)
+    worst = int(np.argmin(scores.best_iou)) if len(scores.gt_ids) else None
     return {"source": points.source, "gt": str(points.location), "miou": scores.miou, "macc": scores.macc,
+            "worst_instance": None if worst is None else {"instance": int(scores.gt_ids[worst]),
+                                                          "iou": float(scores.best_iou[worst])},
             "count": int(len(scores.gt_ids)), "iou_threshold": config.iou_threshold,
             "num_gt": int(len(scores.gt_ids)), "num_predicted": int(labels.max() + 1), "excluded_classes": list(points.excluded_classes),
             "per_instance": {int(g): {"iou": float(i), "matched": int(m)}

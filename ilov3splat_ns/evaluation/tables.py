@@ -93,15 +93,25 @@ def instance_table(
     return "\n".join(lines), table
 
 
+def _worst(value: Optional[float], view: Optional[str], scale: float = 1.0) -> str:
+    """The "value (view)" cell of a worst-view entry; "–" when absent."""
+    if value is None:
+        return "–"
+    return f"{scale * value:.2f}" + (f" ({view})" if view else "")
+
+
 def timing_table(results: Mapping[str, Mapping], scenes: Sequence[str]) -> str:
-    """Per-scene status and seconds per stage."""
-    lines = [_row("scene", ["status", "preprocess s", "train s", "eval s", "PSNR"]), "|" + " --- |" * 6]
+    """Per-scene status, seconds per stage, mean and worst-view PSNR, worst-view selection mIoU (x 100)."""
+    lines = [_row("scene", ["status", "preprocess s", "train s", "eval s", "PSNR", "worst-view PSNR",
+                            "worst-view selection mIoU"]), "|" + " --- |" * 8]  # fmt: skip
     for scene in scenes:
         r = results.get(scene, {})
         t = r.get("timings_s", {})
         psnr = r.get("psnr")
         lines.append(_row(scene, [r.get("status", "missing"), *(f"{t[k]:.1f}" if k in t else "–" for k in
-                                  ("preprocess", "train", "eval")), f"{psnr:.2f}" if psnr is not None else "–"]))  # fmt: skip
+                                  ("preprocess", "train", "eval")), f"{psnr:.2f}" if psnr is not None else "–",
+                                  _worst(r.get("psnr_min"), r.get("psnr_min_view")),
+                                  _worst(r.get("selection_worst_view_miou"), r.get("selection_worst_view"), 100)]))  # fmt: skip
     return "\n".join(lines)
 
 

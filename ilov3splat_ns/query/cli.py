@@ -231,7 +231,8 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
                 Image.fromarray(image).save(f, format="PNG")
     print(f"instance segmentation: mIoU {format_score(results['miou'], 4)}, mAcc@{config.iou_threshold} "
           f"{format_score(results['macc'], 4)} over {results['num_gt']} GT instances ({results['num_predicted']} "
-          f"predicted)")  # fmt: skip
+          f"predicted)" + (f"; worst GT instance {results['worst_instance']['instance']} (IoU "
+                           f"{format_score(results['worst_instance']['iou'])})" if results["worst_instance"] else ""))  # fmt: skip
     return results
 
 
@@ -281,6 +282,11 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     print(f"text selection: mIoU {format_score(result['miou'], 4)}, mAcc@{config.iou_threshold} "
           f"{format_score(result['macc'], 4)} over {result['count']} (view, category) pairs; "
           + ", ".join(f"{c} {format_score(v)}" for c, v in result["per_category"].items()))  # fmt: skip
+    if result["worst_view"] is not None:
+        worst = result["worst_pair"]
+        print("per view: " + ", ".join(f"{v} {format_score(m)}" for v, m in result["per_view"].items())
+              + f"; worst view {result['worst_view']['view']} ({format_score(result['worst_view']['miou'])}), worst "
+              f"pair {worst['view']} / {worst['category']} ({format_score(worst['iou'])})")  # fmt: skip
     return output
 
 
