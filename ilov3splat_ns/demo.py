@@ -216,6 +216,8 @@ def run_demo(config: DemoConfig) -> Dict:
             "miou": selection["miou"],
             "macc": selection["macc"],
             "per_category": selection["per_category"],
+            "per_view": selection.get("per_view"),
+            "worst_view": selection.get("worst_view"),
         },
         "logs": {path.stem: str(path) for path in sorted(logs.glob("*.log"))} | {"progress": str(progress)},
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
@@ -233,11 +235,19 @@ def run_demo(config: DemoConfig) -> Dict:
         "| --- | --- |",
     ]
     lines += [f"| {name} | {metrics[name]:.4g} |" for name in ("psnr", "ssim") if name in metrics]
+    if "per_view" in metrics:
+        lines.append(f"| PSNR per eval view (worst: {metrics['psnr_min_view']}) | "
+                     + ", ".join(f"{v}: {m['psnr']:.4g}" for v, m in metrics["per_view"].items()) + " |")  # fmt: skip
     lines += [
         f"| instance segmentation mIoU / mAcc@0.25 (3D, vs gt_points; {instances['num_predicted']} predicted, "
         f"{instances['num_gt']} GT instances) | {format_score(instances['miou'])} / {format_score(instances['macc'])} |",
         f"| text selection mIoU / mAcc@0.25 (eval views, one query per category) | {format_score(selection['miou'])} "
         f"/ {format_score(selection['macc'])} |",
+    ]
+    if selection.get("worst_view"):
+        lines.append(f"| text selection mIoU per eval view (worst: {selection['worst_view']['view']}) | "
+                     + ", ".join(f"{v}: {format_score(m)}" for v, m in selection["per_view"].items()) + " |")  # fmt: skip
+    lines += [
         "",
         "Text queries (SYNTHETIC oracle text encoder: words and synonyms hashed, not CLIP); masks of the eval views "
         f"and the selected Gaussians (PLY) in `{out / 'query'}`:",
