@@ -108,6 +108,20 @@ def _show_progress(path: Path, process: subprocess.Popen) -> None:
         print(flush=True)
 
 
+def short_run_flags(iterations: int, semantic_start_step: int) -> List[str]:
+    """The model flags of a short CPU run (the demo's recipe; splatfacto's schedule is tuned for 30k iterations)."""
+    flags = ["--pipeline.model.semantic-start-step", str(semantic_start_step)]
+    flags += ["--pipeline.model.instance-ramp-steps", "100"]
+    # A small scene: smaller hash tables (2^15) and pixel sample keep a CPU iteration short.
+    for grid in (0, 1):
+        flags += [f"--pipeline.model.language-field.grids.grids.{grid}.log2-hashmap-size", "15"]
+    flags += ["--pipeline.model.semantic-pixels", "2048"]
+    # Few iterations: full resolution from the start and densification from step 100.
+    flags += ["--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "100"]
+    flags += ["--pipeline.model.refine-every", "50"]
+    return flags
+
+
 def train_command(config: DemoConfig, out: Path, scene_dir: Path, checkpoints: Path) -> List[str]:
     """The demo's `ns-train ilov3splat` command line (continuing from the last checkpoint in `checkpoints`)."""
     train = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat"]
@@ -118,16 +132,7 @@ def train_command(config: DemoConfig, out: Path, scene_dir: Path, checkpoints: P
     train += ["--max-num-iterations", str(config.max_num_iterations - done), "--steps-per-save", "200"]
     train += ["--vis", "tensorboard", "--viewer.quit-on-train-completion", "True"]
     train += ["--logging.steps-per-log", "1"]  # a progress line (RUN/progress.jsonl) every step
-    train += ["--pipeline.model.semantic-start-step", str(config.semantic_start_step)]
-    train += ["--pipeline.model.instance-ramp-steps", "100"]
-    # A small scene: smaller hash tables (2^15) and pixel sample keep a CPU iteration short.
-    for grid in (0, 1):
-        train += [f"--pipeline.model.language-field.grids.grids.{grid}.log2-hashmap-size", "15"]
-    train += ["--pipeline.model.semantic-pixels", "2048"]
-    # Few iterations: full resolution from the start and densification from step 100 (splatfacto's schedule
-    # is tuned for 30k iterations).
-    train += ["--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "100"]
-    train += ["--pipeline.model.refine-every", "50"]
+    train += short_run_flags(config.max_num_iterations, config.semantic_start_step)
     if saved:
         train += ["--load-dir", str(checkpoints)]  # an interrupted run continues from its last checkpoint
     train += ["nerfstudio-data", "--data", str(scene_dir)]

@@ -176,3 +176,53 @@ def test_per_view_selection_and_photometric_numbers() -> None:
                    "per_view": {"frame_00003": {"psnr": 31.0, "ssim": 0.9}, "frame_00011": {"psnr": 15.0, "ssim": 0.5}}}  # fmt: skip
     assert per_view_photometric(dataset, scored, names=False) == {"psnr_min": 15.0}
     assert per_view_photometric(dataset, []) == {}
+
+
+# ---------------------------------------------------------------------------------------------- trained (slow)
+
+TRAINED_SCENE = open_backdrop_scene(seed=0, num_views=20, width=80, height=80, num_sparse_points=3000)
+"""CI size of the held-out variant: 18 train and 2 eval views (nerfstudio's 0.9 split) at 80x80, 3k seed points."""
+ITERATIONS = 400
+SEMANTIC_START = 130
+
+
+@pytest.fixture(scope="module")
+def trained_open(tmp_path_factory) -> dict:
+    """ns-train with the demo's short-run recipe, then ns-eval: {"eval": ns-eval's results, "config": config.yml}."""
+    import subprocess
+    import sys
+
+    from ilov3splat_ns.demo import short_run_flags
+    from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+
+    root = tmp_path_factory.mktemp("open_run")
+    scene = generate_scene(TRAINED_SCENE, root / "scene")
+    build_oracle_cache(OracleCacheConfig(data=scene))
+    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--output-dir", str(root),
+               "--experiment-name", "o", "--timestamp", "run", "--max-num-iterations", str(ITERATIONS),
+               "--steps-per-save", str(ITERATIONS), "--vis", "tensorboard",
+               *short_run_flags(ITERATIONS, SEMANTIC_START), "nerfstudio-data", "--data", str(scene)]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    config = root / "o" / "ilov3splat" / "run" / "config.yml"
+    command = [sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(config), "--output-path",
+               str(root / "eval.json")]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return {"eval": json.loads((root / "eval.json").read_text())["results"], "config": config}
+
+
+@pytest.mark.slow
+def test_open_backdrop_every_view_renders_and_selects(trained_open: dict) -> None:
+    """Issue 16's bars on every eval view, read from ns-eval's per-view entries."""
+    metrics = trained_open["eval"]
+    psnr = {view: m["psnr"] for view, m in metrics["per_view"].items()}
+    print(
+        f"open backdrop: PSNR per eval view {psnr}, selection per view {metrics['selection_per_view']}, "
+        f"selection mIoU {metrics['selection_miou']:.3f}, instance mIoU {metrics['instance_miou']:.3f}"
+    )
+    assert len(psnr) == 2 and metrics["psnr_min"] == min(psnr.values())
+    assert min(psnr.values()) >= 25.0
+    assert metrics["selection_miou"] >= 0.85 and min(metrics["selection_per_view"].values()) >= 0.7
+    assert metrics["selection_worst_view_miou"] == min(metrics["selection_per_view"].values())
+    assert metrics["instance_miou"] >= 0.9
