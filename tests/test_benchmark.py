@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
+from PIL import Image
 
 from ilov3splat_ns.evaluation.scenes import REPO_CONFIGS_DIR, SceneConfigError, load_scene_config, load_suite
 from ilov3splat_ns.evaluation.tables import LERF_SCENES, PAPER_TABLE1, SCANNET_SCENES, selection_table
@@ -13,11 +15,16 @@ from ilov3splat_ns.evaluation.tables import LERF_SCENES, PAPER_TABLE1, SCANNET_S
 
 def test_every_config_loads() -> None:
     files = sorted(REPO_CONFIGS_DIR.rglob("*.yaml"))
-    assert len(files) == 15  # 4 LERF-OVS + 10 ScanNet + the synthetic demo
+    assert len(files) == 16  # 4 LERF-OVS + 10 ScanNet + the synthetic demo and its open-backdrop variant
     lerf, scannet, synthetic = (load_suite(s) for s in ("lerf-ovs", "scannet", "synthetic"))
     assert sorted(s.scene for s in lerf) == sorted(LERF_SCENES)
     assert [s.scene for s in scannet] == list(SCANNET_SCENES)
-    assert [s.scene for s in synthetic] == ["demo"] and synthetic[0].preprocess == "oracle"
+    assert [s.scene for s in synthetic] == ["demo", "open_backdrop"]
+    assert all(s.preprocess == "oracle" for s in synthetic)
+    from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig
+
+    variant = SyntheticSceneConfig(**synthetic[1].synthetic)  # the generator takes the config's fields
+    assert not variant.transparent_backdrop and variant.clutter == 3 and len(variant.categories) == 6
     for scene in lerf:
         assert scene.dataparser == "colmap" and scene.labels == f"lerf_ovs/label/{scene.scene}"
     for scene in scannet:
@@ -64,10 +71,13 @@ def test_synthetic_suite_end_to_end(tmp_path: Path) -> None:
              '--pipeline.model.semantic-start-step, "5", '
              "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size, \"12\", "
              "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size, \"12\"]\n")  # fmt: skip
+    # tiny_b: the open-backdrop variant (opaque light backdrop, clutter, elevations 15-70 degrees)
+    variant = {"tiny_a": "", "tiny_b": ", transparent_backdrop: false, clutter: 2, elevation_range_deg: [15, 70]"}
     for name, seed in (("tiny_a", 3), ("tiny_b", 4)):
         (configs / f"{name}.yaml").write_text(
             f"suite: synthetic\nscene: {name}\ndata: synthetic/{name}\npreprocess: oracle\niterations: 20\n"
-            f"min_cluster_size: 10\nsynthetic: {{seed: {seed}, num_views: 12, width: 48, height: 36}}\n" + flags
+            f"min_cluster_size: 10\nsynthetic: {{seed: {seed}, num_views: 12, width: 48, height: 36{variant[name]}}}\n"
+            + flags
         )
     config = BenchmarkConfig(suite="synthetic", data_root=tmp_path / "data", output_dir=tmp_path / "out",
                              configs_dir=tmp_path / "configs", jobs=2)  # fmt: skip
@@ -82,6 +92,12 @@ def test_synthetic_suite_end_to_end(tmp_path: Path) -> None:
         assert r["status"] == "done" and 0.0 <= r["selection_miou"] <= 1.0 and r["instance_count"] >= 4
         assert (tmp_path / "data" / "synthetic" / name / "ilov3splat_cache").is_dir()
         assert set(r["timings_s"]) == {"preprocess", "train", "eval"}
+        # per-view numbers, not only means: the worst view is named and is the minimum
+        assert r["psnr_min"] == min(v["psnr"] for v in r["per_view"].values())
+        assert r["psnr_min_view"] in r["per_view"] and r["selection_worst_view"] in r["selection_per_view"]
+        assert f"{r['psnr_min']:.2f} ({r['psnr_min_view']})" in markdown
+    images = sorted((tmp_path / "data" / "synthetic" / "tiny_b" / "images").glob("*.png"))
+    assert np.asarray(Image.open(images[0])).shape[-1] == 3  # the variant's images are opaque RGB
     # The two scenes trained at the same time (the local executor, --jobs 2): their train stages overlap.
     spans = {name: results[name]["train_window"] for name in ("tiny_a", "tiny_b")}  # wall-clock [start, end]
     assert spans["tiny_a"][0] < spans["tiny_b"][1] and spans["tiny_b"][0] < spans["tiny_a"][1]
