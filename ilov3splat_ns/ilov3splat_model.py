@@ -111,6 +111,9 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     visible_only_language: bool = True
     """Evaluate the language field only at Gaussians the view's projection keeps (radii > 0), zeros elsewhere: the
     same render, losses and gradients, at a cost that scales with the visible Gaussians instead of all."""
+    opacity_reg_weight: float = 0.0
+    """Weight of a penalty on the mean opacity of the Gaussians (0: off): Gaussians that no view needs fade and are
+    culled, which empties weakly observed space in short runs."""
     background: Literal["auto", "learned", "splatfacto"] = "auto"
     """Colour behind the Gaussians: learned (one RGB parameter, initialised to the training images' border colour,
     used in training and evaluation: an open backdrop no geometry covers), splatfacto (background_color, random in
@@ -487,6 +490,8 @@ class Ilov3SplatModel(SplatfactoModel):
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.config.opacity_reg_weight > 0 and self.training:
+            loss_dict["opacity_reg"] = self.config.opacity_reg_weight * torch.sigmoid(self.opacities).mean()
         if "semantic_features" in outputs and "semantics" in batch:
             loss_dict.update(self._semantic_losses(outputs["semantic_features"], batch["semantics"]))
         return loss_dict
