@@ -158,6 +158,22 @@ def test_learned_background_for_opaque_images_splatfacto_for_rgba() -> None:
     assert other.background_mode == "splatfacto"
 
 
+def test_opacity_penalty_is_the_weighted_mean_opacity_and_lowers_every_opacity() -> None:
+    from test_model import camera
+
+    model = _model(Backdrop(alpha=False, border_rgb=(0.5, 0.5, 0.5)), opacity_reg_weight=0.01)
+    model.train()
+    model.optimizers = {}
+    model.strategy.step_pre_backward = lambda *args, **kwargs: None
+    outputs = model.get_outputs(camera())
+    losses = model.get_loss_dict(outputs, {"image": torch.ones(30, 40, 3)})
+    expected = 0.01 * torch.sigmoid(model.opacities).mean()
+    assert float(losses["opacity_reg"]) == pytest.approx(float(expected), rel=1e-6)
+    losses["opacity_reg"].backward()
+    assert (model.gauss_params["opacities"].grad > 0).all()  # descent lowers every opacity
+    assert "opacity_reg" not in _model(None).get_loss_dict(outputs, {"image": torch.ones(30, 40, 3)})  # off: 0
+
+
 # ---------------------------------------------------------------------------------------------- per-view numbers
 
 
