@@ -16,8 +16,9 @@ from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from ilov3splat_ns.data.backdrop import BACKDROP_METADATA_KEY, Backdrop
 from ilov3splat_ns.data.targets import pixel_centers_uv
-from ilov3splat_ns.data.view_tensors import sample_view_tensors
+from ilov3splat_ns.data.view_tensors import same_device, sample_view_tensors
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights, weighted_losses
@@ -124,6 +125,13 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     """torch.compile the per-pixel decoders and semantic losses (forward and backward) into a few fused kernels:
     "default" or "reduce-overhead" (CUDA graphs) as torch.compile's mode; auto = "default" on CUDA, off
     elsewhere. Falls back to eager, with one warning, where compiling fails."""
+    opacity_reg_weight: float = 0.0
+    """Weight of a penalty on the mean opacity of the Gaussians (0: off): Gaussians that no view needs fade and are
+    culled, which empties weakly observed space in short runs."""
+    background: Literal["auto", "learned", "splatfacto"] = "auto"
+    """Colour behind the Gaussians: learned (one RGB parameter, initialised to the training images' border colour,
+    used in training and evaluation: an open backdrop no geometry covers), splatfacto (background_color, random in
+    training) or auto (learned for opaque images, splatfacto for images with alpha)."""
 
 
 def compile_bucket(num_masks: int) -> int:
@@ -152,17 +160,6 @@ def _sampled_semantic_terms(heads, weights, pixel_features, rows, cols, H, W, sc
     )  # fmt: skip
 
 
-def _same_device(a: torch.device, b: torch.device) -> bool:
-    """Whether two devices are one ("cuda" is the current CUDA device)."""
-    if a.type != b.type:
-        return False
-    if a.type != "cuda":
-        return True
-    return (a.index if a.index is not None else torch.cuda.current_device()) == (
-        b.index if b.index is not None else torch.cuda.current_device()
-    )
-
-
 def semantic_losses_at_pixels(
     heads: SemanticHeads, weights: SemanticLossWeights, functions: Tuple[CompiledFunction, CompiledFunction],
     pixel_features: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, H: int, W: int, scale: torch.Tensor,
@@ -179,7 +176,7 @@ def semantic_losses_at_pixels(
     if terms.compiled and num_masks is not None:
         num_masks = compile_bucket(num_masks)  # a few graph shapes; empty mask slots weigh nothing
     view = getattr(semantics, "tensors", None) if getattr(semantics, "tensor_cache", None) is not None else None
-    if sampled.compiled and view is not None and _same_device(semantics.device, pixel_features.device) and num_masks:
+    if sampled.compiled and view is not None and same_device(semantics.device, pixel_features.device) and num_masks:
         # the view's mask embeddings padded to the bucket, so that views with different mask counts share a graph
         view = view._replace(clip=torch.nn.functional.pad(view.clip, (0, 0, 0, num_masks - view.clip.shape[0])))
         language, instance, dino = sampled(
@@ -220,6 +217,7 @@ class Ilov3SplatModel(SplatfactoModel):
         if seed_colors is not None:
             self.seed_points = (self.seed_points[0], seed_colors)
             self._init_colors_from_seed(seed_colors)
+        self._populate_background(self.kwargs.get("metadata", {}).get(BACKDROP_METADATA_KEY))
         self.info: Dict = {}
         # What the data manager's semantic cache recorded (nerfstudio hands the dataset metadata to the model);
         # None without a cache. A loaded checkpoint replaces it with the record the run was trained on.
@@ -233,6 +231,23 @@ class Ilov3SplatModel(SplatfactoModel):
                 widths = self._semantic_widths()
             if widths is not None:
                 self._populate_semantic_modules(*widths)
+
+    def _populate_background(self, backdrop: Optional[Backdrop]) -> None:
+        """The background mode (`background`) and the learned colour's parameter (logits; kept in every model so
+        that checkpoints of either mode load)."""
+        mode = self.config.background
+        if mode == "auto":
+            # RGBA images say where nothing is (splatfacto's random background teaches the Gaussians to leave it
+            # empty); opaque images show a backdrop that the background colour, not Gaussians, should explain.
+            mode = "learned" if backdrop is not None and not backdrop.alpha else "splatfacto"
+        self.background_mode: str = mode
+        initial = torch.tensor(backdrop.border_rgb if backdrop is not None else (0.5, 0.5, 0.5))
+        self.background_logit = torch.nn.Parameter(torch.logit(initial.clamp(0.02, 0.98)))
+
+    def _get_background_color(self) -> torch.Tensor:
+        if self.background_mode == "learned":
+            return torch.sigmoid(self.background_logit)
+        return super()._get_background_color()
 
     def _semantic_widths(self) -> Optional[Tuple[int, int]]:
         """(clip_dim, dino_dim) of the heads: the cache's, checked against explicit flags; None = no heads."""
@@ -308,6 +323,8 @@ class Ilov3SplatModel(SplatfactoModel):
 
     def get_param_groups(self) -> Dict[str, list]:
         groups = super().get_param_groups()
+        if self.background_mode == "learned":
+            groups["background"] = [self.background_logit]
         if self.semantic_heads is not None:
             groups["language_grid"] = list(self.semantic_heads.language_field.encoding.parameters())
             groups["semantic_mlps"] = (
@@ -335,9 +352,13 @@ class Ilov3SplatModel(SplatfactoModel):
     def get_extra_state(self) -> Dict:
         """Saved in the checkpoint: the cache and text encoder this model was trained with (plain JSON types, so
         the weights-only loader reads it)."""
-        return {"semantics": self.semantics_record.to_json() if self.semantics_record is not None else None}
+        return {"semantics": self.semantics_record.to_json() if self.semantics_record is not None else None,
+                "background": self.background_mode}  # fmt: skip
 
     def set_extra_state(self, state) -> None:
+        if isinstance(state, dict):
+            # the mode the run was trained with (checkpoints from before the learned background: splatfacto's)
+            self.background_mode = state.get("background", "splatfacto")
         recorded = state.get("semantics") if isinstance(state, dict) else None
         if recorded is None:
             return
@@ -579,6 +600,8 @@ class Ilov3SplatModel(SplatfactoModel):
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.config.opacity_reg_weight > 0 and self.training:
+            loss_dict["opacity_reg"] = self.config.opacity_reg_weight * torch.sigmoid(self.opacities).mean()
         if "semantic_features" in outputs and "semantics" in batch:
             loss_dict.update(
                 self._semantic_losses(outputs["semantic_features"], batch["semantics"], outputs.get("semantic_lattice"))

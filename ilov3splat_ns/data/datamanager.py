@@ -22,6 +22,7 @@ from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatama
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
+from ilov3splat_ns.data.backdrop import BACKDROP_METADATA_KEY, dataset_backdrop
 from ilov3splat_ns.data.scene_check import check_dataparser_scene
 from ilov3splat_ns.data.targets import (
     DEFAULT_MASK_WEIGHT,
@@ -30,7 +31,7 @@ from ilov3splat_ns.data.targets import (
     pixel_centers_uv,
     sample_view_targets,
 )
-from ilov3splat_ns.data.view_tensors import ViewTensorCache, ViewTensors, sample_view_tensors
+from ilov3splat_ns.data.view_tensors import ViewTensorCache, ViewTensors, same_device, sample_view_tensors
 from ilov3splat_ns.formats.cache import (
     DEFAULT_CACHE_DIR_NAME,
     SEMANTICS_METADATA_KEY,
@@ -65,11 +66,6 @@ def sizes_compatible(cache_hw: Tuple[int, int], image_hw: Tuple[int, int]) -> bo
     (hc, wc), (hi, wi) = cache_hw, image_hw
     ratio = wi / wc
     return abs(hc * ratio - hi) <= 1.0 + ratio
-
-
-def _same_device(a: torch.device, b: torch.device) -> bool:
-    """a and b are one device; "cuda" (the current device) matches "cuda:0" (tensors always carry an index)."""
-    return a.type == b.type and (a.index == b.index or a.index is None or b.index is None)
 
 
 class ViewSemantics:
@@ -142,7 +138,7 @@ class ViewSemantics:
 
     def sample(self, pixel_uv: Tensor, scale: Optional[Tensor] = None) -> SampledTargets:
         """Hybrid CLIP target, validity, mask ids and DINO target at pixel_uv [P, 2] and tile scale [P] (or None)."""
-        if self.tensor_cache is not None and _same_device(pixel_uv.device, self.device):
+        if self.tensor_cache is not None and same_device(pixel_uv.device, self.device):
             return sample_view_tensors(self.tensors, pixel_uv, scale, self.mask_weight)
         return sample_view_targets(self.view, pixel_uv, scale, self.mask_weight, self.mask_embeddings)
 
@@ -233,8 +229,11 @@ class Ilov3SplatDataManager(FullImageDatamanager):
         self.semantics_record: Optional[SemanticsRecord] = (
             SemanticsRecord.of(self.semantic_source) if self.semantic_source is not None else None
         )
+        # The training images' backdrop (alpha or not, border colour) for the model's background colour.
+        backdrop = dataset_backdrop(self.train_dataset)
         for dataset in (self.train_dataset, self.eval_dataset):
             dataset.metadata[SEMANTICS_METADATA_KEY] = self.semantics_record
+            dataset.metadata[BACKDROP_METADATA_KEY] = backdrop
         self.view_tensor_cache: Optional[ViewTensorCache] = None
         if config.targets_on_device and self.semantic_source is not None:
             on_cuda = torch.device(self.device).type == "cuda"

@@ -210,3 +210,15 @@ def sample_view_tensors(
         terms = [(y * wd + x, wt) for y, x, wt in _bilinear_terms(uv, hd, wd)]
         dino_target = _weighted_rows(view.dino.reshape(hd * wd, channels), terms)
     return SampledTargets(clip_target, clip_valid, mask_ids, dino_target)
+
+
+def same_device(a: torch.device, b: torch.device) -> bool:
+    """Whether two devices are one: "cuda" (the current CUDA device) matches "cuda:0" when that is current (tensors
+    always carry an index, a configured device may not)."""
+    if a.type != b.type:
+        return False
+    if a.type != "cuda":
+        return True
+    return (a.index if a.index is not None else torch.cuda.current_device()) == (
+        b.index if b.index is not None else torch.cuda.current_device()
+    )
