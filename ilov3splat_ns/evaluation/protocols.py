@@ -50,6 +50,10 @@ class SemanticEvalConfig:
     """ScanNet classes that count as background (not GT instances) in the class-agnostic protocol."""
     selection_threshold: float = 0.85
     """Relative selection threshold of the text queries (see ilov3splat-query)."""
+    selection_min_score: float = 0.0
+    """Mean relevancy a cluster needs to be selected at all. 0 = the authors' protocol: each category the labels name
+    for a view is answered by its best cluster (and those within the threshold of it); ilov3splat-query's 0.55 is
+    for open queries, where "nothing matches" is a valid answer."""
     iou_threshold: float = 0.25
     """mAcc counts pairs / GT instances with IoU above this."""
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
@@ -109,7 +113,7 @@ def evaluate_selection(
     """
     categories = labels.categories
     results = answer_queries(run, categories, text_encoder, threshold=config.selection_threshold,
-                             clustering=config.clustering)  # fmt: skip
+                             min_score=config.selection_min_score, clustering=config.clustering)  # fmt: skip
     selections = torch.stack([result.selection.mask for result in results], dim=-1).to(run.device).float()
     cameras = dict(run.views(labels.split))
     index = {category: q for q, category in enumerate(categories)}
