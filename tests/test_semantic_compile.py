@@ -8,23 +8,19 @@ import warnings
 
 import pytest
 import torch
+from joint_models import small_joint_model
 from nerfstudio.cameras.cameras import Cameras, CameraType
-from nerfstudio.data.scene_box import SceneBox
 from test_view_tensors import make_view
 from test_visible_language import FixedTargets
 
 from ilov3splat_ns.data.datamanager import ViewSemantics
 from ilov3splat_ns.data.view_tensors import ViewTensorCache
-from ilov3splat_ns.fields.encoding import MultiGridConfig
-from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.ilov3splat_model import (
-    Ilov3SplatModelConfig,
     _sampled_semantic_terms,
     _semantic_terms,
     compile_bucket,
 )
 from ilov3splat_ns.kernels.compiled import CompiledFunction
-from ilov3splat_ns.kernels.hash_grid import HashGridConfig
 
 CUDA_MARKS = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
 
@@ -32,27 +28,7 @@ CUDA_MARKS = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(),
 def make_model(device: str, compile_backend=None, stride: int = 2, clip_dim: int = 24):
     """A small joint model whose heads fit `make_view` (24-d CLIP, 5-d DINO) or `FixedTargets` (clip_dim 12);
     compiled with `compile_backend`."""
-    grid = HashGridConfig(
-        num_levels=4, features_per_level=2, log2_hashmap_size=12, base_resolution=4, max_resolution=32
-    )
-    generator = torch.Generator().manual_seed(0)
-    points = (torch.rand(150, 3, generator=generator) - 0.5) * 0.8
-    colors = torch.randint(0, 256, (150, 3), generator=generator).float()
-    config = Ilov3SplatModelConfig(
-        language_field=LanguageFieldConfig(grids=MultiGridConfig(grids=(grid,)), code_dim=6, hidden_dim=16),
-        clip_dim=clip_dim, dino_dim=5, dino_code_dim=3, decoder_hidden_dim=16, decoder_hidden_layers=1,
-        semantic_start_step=0, instance_ramp_steps=0, sh_degree=1, background_color="black", semantic_pixels=300,
-        semantic_render_stride=stride, semantic_compile="off",
-    )  # fmt: skip
-    torch.manual_seed(1)
-    model = config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4,
-                         seed_points=(points, colors))  # fmt: skip
-    model = model.to(device)
-    model.semantic_supervision = True
-    model.train()
-    model.step = 6000
-    model.optimizers = {}
-    model.strategy.step_pre_backward = lambda *args, **kwargs: None
+    model = small_joint_model(device, stride, clip_dim=clip_dim, semantic_pixels=300, semantic_compile="off")
     if compile_backend is not None:
         model._semantic_functions = (
             CountingFunction(_semantic_terms, "default", backend=compile_backend),
