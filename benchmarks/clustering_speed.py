@@ -3,14 +3,18 @@
 Synthetic but scene-shaped input: the positions of gsplat's "garden" fixture (138,766 SfM points) tiled with jitter
 up to N; the scene is cut into spatial regions (nearest of R random seed points), every region is an object whose
 Gaussians share an 8-d instance feature blob (some regions share a blob, so stage 2 has objects to split) and a
-CLIP-like 512-d embedding. Opacities: 20 % below 0.05 (left out of the subsample).
+16-d language code, decoded to 512-d by the model's LanguageDecoder (random weights). Opacities: 20 % below 0.05
+(left out of the subsample). The query is the project's own (`answer_on_representatives`, 20-scale sweep with
+--sweep), timed as the median of --query-repeats after one warm-up query; the hash-grid language field is timed
+apart at the number of representatives (the codes themselves are a stand-in table).
 
     python benchmarks/clustering_speed.py                          # 100k and 1M, CPU
     python benchmarks/clustering_speed.py --device cuda --sizes 1000000
     python benchmarks/clustering_speed.py --sweep                  # the query with the 20-scale sweep
 
 Prints seconds per stage. On CUDA: cuML HDBSCAN / DBSCAN when importable, else CPU clustering with the
-nearest-neighbour assignment on the GPU.
+feature-space nearest-neighbour assignment on the GPU. --traceback-after S prints every thread's stack after S
+seconds (for a run stopped by a time limit: where it was).
 """
 
 from __future__ import annotations
@@ -24,15 +28,76 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ilov3splat_ns.query.clustering import ClusteringConfig, cluster_instances
-from ilov3splat_ns.query.relevancy import (
-    CANONICAL_NEGATIVES,
-    best_scale_relevancy,
-    representative_indices,
-    select_instances,
-)
+from ilov3splat_ns.fields.decoders import LanguageDecoder
+from ilov3splat_ns.query.clustering import ClusteringConfig, cluster_instances, resolve_backend
+from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, representative_indices
+from ilov3splat_ns.query.scene_query import DEFAULT_MIN_SCORE, answer_on_representatives
 
 DEFAULT_FIXTURE = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "gsplat_test_garden.npz"
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def import_backend(backend: str) -> None:
+    import sklearn.cluster  # noqa: F401  (DBSCAN, and HDBSCAN's dependency)
+
+    if backend == "hdbscan":
+        import hdbscan  # noqa: F401
+    elif backend == "cuml":
+        import cuml.cluster  # noqa: F401
+
+
+class ObjectLanguage:
+    """`LanguageSource` of the synthetic scene: every object (region) has its own 16-d language code, each Gaussian
+    that code plus noise, decoded by a randomly initialised `LanguageDecoder` of the model's default shape."""
+
+    def __init__(self, region: np.ndarray, num_regions: int, device: torch.device, code_dim: int = 16) -> None:
+        gen = torch.Generator().manual_seed(1)
+        self.object_codes = (3.0 * torch.randn(num_regions, code_dim, generator=gen)).to(device)
+        self.region = torch.from_numpy(region).to(device)
+        self.code_noise = 0.05
+        torch.manual_seed(2)
+        self.decoder = LanguageDecoder(code_dim=code_dim).to(device).eval()
+        # He-initialised and bias-free, distinct codes decode to distinct directions (cosine ~0.6 between
+        # objects; default init maps every code to nearly the same one, and every object would match).
+        for module in self.decoder.modules():
+            if isinstance(module, torch.nn.Linear):
+                torch.nn.init.kaiming_normal_(module.weight)
+                torch.nn.init.zeros_(module.bias)
+
+    def language_codes(self, indices=None):
+        region = self.region if indices is None else self.region[indices]
+        noise = torch.randn(region.shape[0], self.object_codes.shape[1], device=region.device)
+        return self.object_codes[region] + self.code_noise * noise
+
+    @torch.no_grad()
+    def decode_language(self, codes, scale):
+        return self.decoder(codes, float(scale)).embedding
+
+    @torch.no_grad()
+    def object_embedding(self, index: int, scale: float = 0.2):
+        return self.decode_language(self.object_codes[index : index + 1], scale)[0]
+
+
+@torch.no_grad()
+def language_field_ms(num_points: int, device: torch.device, repeats: int = 5) -> float:
+    """Median ms of the model's default language field (two hash grids + MLP) at ``num_points`` positions."""
+    from ilov3splat_ns.fields.language_field import LanguageFieldConfig
+
+    field = LanguageFieldConfig().setup().to(device)
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], device=device)
+    means = torch.rand(num_points, 3, device=device) * 2 - 1
+    times = []
+    for _ in range(repeats + 1):
+        sync(device)
+        t0 = time.perf_counter()
+        field(means, aabb)
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:])) * 1e3
 
 
 def garden_positions(num_points: int, fixture: Path, rng: np.random.Generator) -> np.ndarray:
@@ -78,55 +143,57 @@ def run(num_points: int, args) -> None:
     config = ClusteringConfig(
         backend=args.backend, max_points=args.max_points, stage1_points=args.stage1_points, num_jobs=args.jobs
     )
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+    # The clustering libraries' imports (hdbscan pulls in scikit-learn: ~2.5 s on the dev CPU) are a once-per-
+    # process cost, timed apart from the clustering.
+    t0 = time.perf_counter()
+    import_backend(resolve_backend(config.backend, device.type == "cuda"))
+    import_s = time.perf_counter() - t0
+    sync(device)
     t0 = time.perf_counter()
     result = cluster_instances(feats_t, pos_t, opa_t, config)
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+    sync(device)
     cluster_s = time.perf_counter() - t0
 
-    # Query as `answer_queries(decode="representatives")` runs it: CLIP-like per-object embeddings decoded only
-    # at <= 256 representatives per instance, the 20-scale sweep and the selection there, the kept instances
-    # expanded to all their Gaussians by label. The query is object 0's embedding plus noise.
+    # The query is `answer_on_representatives`, the code `answer_queries` runs (decode="representatives"), on
+    # per-object language codes decoded by the model's own (randomly initialised) LanguageDecoder; the text
+    # embedding is object 0's decoded embedding plus noise. Text encoding is not timed (one CLIP text pass).
+    source = ObjectLanguage(region, args.regions, device)
+    query = F.normalize(source.object_embedding(0) + 0.3 * F.normalize(torch.randn(args.embed_dim, device=device),
+                                                                        dim=0), dim=-1)[None]  # fmt: skip
+    # Canonical negatives like CLIP's "object" / "stuff": a little like everything (decoded random codes).
     gen = torch.Generator().manual_seed(0)
-    dim = args.embed_dim
-    object_emb = F.normalize(torch.randn(args.regions, dim, generator=gen), dim=-1).to(device)
-    other_emb = torch.roll(object_emb, 1, dims=0)
-    region_t = torch.from_numpy(region).to(device)
-    query = F.normalize(object_emb[0].cpu() + 0.5 * F.normalize(torch.randn(dim, generator=gen), dim=0), dim=-1)
-    query = query.to(device)
-    negatives = F.normalize(torch.randn(len(CANONICAL_NEGATIVES), dim, generator=gen), dim=-1).to(device)
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    labels = result.labels
-    idx = representative_indices(labels)
-    noise = 0.02 * torch.randn(idx.shape[0], dim, device=device)
-
-    def embed_fn(scale: float) -> torch.Tensor:
-        # Stand-in for the scale-conditioned decoder: blends towards another object's embedding with scale.
-        rep_region = region_t[idx]
-        return F.normalize(object_emb[rep_region] + noise + (scale - 0.05) * other_emb[rep_region], dim=-1)
-
+    negative_codes = 3.0 * torch.randn(len(CANONICAL_NEGATIVES), source.object_codes.shape[1], generator=gen)
+    negatives = source.decode_language(negative_codes.to(device), 0.2)
     scales = None if args.sweep else [0.05]
-    sweep = best_scale_relevancy(embed_fn, scales, query, negatives, labels[idx])
-    selection = select_instances(sweep.relevancy, labels[idx])
-    kept = torch.tensor([inst.id for inst in selection.instances], device=device, dtype=labels.dtype)
-    mask = torch.isin(labels, kept)
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    query_s = time.perf_counter() - t0
+    labels = result.labels
 
+    def one_query():
+        return answer_on_representatives(source, ["object 0"], result, labels, None, query, negatives, None,
+                                         0.85, "relative", scales, DEFAULT_MIN_SCORE)[0]  # fmt: skip
+
+    times = []
+    for _ in range(args.query_repeats + 1):  # the first call warms up (CUDA kernels, cuBLAS) and is not counted
+        sync(device)
+        t0 = time.perf_counter()
+        answer = one_query()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    query_s = float(np.median(times[1:])) if len(times) > 1 else times[0]
+    first_query_s = times[0]
+    mask = answer.selection.mask
+    num_reps = representative_indices(labels).numel()
+    # What the run's hash-grid language field costs at that many points (codes above are a stand-in table).
+    field_ms = language_field_ms(num_reps, device)
     hit = region[mask.cpu().numpy()]
     precision = float((hit == 0).mean()) if hit.size else 0.0
     line = (
         f"N={num_points:>8d} device={device.type} backend={result.backend} clustered={result.num_clustered} "
-        f"| cluster {cluster_s:6.2f} s | query ({'20 scales' if args.sweep else '1 scale'}, {idx.numel()} "
-        f"representatives) {query_s * 1e3:7.1f} ms | (scene generation {gen_s:5.1f} s) "
+        f"| cluster {cluster_s:6.2f} s | query ({'20 scales' if args.sweep else '1 scale'}, {num_reps} "
+        f"representatives) {query_s * 1e3:7.1f} ms (median of {args.query_repeats}; first {first_query_s * 1e3:.0f} ms)"
+        f" + language field there {field_ms:.1f} ms | (scene generation {gen_s:5.1f} s, imports {import_s:.1f} s) "
         f"| {result.num_semantic} stage-1 clusters, {result.num_instances} instances, "
         f"noise {float((result.labels < 0).float().mean()):.3f}, "
-        f"query kept {len(selection.instances)} instance(s), precision vs object 0 {precision:.3f}"
+        f"query kept {len(answer.selection.instances)} instance(s), precision vs object 0 {precision:.3f}"
     )
     line += " | steps " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items())
     print(line, flush=True)
@@ -144,12 +211,18 @@ def main(argv=None) -> None:
     parser.add_argument("--blobs", type=int, default=40, help="distinct instance-feature blobs (≤ regions)")
     parser.add_argument("--embed-dim", type=int, default=512)
     parser.add_argument("--sweep", action="store_true", help="query with the 20-scale sweep (else one scale)")
+    parser.add_argument("--traceback-after", type=float, default=0.0, help="dump stacks after this many s (0: off)")
+    parser.add_argument("--query-repeats", type=int, default=5, help="timed queries after one warm-up query")
     parser.add_argument("--fixture", type=Path, default=DEFAULT_FIXTURE)
     args = parser.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         message = "benchmarks/clustering_speed.py: --device cuda but CUDA is unavailable; use --device cpu."
         print(message, file=sys.stderr)
         raise SystemExit(2)
+    if args.traceback_after > 0:
+        import faulthandler
+
+        faulthandler.dump_traceback_later(args.traceback_after, exit=False)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}", flush=True)
     for size in args.sizes:
         run(size, args)

@@ -33,7 +33,8 @@ lego=/tmp/lego-400; rm -rf $lego; cp -r .gpu/data/lego-400 $lego
 clustering_sizes() {  # clustering and query time at 100k, 1M, 3M Gaussians, one process per size (bounded)
     for n in ${CLUSTER_SIZES:-100000 1000000 3000000}; do
         timeout ${CLUSTER_TIMEOUT:-100} python benchmarks/clustering_speed.py --device cuda --jobs 16 --sweep \
-            --fixture .gpu/data/gsplat_test_garden.npz --sizes $n >> "$OUT/clustering.log" 2>&1 \
+            --fixture .gpu/data/gsplat_test_garden.npz --sizes $n --traceback-after $((${CLUSTER_TIMEOUT:-100} - 5)) \
+            >> "$OUT/clustering.log" 2>&1 \
             || echo "N=$n: stopped or failed (rc $?)" >> "$OUT/clustering.log"
     done
     grep -E "^N=|stopped" "$OUT/clustering.log"

@@ -199,6 +199,39 @@ def test_nearest_neighbors_matches_brute_force():
     np.testing.assert_array_equal(idx_cut, np.where(dist.min(1) <= cut, dist.argmin(1), -1))
 
 
+@pytest.mark.parametrize("offset", [0.0, 1e4])
+def test_matmul_nearest_neighbors_equal_the_kd_tree(offset):
+    """The GPU path's GEMM expansion (run here on CPU tensors) returns the KD-tree's exact answers, also far from
+    the origin, where the float32 expansion loses every digit of small distances."""
+    rng = np.random.default_rng(6)
+    refs = rng.normal(size=(5000, 8)) * 3.0 + offset
+    queries = np.concatenate([refs[rng.integers(0, 5000, 700)] + rng.normal(scale=1e-4, size=(700, 8)),
+                              rng.normal(size=(300, 8)) * 3.0 + offset])  # fmt: skip
+    idx_tree, d_tree = nearest_neighbors(queries, refs, method="kdtree")
+    idx_mm, d_mm = nearest_neighbors(torch.from_numpy(queries), torch.from_numpy(refs), method="matmul",
+                                     chunk_elements=1 << 20)  # several chunks  # fmt: skip
+    np.testing.assert_array_equal(idx_mm, idx_tree)
+    np.testing.assert_allclose(d_mm, d_tree, rtol=1e-9, atol=1e-12)
+    cut = float(np.median(d_tree))
+    idx_cut, d_cut = nearest_neighbors(torch.from_numpy(queries), torch.from_numpy(refs), max_distance=cut,
+                                       method="matmul")  # fmt: skip
+    np.testing.assert_array_equal(idx_cut, np.where(d_tree <= cut, idx_tree, -1))
+    assert np.isinf(d_cut[idx_cut < 0]).all()
+
+
+def test_matmul_nearest_neighbors_with_duplicated_references_searches_exhaustively():
+    """Eight or more equidistant candidates leave the expansion unsure; those rows are searched by differences
+    and still get the exact nearest distance (which of the equidistant references is an arbitrary choice)."""
+    rng = np.random.default_rng(7)
+    base = rng.normal(size=(50, 4))
+    refs = np.concatenate([np.repeat(base[:5], 12, axis=0), base[5:]])  # 5 points repeated 12 times
+    queries = np.concatenate([base[:5] + 1e-6, rng.normal(size=(40, 4))])
+    idx_tree, d_tree = nearest_neighbors(queries, refs, method="kdtree")
+    idx_mm, d_mm = nearest_neighbors(torch.from_numpy(queries), torch.from_numpy(refs), method="matmul")
+    np.testing.assert_allclose(d_mm, d_tree, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(refs[idx_mm], refs[idx_tree])  # same point, maybe another copy of it
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_paths_match_cpu():

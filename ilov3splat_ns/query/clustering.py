@@ -69,8 +69,8 @@ class ClusteringConfig:
     """DBSCAN: Gaussians within spatial_eps (the point itself included) that make a core point."""
     min_instance_size: int = 25
     """Stage-2 pieces with fewer Gaussians become noise (floaters, slivers split off an object); 0 keeps all."""
-    gpu_chunk_elements: int = 1 << 28
-    """CUDA nearest-neighbour search: distance-matrix entries per chunk (2^28 float32 = 1 GiB)."""
+    gpu_chunk_elements: int = 1 << 27
+    """CUDA nearest-neighbour search in feature space: distance-matrix entries per chunk (2^27 float64 = 1 GiB)."""
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -159,38 +159,35 @@ def nearest_neighbors(
     references: ArrayLike,
     max_distance: Optional[float] = None,
     num_jobs: int = 2,
-    chunk_elements: int = 1 << 28,
+    chunk_elements: int = 1 << 27,
+    method: Literal["auto", "kdtree", "matmul"] = "auto",
 ) -> Tuple[np.ndarray, np.ndarray]:
     """Index of the nearest reference point of each query point (exact, Euclidean).
 
-    CUDA tensors: chunked brute force with ``torch.cdist`` on the GPU (differences, not the matmul expansion, so
-    small distances between far-from-origin points stay exact). Otherwise a SciPy KD-tree.
+    ``method`` "kdtree": a SciPy KD-tree on the CPU. "matmul": chunked distance matrices by matrix products on the
+    tensors' device (:func:`_nearest_by_matmul`; exact, see there). "auto": matmul for CUDA tensors, else the
+    KD-tree.
 
     Args:
         queries: [Q, D].
         references: [R, D], R ≥ 1.
         max_distance: queries with no reference within this distance get index -1.
         num_jobs: KD-tree query threads.
-        chunk_elements: CUDA path, distance-matrix entries computed at once.
+        chunk_elements: matmul path, distance-matrix entries computed at once (float64: 2^27 = 1 GiB).
+        method: see above.
 
     Returns:
         indices [Q] int64 (-1 where none within max_distance), distances [Q] float64 (inf there).
     """
-    if isinstance(queries, Tensor) and queries.is_cuda:
-        refs = references if isinstance(references, Tensor) else torch.from_numpy(np.asarray(references))
-        refs = refs.to(queries.device, torch.float32)
-        queries = queries.to(torch.float32)
-        chunk = max(1, chunk_elements // max(1, refs.shape[0]))
-        index_parts, dist_parts = [], []
-        for start in range(0, queries.shape[0], chunk):
-            dist = torch.cdist(queries[start : start + chunk], refs, compute_mode="donot_use_mm_for_euclid_dist")
-            best_dist, best_index = dist.min(dim=1)
-            index_parts.append(best_index)
-            dist_parts.append(best_dist)
-        if not index_parts:
-            return np.zeros(0, np.int64), np.zeros(0, np.float64)
-        indices = torch.cat(index_parts).cpu().numpy().astype(np.int64)
-        distances = torch.cat(dist_parts).double().cpu().numpy()
+    if method == "auto":
+        method = "matmul" if isinstance(queries, Tensor) and queries.is_cuda else "kdtree"
+    if method == "matmul":
+        device = queries.device if isinstance(queries, Tensor) else torch.device("cpu")
+        query_t = queries if isinstance(queries, Tensor) else torch.from_numpy(np.asarray(queries))
+        refs_t = references if isinstance(references, Tensor) else torch.from_numpy(np.asarray(references))
+        index_t, dist_sq = _nearest_by_matmul(query_t.to(device), refs_t.to(device), chunk_elements)
+        indices = index_t.cpu().numpy().astype(np.int64)
+        distances = np.sqrt(dist_sq.cpu().numpy())
         if max_distance is not None:
             far = distances > max_distance
             indices[far] = NOISE
@@ -207,6 +204,67 @@ def nearest_neighbors(
     indices = indices.astype(np.int64)
     indices[~np.isfinite(distances)] = NOISE
     return indices, distances
+
+
+def _nearest_by_matmul(
+    queries: Tensor, references: Tensor, chunk_elements: int = 1 << 27, candidates: int = 8
+) -> Tuple[Tensor, Tensor]:
+    """Exact nearest reference of each query from matrix products, on the tensors' device.
+
+    torch.cdist's difference-based CUDA kernel handles ~1e9 pairs/s (2 s for 80k x 20k in 8-d on an H100, minutes
+    for the 1M-Gaussian reduction), while |q|^2 + |r|^2 - 2 q.r is one GEMM. In float64 and centred on the
+    references' mean the expansion's rounding error is bounded by tol below; the ``candidates`` smallest expanded
+    distances are recomputed exactly from differences, and a row whose k-th candidate lies within tol of its best
+    exact distance (only near-exact ties, e.g. duplicated references) is searched exhaustively by differences, so
+    the result is the exact nearest neighbour (ties between equidistant references may resolve differently
+    from a KD-tree). Float64 GEMMs are fast on data-centre GPUs (H100: ~50 TFLOP/s), 1/32-1/64 of float32 on
+    consumer cards, still well under a second per million queries in 8-d.
+
+    Args:
+        queries: [Q, D].
+        references: [R, D], R >= 1.
+        chunk_elements: distance-matrix entries per chunk.
+        candidates: expanded-distance candidates re-checked exactly per query.
+
+    Returns:
+        indices [Q] int64 into references, squared distances [Q] float64.
+    """
+    refs = references.detach().to(torch.float64)
+    centre = refs.mean(dim=0)
+    refs = refs - centre
+    ref_sq = (refs * refs).sum(dim=1)
+    num_refs, dim = refs.shape
+    k = min(candidates, num_refs)
+    # |fl(expansion) - exact| <= gamma_{D+2} (|q|^2 + |r|^2 + 2|q||r|) <= 2 gamma_{D+2} (|q|^2 + |r|^2), plus the
+    # exact recomputation's own rounding; a factor 4 over that as margin.
+    unit = torch.finfo(torch.float64).eps / 2
+    tol_scale = 8.0 * (dim + 4) * unit
+    max_ref_sq = ref_sq.max()
+    rows = max(1, chunk_elements // num_refs)
+    exhaustive_rows = max(1, chunk_elements // max(1, num_refs * dim))
+    index_parts, dist_parts = [], []
+    for start in range(0, queries.shape[0], rows):
+        q = queries[start : start + rows].detach().to(torch.float64) - centre
+        q_sq = (q * q).sum(dim=1)
+        expanded = torch.addmm(ref_sq[None, :], q, refs.T, alpha=-2.0).add_(q_sq[:, None])
+        cand_dist, cand_index = torch.topk(expanded, k, dim=1, largest=False, sorted=True)
+        del expanded
+        diff = q[:, None, :] - refs[cand_index]
+        exact = (diff * diff).sum(dim=-1)
+        best_dist, best_pos = exact.min(dim=1)
+        best_index = cand_index.gather(1, best_pos[:, None]).squeeze(1)
+        if k < num_refs:
+            tol = tol_scale * (q_sq + max_ref_sq)
+            unsure = torch.nonzero(cand_dist[:, -1] - tol <= best_dist, as_tuple=False).reshape(-1)
+            for sub in torch.split(unsure, exhaustive_rows):
+                dq = q[sub][:, None, :] - refs[None]
+                full = (dq * dq).sum(dim=-1)
+                best_dist[sub], best_index[sub] = full.min(dim=1)
+        index_parts.append(best_index)
+        dist_parts.append(best_dist)
+    if not index_parts:
+        return torch.zeros(0, dtype=torch.int64), torch.zeros(0, dtype=torch.float64)
+    return torch.cat(index_parts), torch.cat(dist_parts)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -384,9 +442,9 @@ def _spatial_refine(
 
 
 def _assign_spatial(
-    query_pos: ArrayLike,
+    query_pos: np.ndarray,
     query_sem: np.ndarray,
-    ref_pos: ArrayLike,
+    ref_pos: np.ndarray,
     ref_sem: np.ndarray,
     ref_labels: np.ndarray,
     eps: np.ndarray,
@@ -399,32 +457,15 @@ def _assign_spatial(
     ref_keep = np.flatnonzero((ref_sem >= 0) & np.isfinite(eps[np.maximum(ref_sem, 0)]))
     if query_keep.shape[0] == 0 or ref_keep.shape[0] == 0:
         return out
-    if isinstance(query_pos, Tensor) and query_pos.is_cuda:
-        device = query_pos.device
-        eps_t = torch.from_numpy(eps).to(device, torch.float32)
-
-        def lift_t(pos: Tensor, sem: np.ndarray, keep: np.ndarray) -> Tensor:
-            sem_t = torch.from_numpy(sem[keep]).to(device)
-            scaled = pos[torch.from_numpy(keep).to(device)].float() / eps_t[sem_t][:, None]
-            # Within a cluster the 4th coordinates are equal floats, their difference exactly 0 even in float32.
-            return torch.cat([scaled, (sem_t.float() * _LIFT)[:, None]], dim=1)
-
-        ref_t = ref_pos if isinstance(ref_pos, Tensor) else torch.from_numpy(np.asarray(ref_pos))
-        nearest, _ = nearest_neighbors(
-            lift_t(query_pos, query_sem, query_keep),
-            lift_t(ref_t.to(device), ref_sem, ref_keep),
-            max_distance=1.0,
-            chunk_elements=config.gpu_chunk_elements,
-        )
-    else:
-        qp = _to_numpy("positions", query_pos, np.float64)[query_keep]
-        rp = _to_numpy("positions", ref_pos, np.float64)[ref_keep]
-        nearest, _ = nearest_neighbors(
-            _lift(qp, query_sem[query_keep], eps),
-            _lift(rp, ref_sem[ref_keep], eps),
-            max_distance=1.0,
-            num_jobs=config.num_jobs,
-        )
+    # A KD-tree on the CPU for every device: with the radius bound it visits a handful of nodes per query (0.95 s
+    # for 900k queries on 2 cores), where a GPU distance matrix would hold 900k x 100k entries.
+    nearest, _ = nearest_neighbors(
+        _lift(query_pos[query_keep], query_sem[query_keep], eps),
+        _lift(ref_pos[ref_keep], ref_sem[ref_keep], eps),
+        max_distance=1.0,
+        num_jobs=config.num_jobs,
+        method="kdtree",
+    )
     found = nearest >= 0
     out[query_keep[found]] = ref_labels[ref_keep[nearest[found]]]
     return out
@@ -529,14 +570,8 @@ def cluster_instances(
         if reduced and eps is not None:
             instances = np.empty(num_points, dtype=np.int64)
             instances[sample] = sample_instances
-            if on_cuda and isinstance(positions, Tensor):
-                pos_dev = positions.detach().to(device)
-                query_pos: ArrayLike = pos_dev[torch.from_numpy(rest).to(device)]
-                ref_pos: ArrayLike = pos_dev[torch.from_numpy(sample).to(device)]
-            else:
-                query_pos, ref_pos = positions_np[rest], sample_pos
             instances[rest] = _assign_spatial(
-                query_pos, semantic[rest], ref_pos, sample_semantic, sample_instances, eps, config
+                positions_np[rest], semantic[rest], sample_pos, sample_semantic, sample_instances, eps, config
             )
             lap("assign_spatial")
         elif reduced:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Sequence
+from typing import Dict, List, Literal, Optional, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -39,6 +39,14 @@ DEFAULT_MIN_SCORE = 0.55
 """A cluster must be clearly closer to the query than to the canonical negatives on average (relevancy 0.5 is a
 tie; on the oracle, unrelated queries score below 0.1 against its generic negatives), so a query about something
 absent returns nothing instead of the least bad cluster."""
+
+
+class LanguageSource(Protocol):
+    """What a query reads of a run: per-Gaussian language codes and the decoder to CLIP space."""
+
+    def language_codes(self, indices: Optional[Tensor] = None) -> Tensor: ...
+
+    def decode_language(self, codes: Tensor, scale: float) -> Tensor: ...
 
 
 class QueryError(Ilov3SplatError):
@@ -134,7 +142,7 @@ def answer_queries(
     prompts = encoder.encode_text(list(negatives)).to(device) if negatives else None
     if decode == "representatives":
         semantic = instances.semantic_labels.to(device) if score_level == "semantic" else None
-        return _answer_on_representatives(run, texts, instances, labels, semantic, positives, canonical, prompts,
+        return answer_on_representatives(run, texts, instances, labels, semantic, positives, canonical, prompts,
                                           threshold, threshold_mode, scales, min_score)  # fmt: skip
     codes = run.language_codes()
 
@@ -167,8 +175,8 @@ def answer_queries(
     return [QueryResult(text, float(sweep.best_scale[i]), selections[i], relevancy[i]) for i, text in enumerate(texts)]
 
 
-def _answer_on_representatives(
-    run,
+def answer_on_representatives(
+    run: "LanguageSource",
     texts,
     instances,
     labels,
@@ -182,7 +190,11 @@ def _answer_on_representatives(
     min_score,
 ) -> List[QueryResult]:
     """`answer_queries` with decode="representatives": the sweep, negatives and selection on representatives,
-    then the kept instances expanded to all their Gaussians by label (no decode over all Gaussians)."""
+    then the kept instances expanded to all their Gaussians by label (no decode over all Gaussians).
+
+    `run` is anything with `language_codes(indices)` and `decode_language(codes, scale)` (a `TrainedRun`, or the
+    model's language field and decoder in `benchmarks/clustering_speed.py`); the other arguments are
+    `answer_queries`'s, its text embeddings already encoded."""
     device = labels.device
     reps = representative_indices(labels)  # the sweep's, as with decode="all"
     rep_codes = run.language_codes(reps)
