@@ -66,13 +66,15 @@ if [ -n "${SPEED:-}" ]; then
     #   lego   lego-400 at ITERS (default resolution schedule: 1/4 resolution for the first 3000 steps)
     #   full   lego-400 at full resolution (--pipeline.model.num-downscales 0), FULL_ITERS (default 1000)
     #   cluster  clustering and query at CLUSTER_SIZES
+    #   profile  host ms per Python function of a training run (cProfile), splatfacto and the joint model,
+    #            PROFILE_ITERS (default 1000), PROFILE_ARGS extra ns-train flags for both
     python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
     for part in ${SPEED_PARTS:-tests step lego full cluster}; do case $part in
     tests)
         echo "== CUDA tests: lattice render, compiled losses, visible-only field, device-side targets"
         timeout ${TESTS_TIMEOUT:-180} python -m pytest -q -m gpu tests/test_lattice_render.py \
             tests/test_semantic_compile.py tests/test_visible_language.py tests/test_view_tensors.py \
-            -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
+            tests/test_clustering.py -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
     step)
         if [ "${STEP_HOST:-1}" != 0 ]; then
             echo "== semantic part of a joint step: numpy reads, device sampling, compiled"
@@ -93,6 +95,17 @@ if [ -n "${SPEED:-}" ]; then
     cluster)
         echo "== clustering and query"
         clustering_sizes ;;
+    profile)
+        echo "== host time per function in training (cProfile), splatfacto vs the joint model, ${PROFILE_ITERS:-1000} it"
+        mkdir -p /tmp/speed/profile
+        [ -f /tmp/speed/random_cache.log ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
+        joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0"
+        timeout ${PROFILE_TIMEOUT:-300} python benchmarks/lego_vs_splatfacto.py --data $lego --profile \
+            --iterations ${PROFILE_ITERS:-1000} --methods splatfacto ilov3splat:joint --output-dir /tmp/bench_profile \
+            --extra-args splatfacto="${PROFILE_ARGS:-}" ilov3splat:joint="${PROFILE_ARGS:-} $joint" \
+            --out /tmp/speed/profile/profile.json > "$OUT/profile.log" 2>&1; tail -3 "$OUT/profile.log"
+        cp /tmp/speed/profile/profile_*.txt "$OUT/" 2>/dev/null
+        for f in /tmp/speed/profile/train_*.log; do echo "--- $f" >> "$OUT/profile.log"; tail -8 "$f" >> "$OUT/profile.log"; done ;;
     *) echo "unknown SPEED_PARTS entry: $part" ;;
     esac; done
     exit 0

@@ -36,12 +36,18 @@ def _scalars(run_dir: Path, tag: str) -> List[float]:
     return values
 
 
-def run_method(spec: str, data: Path, iterations: int, output_dir: Path, log_dir: Path, extra: str = "") -> Dict:
-    """Trains and evaluates one ``METHOD[:LABEL]`` (the label names the run, so one method can run twice)."""
+def run_method(spec: str, data: Path, iterations: int, output_dir: Path, log_dir: Path, extra: str = "",
+               profile: bool = False) -> Dict:  # fmt: skip
+    """Trains and evaluates one ``METHOD[:LABEL]`` (the label names the run, so one method can run twice).
+
+    ``profile``: train under cProfile instead (host time per Python function, written as LOG_DIR/profile_LABEL.txt),
+    no evaluation; cProfile slows Python-heavy code, so such a run's step times are not comparable."""
     method, _, label = spec.partition(":")
     label = label or method
     env = dict(os.environ, TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD="1", PYTHONUNBUFFERED="1")
-    train = [sys.executable, "-m", "nerfstudio.scripts.train", method, "--vis", "tensorboard"]
+    stats = log_dir / f"profile_{label}.pstats"
+    python = [sys.executable, "-m", "cProfile", "-o", str(stats)] if profile else [sys.executable]
+    train = [*python, "-m", "nerfstudio.scripts.train", method, "--vis", "tensorboard"]
     train += ["--viewer.quit-on-train-completion", "True", "--max-num-iterations", str(iterations)]
     train += ["--steps-per-save", str(iterations), "--output-dir", str(output_dir), "--experiment-name", "bench"]
     train += ["--timestamp", label, "--logging.steps-per-log", "100", *shlex.split(extra)]
@@ -51,6 +57,11 @@ def run_method(spec: str, data: Path, iterations: int, output_dir: Path, log_dir
         subprocess.run(train, stdout=log, stderr=subprocess.STDOUT, env=env, check=True)
     wall = time.perf_counter() - start
     run_dir = output_dir / "bench" / method / label
+    if profile:
+        text = host_profile(stats, iterations)
+        atomic_write_text(log_dir / f"profile_{label}.txt", text)
+        print(f"--- {spec}: host time per iteration by function (cProfile, {iterations} iterations)\n{text}")
+        return {"method": spec, "iterations": iterations, "train_wall_s": wall, "profile": str(stats)}
     eval_json = log_dir / f"eval_{label}.json"
     with open(log_dir / f"eval_{label}.log", "w") as log:
         evaluate = [sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(run_dir / "config.yml")]
@@ -73,6 +84,27 @@ def run_method(spec: str, data: Path, iterations: int, output_dir: Path, log_dir
     }
 
 
+def host_profile(stats_path: Path, iterations: int, top: int = 45) -> str:
+    """The functions under nerfstudio's train_iteration by cumulative and by own host time, in ms per iteration."""
+    import io
+    import pstats
+
+    stats = pstats.Stats(str(stats_path))
+    rows = []
+    for (filename, line, name), (_, calls, own, cumulative, _) in stats.stats.items():  # type: ignore[attr-defined]
+        short = "/".join(Path(filename).parts[-2:])
+        rows.append((cumulative, own, calls, f"{short}:{line}({name})"))
+    out = io.StringIO()
+    per = 1e3 / max(iterations, 1)
+    for title, key in (("cumulative", 0), ("own", 1)):
+        out.write(f"by {title} time (whole run, divided by the iterations)\n")
+        out.write("| cumulative ms/iter | own ms/iter | calls/iter | function |\n| --- | --- | --- | --- |\n")
+        for row in sorted(rows, key=lambda r: -r[key])[:top]:
+            out.write(f"| {row[0] * per:.3f} | {row[1] * per:.3f} | {row[2] / max(iterations, 1):.1f} | {row[3]} |\n")
+        out.write("\n")
+    return out.getvalue()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("../shared/data/lego-400"), help="blender-format scene")
@@ -81,6 +113,7 @@ def main() -> None:
     parser.add_argument("--extra-args", nargs="*", default=[], help="METHOD[:LABEL]='ns-train flags'")
     parser.add_argument("--output-dir", type=Path, default=Path("/tmp/bench_outputs"), help="nerfstudio runs")
     parser.add_argument("--out", type=Path, default=Path("lego_vs_splatfacto.json"), help="JSON results")
+    parser.add_argument("--profile", action="store_true", help="train under cProfile: host ms per function, no eval")
     args = parser.parse_args()
     if not (args.data / "transforms_train.json").exists():
         raise SystemExit(f"error: {args.data} is not a blender-format scene (no transforms_train.json); pass --data")
@@ -91,7 +124,8 @@ def main() -> None:
     report = {"device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu", "results": []}
     for spec in args.methods:
         try:
-            result = run_method(spec, args.data, args.iterations, args.output_dir, args.out.parent, extra.get(spec, ""))
+            result = run_method(spec, args.data, args.iterations, args.output_dir, args.out.parent, extra.get(spec, ""),
+                                args.profile)  # fmt: skip
         except subprocess.CalledProcessError as error:  # keep the other methods' numbers; the log says why
             result = {"method": spec, "error": f"{error.cmd[2]} exited {error.returncode}; see its log beside --out"}
         result["extra_args"] = extra.get(spec, "")
@@ -101,6 +135,9 @@ def main() -> None:
     print("| method | test PSNR | ms/iter | peak GPU MB | train wall s |")
     print("| --- | --- | --- | --- | --- |")
     for r in report["results"]:
+        if "profile" in r:
+            print(f"| {r['method']} | profiled | | | {r['train_wall_s']:.0f} |")
+            continue
         if "error" in r:
             print(f"| {r['method']} | failed: {r['error']} | | | |")
             continue
