@@ -85,13 +85,17 @@ def run_method(spec: str, data: Path, iterations: int, output_dir: Path, log_dir
 
 
 def host_profile(stats_path: Path, iterations: int, top: int = 45) -> str:
-    """The functions under nerfstudio's train_iteration by cumulative and by own host time, in ms per iteration."""
+    """Host ms per iteration of the functions the training loop calls (about once per iteration or more), by
+    cumulative and by own time. Under cProfile, so Python-heavy functions are inflated."""
     import io
     import pstats
 
     stats = pstats.Stats(str(stats_path))
     rows = []
     for (filename, line, name), (_, calls, own, cumulative, _) in stats.stats.items():  # type: ignore[attr-defined]
+        # Functions of the training loop: called about once per iteration or more; not the import machinery.
+        if calls < 0.5 * iterations or filename.startswith("<frozen") or filename.endswith("inspect.py"):
+            continue
         short = "/".join(Path(filename).parts[-2:])
         rows.append((cumulative, own, calls, f"{short}:{line}({name})"))
     out = io.StringIO()
