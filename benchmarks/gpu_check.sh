@@ -74,7 +74,7 @@ if [ -n "${SPEED:-}" ]; then
         echo "== CUDA tests: lattice render, compiled losses, visible-only field, device-side targets"
         timeout ${TESTS_TIMEOUT:-180} python -m pytest -q -m gpu tests/test_lattice_render.py \
             tests/test_semantic_compile.py tests/test_visible_language.py tests/test_view_tensors.py \
-            tests/test_clustering.py -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
+            tests/test_clustering.py tests/test_optimizers.py -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
     step)
         if [ "${STEP_HOST:-1}" != 0 ]; then
             echo "== semantic part of a joint step: numpy reads, device sampling, compiled"

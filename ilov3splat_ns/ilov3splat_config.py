@@ -9,7 +9,6 @@ from __future__ import annotations
 import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
-from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.plugins.types import MethodSpecification
@@ -18,6 +17,7 @@ from ilov3splat_ns.data.datamanager import Ilov3SplatDataManagerConfig
 from ilov3splat_ns.evaluation.pipeline import Ilov3SplatPipelineConfig
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
 from ilov3splat_ns.utils.checkpoints import register_safe_globals
+from ilov3splat_ns.utils.optimizers import FusedAdamOptimizerConfig as AdamConfig
 
 # ns-eval, ns-viewer, ns-render and resuming ns-train import this module (the entry point) before they load a
 # checkpoint: allow-list the numpy scalars nerfstudio saves, so torch's weights-only loader reads our checkpoints.
@@ -28,31 +28,32 @@ MAX_ITERATIONS = 30000
 
 def gaussian_optimizers(max_steps: int = MAX_ITERATIONS) -> dict:
     """Splatfacto's optimiser groups and rates, plus the semantic ones (paper: 0.0025 for the per-Gaussian
-    colour/feature groups, 0.001 for the MLPs; the hash grid takes Instant-NGP's customary 0.01)."""
+    colour/feature groups, 0.001 for the MLPs; the hash grid takes Instant-NGP's customary 0.01). Adam is fused on
+    CUDA (`utils/optimizers.py`): one kernel per group and step, no parameter-sized temporary."""
     return {
         "means": {
-            "optimizer": AdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
+            "optimizer": AdamConfig(lr=1.6e-4, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=max_steps),
         },
-        "features_dc": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "features_rest": {"optimizer": AdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
-        "opacities": {"optimizer": AdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
-        "scales": {"optimizer": AdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
-        "quats": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
-        "instance_features": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "dino_features": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "language_grid": {"optimizer": AdamOptimizerConfig(lr=0.01, eps=1e-15), "scheduler": None},
-        "semantic_mlps": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        "features_dc": {"optimizer": AdamConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "features_rest": {"optimizer": AdamConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
+        "opacities": {"optimizer": AdamConfig(lr=0.05, eps=1e-15), "scheduler": None},
+        "scales": {"optimizer": AdamConfig(lr=0.005, eps=1e-15), "scheduler": None},
+        "quats": {"optimizer": AdamConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        "instance_features": {"optimizer": AdamConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "dino_features": {"optimizer": AdamConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "language_grid": {"optimizer": AdamConfig(lr=0.01, eps=1e-15), "scheduler": None},
+        "semantic_mlps": {"optimizer": AdamConfig(lr=0.001, eps=1e-15), "scheduler": None},
         # the learned background colour (logits; the model's `background`), initialised from the images' border
-        "background": {"optimizer": AdamOptimizerConfig(lr=0.01, eps=1e-15), "scheduler": None},
+        "background": {"optimizer": AdamConfig(lr=0.01, eps=1e-15), "scheduler": None},
         "camera_opt": {
-            "optimizer": AdamOptimizerConfig(lr=1e-4, eps=1e-15),
+            "optimizer": AdamConfig(lr=1e-4, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(
                 lr_final=5e-7, max_steps=max_steps, warmup_steps=1000, lr_pre_warmup=0
             ),
         },
         "bilateral_grid": {
-            "optimizer": AdamOptimizerConfig(lr=2e-3, eps=1e-15),
+            "optimizer": AdamConfig(lr=2e-3, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(
                 lr_final=1e-4, max_steps=max_steps, warmup_steps=1000, lr_pre_warmup=0
             ),
