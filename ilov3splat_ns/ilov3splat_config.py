@@ -6,9 +6,13 @@ method discovery is circular). Importing it registers the checkpoints' safe glob
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Optional
+
 import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.plugins.types import MethodSpecification
@@ -17,7 +21,6 @@ from ilov3splat_ns.data.datamanager import Ilov3SplatDataManagerConfig
 from ilov3splat_ns.evaluation.pipeline import Ilov3SplatPipelineConfig
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
 from ilov3splat_ns.utils.checkpoints import register_safe_globals
-from ilov3splat_ns.utils.optimizers import FusedAdamOptimizerConfig as AdamConfig
 
 # ns-eval, ns-viewer, ns-render and resuming ns-train import this module (the entry point) before they load a
 # checkpoint: allow-list the numpy scalars nerfstudio saves, so torch's weights-only loader reads our checkpoints.
@@ -26,34 +29,58 @@ register_safe_globals()
 MAX_ITERATIONS = 30000
 
 
+@dataclass
+class FusedAdamOptimizerConfig(AdamOptimizerConfig):
+    """nerfstudio's Adam, with torch's fused kernel where the parameters are on CUDA.
+
+    The default (foreach) Adam launches about a dozen kernels per group and step and allocates a temporary the size
+    of the group (its sqrt of the second moment): 140 MB for the authors' hash tables, part of the joint model's
+    peak memory beside splatfacto's. The fused kernel does the update in one launch and no temporary, with the same
+    arithmetic (tests/test_optimizers.py)."""
+
+    fused: Optional[bool] = None
+    """torch's single-kernel Adam; None: on when every parameter is on CUDA, torch's default elsewhere."""
+
+    def setup(self, params) -> torch.optim.Optimizer:
+        """The optimiser over ``params`` (tensors or param-group dicts)."""
+        params = list(params)
+        kwargs = vars(self).copy()
+        kwargs.pop("_target")
+        kwargs.pop("max_norm")
+        if kwargs["fused"] is None:
+            tensors = [t for p in params for t in (p["params"] if isinstance(p, dict) else [p])]
+            kwargs["fused"] = True if tensors and all(t.is_cuda for t in tensors) else None
+        return self._target(params, **kwargs)
+
+
 def gaussian_optimizers(max_steps: int = MAX_ITERATIONS) -> dict:
     """Splatfacto's optimiser groups and rates, plus the semantic ones (paper: 0.0025 for the per-Gaussian
     colour/feature groups, 0.001 for the MLPs; the hash grid takes Instant-NGP's customary 0.01). Adam is fused on
-    CUDA (`utils/optimizers.py`): one kernel per group and step, no parameter-sized temporary."""
+    CUDA (`FusedAdamOptimizerConfig`): one kernel per group and step, no parameter-sized temporary."""
     return {
         "means": {
-            "optimizer": AdamConfig(lr=1.6e-4, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=max_steps),
         },
-        "features_dc": {"optimizer": AdamConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "features_rest": {"optimizer": AdamConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
-        "opacities": {"optimizer": AdamConfig(lr=0.05, eps=1e-15), "scheduler": None},
-        "scales": {"optimizer": AdamConfig(lr=0.005, eps=1e-15), "scheduler": None},
-        "quats": {"optimizer": AdamConfig(lr=0.001, eps=1e-15), "scheduler": None},
-        "instance_features": {"optimizer": AdamConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "dino_features": {"optimizer": AdamConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "language_grid": {"optimizer": AdamConfig(lr=0.01, eps=1e-15), "scheduler": None},
-        "semantic_mlps": {"optimizer": AdamConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        "features_dc": {"optimizer": FusedAdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "features_rest": {"optimizer": FusedAdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
+        "opacities": {"optimizer": FusedAdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
+        "scales": {"optimizer": FusedAdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
+        "quats": {"optimizer": FusedAdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        "instance_features": {"optimizer": FusedAdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "dino_features": {"optimizer": FusedAdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "language_grid": {"optimizer": FusedAdamOptimizerConfig(lr=0.01, eps=1e-15), "scheduler": None},
+        "semantic_mlps": {"optimizer": FusedAdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
         # the learned background colour (logits; the model's `background`), initialised from the images' border
-        "background": {"optimizer": AdamConfig(lr=0.01, eps=1e-15), "scheduler": None},
+        "background": {"optimizer": FusedAdamOptimizerConfig(lr=0.01, eps=1e-15), "scheduler": None},
         "camera_opt": {
-            "optimizer": AdamConfig(lr=1e-4, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=1e-4, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(
                 lr_final=5e-7, max_steps=max_steps, warmup_steps=1000, lr_pre_warmup=0
             ),
         },
         "bilateral_grid": {
-            "optimizer": AdamConfig(lr=2e-3, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=2e-3, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(
                 lr_final=1e-4, max_steps=max_steps, warmup_steps=1000, lr_pre_warmup=0
             ),

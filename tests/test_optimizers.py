@@ -7,8 +7,7 @@ import pytest
 import torch
 from gsplat.strategy import ops
 
-from ilov3splat_ns.ilov3splat_config import gaussian_optimizers
-from ilov3splat_ns.utils.optimizers import FusedAdamOptimizerConfig
+from ilov3splat_ns.ilov3splat_config import FusedAdamOptimizerConfig, gaussian_optimizers
 
 
 def _params(seed: int, device: str = "cpu") -> dict:
