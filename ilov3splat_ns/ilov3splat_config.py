@@ -31,15 +31,16 @@ MAX_ITERATIONS = 30000
 
 @dataclass
 class FusedAdamOptimizerConfig(AdamOptimizerConfig):
-    """nerfstudio's Adam, with torch's fused kernel where the parameters are on CUDA.
+    """nerfstudio's Adam, with torch's fused kernel (CUDA and CPU).
 
-    The default (foreach) Adam launches about a dozen kernels per group and step and allocates a temporary the size
-    of the group (its sqrt of the second moment): 140 MB for the authors' hash tables, part of the joint model's
-    peak memory beside splatfacto's. The fused kernel does the update in one launch and no temporary, with the same
-    arithmetic (tests/test_optimizers.py)."""
+    On CUDA the default (foreach) Adam launches about a dozen kernels per group and step and allocates a temporary
+    the size of the group (its sqrt of the second moment): 140 MB for the authors' hash tables, part of the joint
+    model's peak memory beside splatfacto's. On the CPU the default is a per-tensor loop over the same passes:
+    265 ms per step for those tables' 35M parameters on 2 cores, 50 ms fused. The fused kernel does the update in
+    one pass with no temporary; the arithmetic agrees to 1 ulp (tests/test_optimizers.py)."""
 
     fused: Optional[bool] = None
-    """torch's single-kernel Adam; None: on when every parameter is on CUDA, torch's default elsewhere."""
+    """torch's single-kernel Adam; None: on when every parameter is a float tensor on one CUDA or CPU device."""
 
     def setup(self, params) -> torch.optim.Optimizer:
         """The optimiser over ``params`` (tensors or param-group dicts)."""
@@ -49,14 +50,18 @@ class FusedAdamOptimizerConfig(AdamOptimizerConfig):
         kwargs.pop("max_norm")
         if kwargs["fused"] is None:
             tensors = [t for p in params for t in (p["params"] if isinstance(p, dict) else [p])]
-            kwargs["fused"] = True if tensors and all(t.is_cuda for t in tensors) else None
+            devices = {t.device.type for t in tensors}
+            floating = all(t.is_floating_point() for t in tensors)
+            kwargs["fused"] = (
+                True if tensors and floating and len(devices) == 1 and devices <= {"cuda", "cpu"} else None
+            )
         return self._target(params, **kwargs)
 
 
 def gaussian_optimizers(max_steps: int = MAX_ITERATIONS) -> dict:
     """Splatfacto's optimiser groups and rates, plus the semantic ones (paper: 0.0025 for the per-Gaussian
-    colour/feature groups, 0.001 for the MLPs; the hash grid takes Instant-NGP's customary 0.01). Adam is fused on
-    CUDA (`FusedAdamOptimizerConfig`): one kernel per group and step, no parameter-sized temporary."""
+    colour/feature groups, 0.001 for the MLPs; the hash grid takes Instant-NGP's customary 0.01). Adam is fused
+    (`FusedAdamOptimizerConfig`): one kernel per group and step, no parameter-sized temporary."""
     return {
         "means": {
             "optimizer": FusedAdamOptimizerConfig(lr=1.6e-4, eps=1e-15),

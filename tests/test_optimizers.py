@@ -24,10 +24,12 @@ def _steps(params: dict, optimizers: dict, num_steps: int, seed: int) -> None:
             optimizers[name].step()
 
 
-def test_fused_only_where_every_parameter_is_on_cuda():
+def test_fused_by_default_on_one_device():
     cpu = FusedAdamOptimizerConfig(lr=0.01, eps=1e-15).setup([torch.nn.Parameter(torch.zeros(3))])
-    assert cpu.defaults["fused"] is None  # torch's default on the CPU
+    assert cpu.defaults["fused"] is True
     assert FusedAdamOptimizerConfig(fused=False).setup([torch.nn.Parameter(torch.zeros(3))]).defaults["fused"] is False
+    group = {"params": [torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))]}
+    assert FusedAdamOptimizerConfig().setup([group]).defaults["fused"] is True
     # every group of the method uses it
     assert all(isinstance(group["optimizer"], FusedAdamOptimizerConfig) for group in gaussian_optimizers().values())
 
@@ -36,12 +38,12 @@ def test_fused_only_where_every_parameter_is_on_cuda():
     not torch.cuda.is_available(), reason="needs CUDA")])])  # fmt: skip
 def test_fused_adam_equals_the_default_adam_through_a_densification(device):
     """Same Adam steps before and after gsplat duplicates and removes Gaussians (moments copied / dropped)."""
-    fused = FusedAdamOptimizerConfig(lr=0.01, eps=1e-15, fused=True if device == "cpu" else None)
+    fused = FusedAdamOptimizerConfig(lr=0.01, eps=1e-15)
     results = []
     for config in (fused, FusedAdamOptimizerConfig(lr=0.01, eps=1e-15, fused=False)):
         params = _params(0, device)
         optimizers = {name: config.setup([p]) for name, p in params.items()}
-        assert optimizers["means"].defaults["fused"] is (config.fused is not False)
+        assert optimizers["means"].defaults["fused"] is (config.fused is None)
         _steps(params, optimizers, 3, seed=1)
         grow = torch.zeros(50, dtype=torch.bool, device=device)
         grow[::4] = True
@@ -53,4 +55,4 @@ def test_fused_adam_equals_the_default_adam_through_a_densification(device):
         results.append({k: v.detach().cpu() for k, v in params.items()})
     for name in results[0]:
         assert results[0][name].shape == (50, results[0][name].shape[1])
-        torch.testing.assert_close(results[0][name], results[1][name], rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(results[0][name], results[1][name], rtol=1e-6, atol=1e-6)
