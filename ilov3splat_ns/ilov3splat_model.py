@@ -7,6 +7,7 @@ This file wires components; the kernels live in `ilov3splat_ns.kernels`, the sem
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Dict, Literal, Optional, Tuple, Type, Union
@@ -128,10 +129,33 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     opacity_reg_weight: float = 0.0
     """Weight of a penalty on the mean opacity of the Gaussians (0: off): Gaussians that no view needs fade and are
     culled, which empties weakly observed space in short runs."""
+    seed_normal_scale: float = 1.0
+    """Extent of each seed Gaussian along the seed cloud's local normal (PCA of its 16 nearest seeds), as a fraction
+    of splatfacto's isotropic extent (the mean distance to 3 neighbours), which it keeps in the tangent plane;
+    1: splatfacto's round seeds. Flat seeds keep a sparse surface thin: round ones make a slab whose splits leave a
+    layer under it, which only views from below the surface's edge show (a skirt; docs/performance.md, issue 16)."""
     background: Literal["auto", "learned", "splatfacto"] = "auto"
     """Colour behind the Gaussians: learned (one RGB parameter, initialised to the training images' border colour,
     used in training and evaluation: an open backdrop no geometry covers), splatfacto (background_color, random in
     training) or auto (learned for opaque images, splatfacto for images with alpha)."""
+
+
+def rotation_to_quaternion(matrix: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions (w, x, y, z; gsplat's order) of rotation matrices [N, 3, 3] (Shepperd's method)."""
+    m = matrix
+    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    candidates = torch.stack([
+        torch.stack([1 + trace, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1),
+        torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 0, 1] + m[:, 1, 0],
+                     m[:, 0, 2] + m[:, 2, 0]], -1),
+        torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
+                     m[:, 1, 2] + m[:, 2, 1]], -1),
+        torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1],
+                     1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1),
+    ], 1)  # fmt: skip
+    diagonal = torch.stack([trace, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], -1)
+    best = candidates[torch.arange(m.shape[0]), diagonal.argmax(-1)]  # the best-conditioned of the four
+    return torch.nn.functional.normalize(best, dim=-1)
 
 
 def compile_bucket(num_masks: int) -> int:
@@ -217,6 +241,8 @@ class Ilov3SplatModel(SplatfactoModel):
         if seed_colors is not None:
             self.seed_points = (self.seed_points[0], seed_colors)
             self._init_colors_from_seed(seed_colors)
+        if self.config.seed_normal_scale != 1.0 and self.seed_points is not None and not self.config.random_init:
+            self._flatten_seeds(self.config.seed_normal_scale)
         self._populate_background(self.kwargs.get("metadata", {}).get(BACKDROP_METADATA_KEY))
         self.info: Dict = {}
         # What the data manager's semantic cache recorded (nerfstudio hands the dataset metadata to the model);
@@ -306,6 +332,21 @@ class Ilov3SplatModel(SplatfactoModel):
             )
             return False
         return self.config.lpips_metric != "off"
+
+    @torch.no_grad()
+    def _flatten_seeds(self, normal_scale: float, neighbours: int = 16) -> None:
+        """Orient each seed Gaussian to the local plane of its nearest seeds (PCA) and scale it by `normal_scale`
+        along that plane's normal (`seed_normal_scale`)."""
+        means = self.gauss_params["means"].data
+        if means.shape[0] <= neighbours:
+            return
+        _, index = self.k_nearest_sklearn(means, neighbours)
+        neighbourhood = means.cpu()[torch.from_numpy(index).long()]  # [N, k, 3]
+        centred = neighbourhood - neighbourhood.mean(dim=1, keepdim=True)
+        _, vectors = torch.linalg.eigh(centred.transpose(1, 2) @ centred)  # ascending: column 0 is the normal
+        vectors[:, :, 2] = torch.linalg.cross(vectors[:, :, 0], vectors[:, :, 1])  # a rotation (det +1)
+        self.gauss_params["quats"].data.copy_(rotation_to_quaternion(vectors).to(means.device))
+        self.gauss_params["scales"].data[:, 0] += math.log(normal_scale)  # axis 0 of the rotation: the normal
 
     @torch.no_grad()
     def _init_colors_from_seed(self, seed_colors: torch.Tensor) -> None:

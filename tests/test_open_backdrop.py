@@ -109,7 +109,7 @@ def test_backdrop_estimate_from_borders(open_scene: Path, small_scene: Path) -> 
     assert estimate_backdrop([]) is None
 
 
-def _model(backdrop, **overrides):
+def _model(backdrop, points=None, **overrides):
     """test_model's small model, set up with the data manager's backdrop record in its metadata."""
     from nerfstudio.data.scene_box import SceneBox
     from test_model import small_language_field
@@ -117,7 +117,8 @@ def _model(backdrop, **overrides):
     from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
 
     generator = torch.Generator().manual_seed(0)
-    points = (torch.rand(50, 3, generator=generator) - 0.5) * 0.2  # a small blob: the camera sees past it
+    if points is None:
+        points = (torch.rand(50, 3, generator=generator) - 0.5) * 0.2  # a small blob: the camera sees past it
     colors = torch.randint(0, 256, (50, 3), generator=generator).float()
     config = Ilov3SplatModelConfig(language_field=small_language_field(), clip_dim=12, dino_dim=5, dino_code_dim=3,
                                    decoder_hidden_dim=16, decoder_hidden_layers=1, sh_degree=1, **overrides)  # fmt: skip
@@ -172,6 +173,31 @@ def test_opacity_penalty_is_the_weighted_mean_opacity_and_lowers_every_opacity()
     losses["opacity_reg"].backward()
     assert (model.gauss_params["opacities"].grad > 0).all()  # descent lowers every opacity
     assert "opacity_reg" not in _model(None).get_loss_dict(outputs, {"image": torch.ones(30, 40, 3)})  # off: 0
+
+
+def test_flat_seeds_lie_in_the_local_plane_of_the_seed_cloud() -> None:
+    from gsplat.utils import normalized_quat_to_rotmat
+
+    from ilov3splat_ns.ilov3splat_model import rotation_to_quaternion
+
+    quats = torch.nn.functional.normalize(torch.randn(200, 4, generator=torch.Generator().manual_seed(1)), dim=-1)
+    rotations = normalized_quat_to_rotmat(quats)
+    torch.testing.assert_close(normalized_quat_to_rotmat(rotation_to_quaternion(rotations)), rotations, atol=1e-5,
+                               rtol=0)  # fmt: skip
+    generator = torch.Generator().manual_seed(0)
+    plane = torch.cat([torch.rand(50, 2, generator=generator) - 0.5, torch.zeros(50, 1)], dim=1)  # z = 0
+    round_seeds, flat_seeds = _model(None, points=plane), _model(None, points=plane, seed_normal_scale=0.1)
+
+    def extents(model):  # [N] standard deviation along z, [N] largest standard deviation
+        rot = normalized_quat_to_rotmat(torch.nn.functional.normalize(model.quats.detach(), dim=-1))
+        cov = rot @ torch.diag_embed(torch.exp(2 * model.scales.detach())) @ rot.transpose(1, 2)
+        return cov[:, 2, 2].sqrt(), torch.exp(model.scales.detach()).max(dim=-1).values
+
+    round_z, round_max = extents(round_seeds)
+    flat_z, flat_max = extents(flat_seeds)
+    torch.testing.assert_close(round_z, round_max)  # splatfacto's: isotropic
+    torch.testing.assert_close(flat_max, round_max)  # the same extent in the plane ...
+    torch.testing.assert_close(flat_z, 0.1 * round_max, atol=1e-6, rtol=1e-4)  # ... a tenth of it along the normal
 
 
 # ---------------------------------------------------------------------------------------------- per-view numbers
