@@ -119,6 +119,8 @@ def short_run_flags(iterations: int, semantic_start_step: int) -> List[str]:
     # Few iterations: full resolution from the start and densification from step 100.
     flags += ["--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "100"]
     flags += ["--pipeline.model.refine-every", "50"]
+    # Sparse seeds, few steps: flat seeds and a mean-opacity penalty keep surfaces thin (issue 16's skirt).
+    flags += ["--pipeline.model.seed-normal-scale", "0.1", "--pipeline.model.opacity-reg-weight", "0.05"]
     return flags
 
 

@@ -200,6 +200,17 @@ def test_flat_seeds_lie_in_the_local_plane_of_the_seed_cloud() -> None:
     torch.testing.assert_close(flat_z, 0.1 * round_max, atol=1e-6, rtol=1e-4)  # ... a tenth of it along the normal
 
 
+def test_synthetic_configs_train_with_the_demo_recipe() -> None:
+    from ilov3splat_ns.demo import short_run_flags
+    from ilov3splat_ns.evaluation.scenes import load_scene_config
+
+    configs = Path(__file__).resolve().parents[1] / "configs" / "synthetic"
+    for name in ("demo.yaml", "open_backdrop.yaml"):
+        assert load_scene_config(configs / name).train_args == short_run_flags(600, 200), name
+    assert short_run_flags(600, 200)[-4:] == ["--pipeline.model.seed-normal-scale", "0.1",
+                                              "--pipeline.model.opacity-reg-weight", "0.05"]  # fmt: skip
+
+
 # ---------------------------------------------------------------------------------------------- per-view numbers
 
 
@@ -301,7 +312,8 @@ def test_open_backdrop_is_learned_and_every_view_selects(trained_open: dict) -> 
 @pytest.mark.xfail(
     strict=True,
     reason="known limitation (issue 16): in a low eval view the table's near edge grows a skirt of table-coloured "
-    "Gaussians over the backdrop beneath it, space only low views see (22 dB at CI size; docs/performance.md)",
+    "Gaussians under it, space no training view sees empty; flat seeds and the opacity penalty shrink it (22.0 -> "
+    "24.1 dB at CI size, 25.6 at 128x128 seed 1) but do not remove it at CI size (docs/performance.md)",
 )
 def test_open_backdrop_every_view_psnr_25(trained_open: dict) -> None:
     assert min(m["psnr"] for m in trained_open["eval"]["per_view"].values()) >= 25.0

@@ -12,5 +12,6 @@ train_args: [--pipeline.model.semantic-start-step, "200", --pipeline.model.insta
              --pipeline.model.language-field.grids.grids.0.log2-hashmap-size, "15",
              --pipeline.model.language-field.grids.grids.1.log2-hashmap-size, "15",
              --pipeline.model.semantic-pixels, "2048", --pipeline.model.num-downscales, "0",
-             --pipeline.model.warmup-length, "100", --pipeline.model.refine-every, "50"]
+             --pipeline.model.warmup-length, "100", --pipeline.model.refine-every, "50",
+             --pipeline.model.seed-normal-scale, "0.1", --pipeline.model.opacity-reg-weight, "0.05"]
 synthetic: {seed: 0}

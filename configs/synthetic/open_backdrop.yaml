@@ -15,7 +15,8 @@ train_args: [--pipeline.model.semantic-start-step, "200", --pipeline.model.insta
              --pipeline.model.language-field.grids.grids.0.log2-hashmap-size, "15",
              --pipeline.model.language-field.grids.grids.1.log2-hashmap-size, "15",
              --pipeline.model.semantic-pixels, "2048", --pipeline.model.num-downscales, "0",
-             --pipeline.model.warmup-length, "100", --pipeline.model.refine-every, "50"]
+             --pipeline.model.warmup-length, "100", --pipeline.model.refine-every, "50",
+             --pipeline.model.seed-normal-scale, "0.1", --pipeline.model.opacity-reg-weight, "0.05"]
 synthetic: {seed: 0, num_views: 24, width: 128, height: 128, transparent_backdrop: false, clutter: 3,
             categories: [red ball, blue box, green cylinder, red ball, yellow cone, blue box],
             placement_radius: 0.5, elevation_range_deg: [15.0, 70.0], num_sparse_points: 8000}
