@@ -101,38 +101,6 @@ class SemanticHeads(nn.Module):
         """Split [..., feature_dim] into its three parts."""
         return FeatureSlices(*torch.split(features, list(self.widths), dim=-1))
 
-    def losses(
-        self,
-        pixel_features: Tensor,
-        clip_target: Tensor,
-        clip_valid: Tensor,
-        mask_ids: Tensor,
-        dino_target: Optional[Tensor],
-        scale: Tensor,
-        weights: SemanticLossWeights,
-        instance_factor: float,
-        num_masks: Optional[int] = None,
-    ) -> Dict[str, Tensor]:
-        """Weighted semantic losses at P sampled pixels.
-
-        Args:
-            pixel_features: [P, feature_dim] rendered features at the pixels.
-            clip_target: [P, D_CLIP] hybrid CLIP target.
-            clip_valid: [P] bool, pixels that have a CLIP target.
-            mask_ids: [P] int64 "whole" mask id per pixel, -1 = none.
-            dino_target: [P, D_DINO] or None when the cache has no DINO stage.
-            scale: [P] tile fraction the targets were taken at (the decoder is conditioned on it).
-            weights: loss weights.
-            instance_factor: ramp factor in [0, 1] of the instance loss.
-            num_masks: K of the view (mask ids < K); lets the instance loss run without a GPU sync.
-        """
-        with_dino = dino_target is not None and weights.dino > 0
-        language, instance, dino = self.loss_terms(
-            pixel_features, clip_target, clip_valid, mask_ids, dino_target if with_dino else None, scale, weights,
-            num_masks, instance_factor > 0,
-        )  # fmt: skip
-        return weighted_losses(language, instance, dino, weights, instance_factor)
-
     def loss_terms(
         self,
         pixel_features: Tensor,
@@ -145,8 +113,21 @@ class SemanticHeads(nn.Module):
         num_masks: Optional[int],
         with_instance: bool,
     ) -> Tuple[Tensor, Optional[Tensor], Optional[Tensor]]:
-        """Unweighted (language Huber, instance total or None, DINO MSE or None): the decoders and losses that
-        `losses` weights, as one function of tensors (what the model runs through torch.compile on CUDA)."""
+        """Unweighted (language Huber, instance total or None, DINO MSE or None) at P sampled pixels: the decoders
+        and losses as one function of tensors (what the model runs through torch.compile on CUDA; `weighted_losses`
+        weights them).
+
+        Args:
+            pixel_features: [P, feature_dim] rendered features at the pixels.
+            clip_target: [P, D_CLIP] hybrid CLIP target.
+            clip_valid: [P] bool, pixels that have a CLIP target.
+            mask_ids: [P] int64 "whole" mask id per pixel, -1 = none.
+            dino_target: [P, D_DINO], or None: no DINO term (the cache has no DINO stage, or its weight is 0).
+            scale: [P] tile fraction the targets were taken at (the decoder is conditioned on it).
+            weights: loss weights (Huber delta, contrastive margin and reduction).
+            num_masks: K of the view (mask ids < K); lets the instance loss run without a GPU sync.
+            with_instance: compute the instance term (its ramp factor is above 0).
+        """
         parts = self.split(pixel_features)
         language = self.language_decoder(parts.language_code, scale[:, None]).embedding
         language_loss = language_huber_loss(language, clip_target, clip_valid, delta=weights.huber_delta)
@@ -169,7 +150,7 @@ def weighted_losses(
     weights: SemanticLossWeights,
     instance_factor: float,
 ) -> Dict[str, Tensor]:
-    """The loss dict of `SemanticHeads.losses` from the unweighted terms of `SemanticHeads.loss_terms`."""
+    """The weighted semantic loss dict from the unweighted terms of `SemanticHeads.loss_terms`."""
     out = {"language_loss": weights.language * language}
     if instance is not None:
         out["instance_loss"] = weights.instance * instance_factor * instance
