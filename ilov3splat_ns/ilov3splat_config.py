@@ -6,7 +6,7 @@ method discovery is circular). Importing it registers the checkpoints' safe glob
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import torch
@@ -43,19 +43,15 @@ class FusedAdamOptimizerConfig(AdamOptimizerConfig):
     """torch's single-kernel Adam; None: on when every parameter is a float tensor on one CUDA or CPU device."""
 
     def setup(self, params) -> torch.optim.Optimizer:
-        """The optimiser over ``params`` (tensors or param-group dicts)."""
+        """The optimiser over ``params`` (tensors or param-group dicts), built by nerfstudio's own `setup`."""
         params = list(params)
-        kwargs = vars(self).copy()
-        kwargs.pop("_target")
-        kwargs.pop("max_norm")
-        if kwargs["fused"] is None:
-            tensors = [t for p in params for t in (p["params"] if isinstance(p, dict) else [p])]
-            devices = {t.device.type for t in tensors}
-            floating = all(t.is_floating_point() for t in tensors)
-            kwargs["fused"] = (
-                True if tensors and floating and len(devices) == 1 and devices <= {"cuda", "cpu"} else None
-            )
-        return self._target(params, **kwargs)
+        if self.fused is not None:
+            return super().setup(params)
+        tensors = [t for p in params for t in (p["params"] if isinstance(p, dict) else [p])]
+        devices = {t.device.type for t in tensors}
+        fusable = bool(tensors) and all(t.is_floating_point() for t in tensors) and devices in ({"cuda"}, {"cpu"})
+        # the resolved choice on a copy: the config itself (saved with the run) keeps None
+        return AdamOptimizerConfig.setup(replace(self, fused=True if fusable else None), params)
 
 
 def gaussian_optimizers(max_steps: int = MAX_ITERATIONS) -> dict:
