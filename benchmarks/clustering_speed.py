@@ -158,7 +158,7 @@ def run(num_points: int, args) -> None:
     # per-object language codes decoded by the model's own (randomly initialised) LanguageDecoder; the text
     # embedding is object 0's decoded embedding plus noise. Text encoding is not timed (one CLIP text pass).
     source = ObjectLanguage(region, args.regions, device)
-    query = F.normalize(source.object_embedding(0) + 0.3 * F.normalize(torch.randn(args.embed_dim, device=device),
+    query = F.normalize(source.object_embedding(0) + 0.3 * F.normalize(torch.randn(source.decoder.clip_dim, device=device),
                                                                         dim=0), dim=-1)[None]  # fmt: skip
     # Canonical negatives like CLIP's "object" / "stuff": a little like everything (decoded random codes).
     gen = torch.Generator().manual_seed(0)
@@ -209,7 +209,6 @@ def main(argv=None) -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--regions", type=int, default=60, help="objects in the synthetic scene")
     parser.add_argument("--blobs", type=int, default=40, help="distinct instance-feature blobs (≤ regions)")
-    parser.add_argument("--embed-dim", type=int, default=512)
     parser.add_argument("--sweep", action="store_true", help="query with the 20-scale sweep (else one scale)")
     parser.add_argument("--traceback-after", type=float, default=0.0, help="dump stacks after this many s (0: off)")
     parser.add_argument("--query-repeats", type=int, default=5, help="timed queries after one warm-up query")
