@@ -217,6 +217,8 @@ def test_matmul_nearest_neighbors_equal_the_kd_tree(offset):
                                        method="matmul")  # fmt: skip
     np.testing.assert_array_equal(idx_cut, np.where(d_tree <= cut, idx_tree, -1))
     assert np.isinf(d_cut[idx_cut < 0]).all()
+    with pytest.raises(ClusteringInputError, match="unknown method 'faiss'"):
+        nearest_neighbors(queries, refs, method="faiss")  # type: ignore[arg-type]
 
 
 def test_matmul_nearest_neighbors_with_duplicated_references_searches_exhaustively():

@@ -179,6 +179,8 @@ def nearest_neighbors(
     Returns:
         indices [Q] int64 (-1 where none within max_distance), distances [Q] float64 (inf there).
     """
+    if method not in ("auto", "kdtree", "matmul"):
+        raise ClusteringInputError(f"nearest_neighbors: unknown method {method!r}; use 'auto', 'kdtree' or 'matmul'.")
     if method == "auto":
         method = "matmul" if isinstance(queries, Tensor) and queries.is_cuda else "kdtree"
     if method == "matmul":
