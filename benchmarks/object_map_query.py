@@ -70,8 +70,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=100)
     parser.add_argument("--no-clip", action="store_true", help="skip the CLIP text tower timing")
     args = parser.parse_args()
-    oracle = TextEncoderSpec("oracle", 512, ORACLE_SCHEME, categories=("mug", "sink", "red toy chair"))
-    clip = TextEncoderSpec("clip", 512, "ViT-B-16", random_weights_seed=0)
+    oracle = TextEncoderSpec.make("oracle", 512, ORACLE_SCHEME, seed=0, categories=("mug", "sink", "red toy chair"))
+    clip = TextEncoderSpec.make("clip", 512, "ViT-B-16", pretrained="", random_weights_seed=0)
     with tempfile.TemporaryDirectory() as tmp:
         for num_objects in args.objects:
             folder = Path(tmp) / f"map{num_objects}"

@@ -46,7 +46,7 @@ def main() -> None:
     stages = {"masks": {"random": args.masks}, "clip": {}, "pyramid": {"scales": scales, "grid": [24, 24]},
               "dino": {"stride": 8}}  # fmt: skip
     # Random embeddings match no text encoder; a random-weights CLIP spec keeps the manifest well-formed.
-    text_encoder = TextEncoderSpec("clip", args.clip_dim, "random-benchmark", random_weights_seed=0)
+    text_encoder = TextEncoderSpec.make("clip", args.clip_dim, "random-benchmark", pretrained="", random_weights_seed=0)
     writer = CacheWriter(args.data, "random-benchmark", stages, text_encoder, synthetic=True, dino_dim=args.dino_dim)
     paths = image_paths(args.data)
     for path in paths:

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
+from ilov3splat_ns.encoders.base import TextEncoder
+from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import SemanticsRecord
 from ilov3splat_ns.formats.instances import (

@@ -14,7 +14,8 @@ import torch.nn.functional as F
 from PIL import Image
 
 from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
-from ilov3splat_ns.encoders.base import TextEncoder, TextEncoderSpec, build_text_encoder
+from ilov3splat_ns.encoders.base import TextEncoder, TextEncoderSpec
+from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.encoders.oracle import category_embedding
 from ilov3splat_ns.formats.cache import (
     CacheError,
@@ -57,7 +58,13 @@ STAGE_CONFIGS = {
 
 
 def write_cache(scene: Path, views: dict, stage_configs=STAGE_CONFIGS, producer="preprocess") -> SemanticCache:
-    writer = CacheWriter(scene, producer, stage_configs, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
+    writer = CacheWriter(
+        scene,
+        producer,
+        stage_configs,
+        TextEncoderSpec.make("clip", 8, "test", pretrained="", random_weights_seed=None),
+        dino_dim=4,
+    )
     for stem, arrays in views.items():
         for stage in stage_configs:
             writer.write_view(stage, stem, arrays[stage])
@@ -129,7 +136,13 @@ def test_optional_stages_and_large_mask_ids(tmp_path):
 def test_resume_keeps_finished_views_and_invalidates_changed_stages(cache_scene):
     scene, views = cache_scene
     root = scene / "ilov3splat_cache"
-    writer = CacheWriter(scene, "preprocess", STAGE_CONFIGS, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
+    writer = CacheWriter(
+        scene,
+        "preprocess",
+        STAGE_CONFIGS,
+        TextEncoderSpec.make("clip", 8, "test", pretrained="", random_weights_seed=None),
+        dino_dim=4,
+    )
     # The old manifest is gone while a build runs: readers never see half old, half new files.
     with pytest.raises(CacheNotFoundError, match="unfinished build"):
         SemanticCache.open(scene)
@@ -140,8 +153,21 @@ def test_resume_keeps_finished_views_and_invalidates_changed_stages(cache_scene)
     changed = dict(STAGE_CONFIGS, masks={"model": "sam-other"})
     # A finished cache is never discarded by accident: other settings need overwrite (--overwrite).
     with pytest.raises(CacheError, match="other settings .*discard its masks, clip files"):
-        CacheWriter(scene, "preprocess", changed, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
-    writer = CacheWriter(scene, "preprocess", changed, TextEncoderSpec("clip", 8, "test"), dino_dim=4, overwrite=True)
+        CacheWriter(
+            scene,
+            "preprocess",
+            changed,
+            TextEncoderSpec.make("clip", 8, "test", pretrained="", random_weights_seed=None),
+            dino_dim=4,
+        )
+    writer = CacheWriter(
+        scene,
+        "preprocess",
+        changed,
+        TextEncoderSpec.make("clip", 8, "test", pretrained="", random_weights_seed=None),
+        dino_dim=4,
+        overwrite=True,
+    )
     assert not writer.has_view("masks", "frame_00000") and not writer.has_view("clip", "frame_00000")
     assert writer.has_view("pyramid", "frame_00000") and writer.has_view("dino", "frame_00000")
     assert not list((root / "clip").glob("*.npy"))
@@ -150,7 +176,13 @@ def test_resume_keeps_finished_views_and_invalidates_changed_stages(cache_scene)
 
 
 def test_writer_rejects_bad_arrays(tmp_path):
-    writer = CacheWriter(tmp_path, "preprocess", STAGE_CONFIGS, TextEncoderSpec("clip", 8, "test"), dino_dim=4)
+    writer = CacheWriter(
+        tmp_path,
+        "preprocess",
+        STAGE_CONFIGS,
+        TextEncoderSpec.make("clip", 8, "test", pretrained="", random_weights_seed=None),
+        dino_dim=4,
+    )
     rng = np.random.default_rng(2)
     with pytest.raises(CacheError, match="unit-normalised"):
         writer.write_view("clip", "a", rng.normal(size=(3, 8)) * 3)

@@ -14,7 +14,8 @@ from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataPars
 from PIL import Image
 
 from ilov3splat_ns.data.datamanager import Ilov3SplatDataManager, Ilov3SplatDataManagerConfig, sizes_compatible
-from ilov3splat_ns.encoders.base import TextEncoderSpec, build_text_encoder
+from ilov3splat_ns.encoders.base import TextEncoderSpec
+from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.formats.cache import CacheError, CacheNotFoundError, CacheWriter, SemanticCache
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 
@@ -203,7 +204,12 @@ def test_no_cache(tmp_path):
 
 def test_size_mismatch(tmp_path):
     make_scene(tmp_path)
-    writer = CacheWriter(tmp_path, "preprocess", {"masks": {}, "clip": {}}, TextEncoderSpec("clip", 4, "test"))
+    writer = CacheWriter(
+        tmp_path,
+        "preprocess",
+        {"masks": {}, "clip": {}},
+        TextEncoderSpec.make("clip", 4, "test", pretrained="", random_weights_seed=None),
+    )
     for i in range(NUM_VIEWS):
         writer.write_view("masks", f"frame_{i:05d}", np.zeros((24, 24), np.int16))  # square: wrong aspect
         writer.write_view("clip", f"frame_{i:05d}", np.eye(4)[:1])

@@ -146,7 +146,7 @@ def test_gsplat_backend_refused_on_cpu(backend: str) -> None:
 
 
 def _record(clip_dim: int = 24, dino_dim=7) -> SemanticsRecord:
-    spec = TextEncoderSpec("oracle", clip_dim, "oracle-category-hash-v1", seed=0, categories=("mug",))
+    spec = TextEncoderSpec.make("oracle", clip_dim, "oracle-category-hash-v1", seed=0, categories=("mug",))
     return SemanticsRecord("oracle", "alt_cache", clip_dim, dino_dim, True, spec)
 
 

@@ -44,7 +44,7 @@ def _write_map(folder: Path, embeddings: np.ndarray, semantic=None, counts=None)
     semantic = semantic if semantic is not None else list(range(k))
     counts = counts if counts is not None else [10] * k
     objects = [_object(i, semantic[i], counts[i]) for i in range(k)]
-    spec = TextEncoderSpec("oracle", DIM, ORACLE_SCHEME, categories=CATEGORIES)
+    spec = TextEncoderSpec.make("oracle", DIM, ORACLE_SCHEME, seed=0, categories=CATEGORIES)
     manifest = MapManifest(text_encoder=spec, num_objects=k, num_gaussians=4,
                            relevancy={"canonical_negatives": list(CANONICAL_NEGATIVES), "temperature": 0.1},
                            selection={"threshold": 0.85, "threshold_mode": "relative", "min_score": 0.55})  # fmt: skip

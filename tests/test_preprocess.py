@@ -19,7 +19,7 @@ import torch
 from PIL import Image
 from tiny_models import tiny_test_dino
 
-from ilov3splat_ns.encoders.base import build_text_encoder
+from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.encoders.clip import ClipError, build_clip, clip_text_encoder_spec, resolve_clip_weights
 from ilov3splat_ns.encoders.weights import MissingWeightsError, WeightsError
 from ilov3splat_ns.errors import Ilov3SplatError
@@ -148,7 +148,7 @@ def test_cache_records_the_matching_text_encoder(built):
     the same open_clip model (same random weights here) as the image encoder's."""
     scene, _ = built
     spec = SemanticCache.open(scene).text_encoder
-    assert (spec.kind, spec.dim, spec.model, spec.random_weights_seed) == ("clip", 64, "tiny-test", 0)
+    assert (spec.kind, spec.dim, spec.model, spec.setting("random_weights_seed")) == ("clip", 64, "tiny-test", 0)
     encoder = build_text_encoder(spec)
     image_tower = build_clip("tiny-test", "", None, True, 0, torch.device("cpu")).model
     for name, value in image_tower.state_dict().items():

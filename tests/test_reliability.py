@@ -212,7 +212,7 @@ def test_overwrite_with_fewer_stages_removes_the_stale_stage(scene, monkeypatch,
     code, _, err = oracle(scene, monkeypatch, capsys, "--seed", "5", "--no-pyramid", "--overwrite")
     assert code == 0, err
     assert not (scene / "ilov3splat_cache" / "pyramid").exists()
-    assert SemanticCache.open(scene).text_encoder.seed == 5
+    assert SemanticCache.open(scene).text_encoder.setting("seed") == 5
 
 
 def test_same_settings_rerun_changes_nothing(scene, monkeypatch, capsys):

@@ -192,9 +192,21 @@ def clip_text_encoder_spec(model: str, pretrained: str, random_weights: bool, se
     """The spec a producer records for the text tower matching `build_clip(model, pretrained, ...)`'s embeddings:
     the tag when a tag was given (portable), else the absolute checkpoint path; the seed for random weights."""
     if random_weights:
-        return TextEncoderSpec("clip", clip_dim_of(model), model, "", random_weights_seed=seed)
+        return TextEncoderSpec.make("clip", clip_dim_of(model), model, pretrained="", random_weights_seed=seed)
     path = Path(pretrained).expanduser()
-    return TextEncoderSpec("clip", clip_dim_of(model), model, str(path.resolve()) if path.is_file() else pretrained)
+    return TextEncoderSpec.make("clip", clip_dim_of(model), model,
+                                pretrained=str(path.resolve()) if path.is_file() else pretrained,
+                                random_weights_seed=None)  # fmt: skip
+
+
+def clip_spec_settings(spec: TextEncoderSpec) -> Tuple[str, Optional[int]]:
+    """(pretrained tag or file, seed of random weights or None) that a clip spec records."""
+    pretrained, seed = spec.setting("pretrained", ""), spec.setting("random_weights_seed")
+    if not isinstance(pretrained, str):
+        raise ClipError(f"{spec.describe()}: 'pretrained' must be a string; rebuild the cache")
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
+        raise ClipError(f"{spec.describe()}: 'random_weights_seed' must be an integer or null; rebuild the cache")
+    return pretrained, seed
 
 
 def load_open_clip(
@@ -249,10 +261,10 @@ class ClipTextEncoder:
         """The text tower a cache's spec names; `weights` (a local file) overrides its pretrained tag."""
         import open_clip
 
-        random_weights = spec.random_weights_seed is not None and weights is None
-        path = None if random_weights else resolve_clip_weights(spec.model, weights or spec.pretrained, None, True)
-        model, _, dim = load_open_clip(spec.model, spec.pretrained, path, random_weights,
-                                       spec.random_weights_seed or 0, device)  # fmt: skip
+        pretrained, seed = clip_spec_settings(spec)
+        random_weights = seed is not None and weights is None
+        path = None if random_weights else resolve_clip_weights(spec.model, weights or pretrained, None, True)
+        model, _, dim = load_open_clip(spec.model, pretrained, path, random_weights, seed or 0, device)
         tokenizer = open_clip.get_tokenizer(spec.model if spec.model not in EXTRA_ARCHITECTURES else "ViT-B-16")
         return cls(model, tokenizer, dim, device)
 

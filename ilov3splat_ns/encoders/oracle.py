@@ -30,6 +30,8 @@ from typing import Dict, List, Sequence
 import numpy as np
 import torch
 
+from ilov3splat_ns.encoders.base import TextEncoderError, TextEncoderSpec
+
 ORACLE_SCHEME = "oracle-category-hash-v1"
 """Name of the embedding scheme, recorded in the cache's text-encoder spec."""
 
@@ -145,6 +147,16 @@ class OracleTextEncoder:
         self._concepts = np.stack([concept_vector(c, self.seed) for c in self.categories], axis=0) if (
             self.categories) else np.zeros((0, CONCEPT_DIM))  # fmt: skip
 
+    @classmethod
+    def from_spec(cls, spec: TextEncoderSpec, device: object = None, weights: object = None) -> "OracleTextEncoder":
+        """The encoder an oracle cache's spec names (`device` and `weights` do not apply: it has no model)."""
+        seed, categories = spec.setting("seed", 0), spec.setting("categories", ())
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise TextEncoderError(f"{spec.describe()}: 'seed' must be an integer; rebuild the cache")
+        if not isinstance(categories, tuple) or not all(isinstance(c, str) for c in categories):
+            raise TextEncoderError(f"{spec.describe()}: 'categories' must be a list of strings; rebuild the cache")
+        return cls(categories, spec.dim, seed)
+
     @property
     def embedding_dim(self) -> int:
         return self._dim
@@ -181,3 +193,8 @@ class OracleTextEncoder:
         if len(texts) == 0:
             return torch.zeros(0, self._dim)
         return torch.from_numpy(np.stack([self.embed(t) for t in texts]))
+
+
+def oracle_text_encoder_spec(categories: Sequence[str], dim: int, seed: int = 0) -> TextEncoderSpec:
+    """The spec an oracle cache records: the scheme, seed and the scene's categories."""
+    return TextEncoderSpec.make("oracle", dim, ORACLE_SCHEME, seed=int(seed), categories=tuple(categories))

@@ -89,7 +89,8 @@ class LangSplatCache:
 
     @property
     def text_encoder(self) -> TextEncoderSpec:
-        return TextEncoderSpec("clip", self.clip_dim, *LANGSPLAT_CLIP)
+        return TextEncoderSpec.make("clip", self.clip_dim, LANGSPLAT_CLIP[0], pretrained=LANGSPLAT_CLIP[1],
+                                    random_weights_seed=None)  # fmt: skip
 
     @property
     def location(self) -> Path:

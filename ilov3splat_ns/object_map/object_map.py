@@ -20,7 +20,8 @@ from typing import Any, Dict, List, Literal, Optional, Sequence, Union, overload
 
 import numpy as np
 
-from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
+from ilov3splat_ns.encoders.base import TextEncoder
+from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.object_map.format import (
     SCENE_PLY,

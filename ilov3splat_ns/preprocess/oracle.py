@@ -20,8 +20,13 @@ from typing import Dict, List, Mapping, Sequence, Tuple
 
 import numpy as np
 
-from ilov3splat_ns.encoders.base import TextEncoderSpec
-from ilov3splat_ns.encoders.oracle import ORACLE_SCHEME, category_embedding, hashed_gaussian, normalize_category
+from ilov3splat_ns.encoders.oracle import (
+    ORACLE_SCHEME,
+    category_embedding,
+    hashed_gaussian,
+    normalize_category,
+    oracle_text_encoder_spec,
+)
 from ilov3splat_ns.formats.cache import (
     DEFAULT_CACHE_DIR_NAME,
     CacheError,
@@ -243,9 +248,7 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
             "position_weight": config.dino_position_weight,
             "feature": "cell mean of per-instance unit vectors + linear position code",
         }
-    text_encoder = TextEncoderSpec(
-        "oracle", config.clip_dim, ORACLE_SCHEME, seed=config.seed, categories=tuple(categories)
-    )
+    text_encoder = oracle_text_encoder_spec(categories, config.clip_dim, config.seed)
     frame_paths = transforms_frame_paths(scene_dir)
     scene_images = {p.stem: p for p in frame_paths} if frame_paths is not None else None
     # Before any view is computed: the cache folder must be writable with room for the whole cache.

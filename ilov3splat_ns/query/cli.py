@@ -45,8 +45,8 @@ from ilov3splat_ns.utils.io import check_output_dir
 class TextEncoderOptions:
     """The text encoder: by default the one the run's semantic cache recorded (nothing to choose)."""
 
-    kind: Literal["auto", "oracle", "clip"] = "auto"
-    """auto: the run's own encoder; oracle / clip only assert which kind it must be."""
+    kind: str = "auto"
+    """auto: the run's own encoder; a kind (clip, oracle, ...) only asserts which kind it must be."""
     clip_model: Optional[str] = None
     """Only asserts the run's open_clip model (the run records it)."""
     clip_pretrained: Optional[str] = None
