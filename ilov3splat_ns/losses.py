@@ -13,10 +13,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.errors import InternalError
 
 
-class LossInputError(Ilov3SplatError):
+class LossInputError(InternalError):
     """A semantic loss received tensors of the wrong shape or dtype."""
 
 

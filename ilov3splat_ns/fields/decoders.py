@@ -12,11 +12,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.errors import InternalError
 from ilov3splat_ns.fields.mlp import make_mlp
 
 
-class DecoderInputError(Ilov3SplatError):
+class DecoderInputError(InternalError):
     """A decoder received an input of the wrong shape."""
 
 

@@ -28,10 +28,10 @@ from typing import NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.errors import InternalError
 
 
-class LatticeError(Ilov3SplatError):
+class LatticeError(InternalError):
     """A pixel lattice that does not fit its image."""
 
 

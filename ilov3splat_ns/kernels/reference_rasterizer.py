@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from typing_extensions import Literal
 
-from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.errors import InternalError
 
 #: Side of the square pixel blocks that share one candidate list (divides `tile_size`; see module docstring).
 SUBTILE_SIZE = 8
@@ -49,7 +49,7 @@ TRANSMITTANCE_MIN = 1e-4  # pixel done when the next transmittance would be <= t
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 
 
-class RasterizationInputError(Ilov3SplatError):
+class RasterizationInputError(InternalError):
     """Bad argument to `reference_rasterization` (the message names the argument and how to fix it)."""
 
 

@@ -2,7 +2,8 @@
 
 A user-facing error (`Ilov3SplatError`) or an operating-system error (full disk, permission denied, a path under a
 file) ends the command with one line on stderr, `error: <message>`, and exit status 2, with no traceback.
-Set ILOV3SPLAT_TRACEBACK=1 to see the traceback instead. Other exceptions are bugs and keep their traceback.
+Set ILOV3SPLAT_TRACEBACK=1 to see the traceback instead. A bug (an `InternalError`, or in our console scripts any
+other exception) keeps its traceback, followed by one line asking for a report, and exit status 1.
 """
 
 from __future__ import annotations
@@ -13,12 +14,16 @@ import errno
 import math
 import os
 import sys
+import traceback
 from typing import Any, Callable, Iterator, Optional, Sequence, Tuple, Type, TypeVar
 
-from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.errors import Ilov3SplatError, InternalError
 
 EXIT_BAD_INPUT = 2
 """Exit status for bad input (as argparse and tyro use for a bad flag)."""
+EXIT_INTERNAL_ERROR = 1
+"""Exit status for a bug (as Python's own for an uncaught exception)."""
+REPORT_LINE = "internal error (a bug in ilov3splat-ns, not in your input): please report it with the traceback above"
 
 ConfigT = TypeVar("ConfigT")
 
@@ -69,16 +74,29 @@ def user_error_message(err: BaseException) -> Optional[str]:
 
 
 @contextlib.contextmanager
-def one_line_errors() -> Iterator[None]:
-    """Turn user-facing errors raised inside into `error: ...` on stderr and exit status 2."""
+def one_line_errors(bugs: Tuple[Type[BaseException], ...] = (InternalError,)) -> Iterator[None]:
+    """Turn user-facing errors raised inside into `error: ...` on stderr and exit status 2; the exceptions in `bugs`
+    into their traceback, the report line and exit status 1."""
     try:
         yield
     except (Ilov3SplatError, OSError) as err:
         message = user_error_message(err)
-        if message is None or os.environ.get("ILOV3SPLAT_TRACEBACK"):
+        if message is None:
+            if isinstance(err, bugs):
+                _report_bug()
+            raise
+        if os.environ.get("ILOV3SPLAT_TRACEBACK"):
             raise
         print(f"error: {message}", file=sys.stderr)
         raise SystemExit(EXIT_BAD_INPUT) from None
+    except bugs:
+        _report_bug()
+
+
+def _report_bug() -> None:
+    traceback.print_exc()
+    print(REPORT_LINE, file=sys.stderr)
+    raise SystemExit(EXIT_INTERNAL_ERROR) from None
 
 
 def run_cli(
@@ -95,7 +113,7 @@ def run_cli(
 
     config = tyro.cli(config_type, args=args, config=tyro_config or None)
     apply_thread_policy()
-    with one_line_errors():
+    with one_line_errors(bugs=(Exception,)):  # in our own scripts every other exception is ours
         check_finite_options(config)
         main(config)
 
