@@ -28,10 +28,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ilov3splat_ns.clustering.two_stage import ClusteringConfig, cluster_instances, resolve_backend
 from ilov3splat_ns.fields.decoders import LanguageDecoder
-from ilov3splat_ns.query.clustering import ClusteringConfig, cluster_instances, resolve_backend
-from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, representative_indices
-from ilov3splat_ns.query.scene_query import DEFAULT_MIN_SCORE, answer_on_representatives
+from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, SelectionConfig, representative_indices
+from ilov3splat_ns.query.scene_query import answer_on_representatives
 
 DEFAULT_FIXTURE = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "gsplat_test_garden.npz"
 
@@ -169,7 +169,7 @@ def run(num_points: int, args) -> None:
 
     def one_query():
         return answer_on_representatives(source, ["object 0"], result, labels, None, query, negatives, None,
-                                         0.85, "relative", scales, DEFAULT_MIN_SCORE)[0]  # fmt: skip
+                                         SelectionConfig(), scales)[0]  # fmt: skip
 
     times = []
     for _ in range(args.query_repeats + 1):  # the first call warms up (CUDA kernels, cuBLAS) and is not counted

@@ -31,9 +31,9 @@ from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.evaluation.metrics import format_score
 from ilov3splat_ns.formats.cache import CacheError, SemanticCache
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
-from ilov3splat_ns.query.metrics import format_score
 from ilov3splat_ns.synthetic.scene import SCENE_MARKER, SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import atomic_write_text, check_output_dir
@@ -198,8 +198,17 @@ def run_demo(config: DemoConfig) -> Dict:
 
     # Instances and the text queries: "red ball" and "ball" must both come back as the two red balls.
     config_yml = str(run_dir / "config.yml")
-    tools = [sys.executable, "-m", "ilov3splat_ns.query.cli"]
-    query = tools + ["query", "--load-config", config_yml, "--output-dir", str(out / "query"), *config.queries]
+    tools = [sys.executable, "-m", "ilov3splat_ns.evaluation.cli"]
+    query = [
+        sys.executable,
+        "-m",
+        "ilov3splat_ns.query_cli",
+        "--load-config",
+        config_yml,
+        "--output-dir",
+        str(out / "query"),
+        *config.queries,
+    ]
     timings["query_s"] = _run(query, logs / "query.log", config.threads)
     timings["eval_instances_s"] = _run(tools + ["eval-instances", "--load-config", config_yml,
                                                 "--output-path", str(out / "eval_instances.json")],

@@ -10,7 +10,7 @@ import contextlib
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Dict, Literal, Optional, Tuple, Type, Union
+from typing import Callable, Dict, Literal, Optional, Tuple, Type, Union
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
@@ -30,7 +30,6 @@ from ilov3splat_ns.kernels.lattice import LATTICE_TILE_SIZE, PixelLattice, auto_
 from ilov3splat_ns.losses import SemanticLossSchedule
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
 from ilov3splat_ns.utils.progress import progress_callbacks
-from ilov3splat_ns.viewer.panel import QueryPanel
 
 # torchvision's AlexNet checkpoint that torchmetrics' LPIPS downloads when it is constructed.
 _LPIPS_ALEXNET_CHECKPOINT = "alexnet-owt-7be5be79.pth"
@@ -250,8 +249,9 @@ class Ilov3SplatModel(SplatfactoModel):
         self.semantics_record: Optional[SemanticsRecord] = self.kwargs.get("metadata", {}).get(SEMANTICS_METADATA_KEY)
         self.semantic_supervision = self.semantics_record is not None
         self.semantic_heads: Optional[SemanticHeads] = None
-        # The viewer's query panel; nerfstudio names its folder after this attribute ("Ilov3Splat").
-        self.Ilov3Splat = QueryPanel()
+        # Extra outputs of a viewer camera, (camera, rgb [H, W, 3]) -> {name: [H, W, C]}: the pipeline's query panel
+        # sets it (`evaluation/pipeline.py`); None: splatfacto's outputs only.
+        self.camera_output_hook: Optional[Callable[[Cameras, torch.Tensor], Dict[str, torch.Tensor]]] = None
         if self.config.semantics:
             with nerfstudio_boundary():
                 widths = self._semantic_widths()
@@ -633,10 +633,11 @@ class Ilov3SplatModel(SplatfactoModel):
         return render[0]
 
     def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, torch.Tensor]:
-        """Splatfacto's render of one camera, plus the query panel's `relevancy`, `selection` and `instances` while
-        a query is set in the viewer (one extra rasterisation; nothing changes without a query)."""
+        """Splatfacto's render of one camera, plus what `camera_output_hook` adds (the query panel's `relevancy`,
+        `selection` and `instances` while a query is set in the viewer; nothing without a query)."""
         outputs = super().get_outputs_for_camera(camera, obb_box)
-        outputs.update(self.Ilov3Splat.outputs_for_camera(camera, outputs["rgb"]))
+        if self.camera_output_hook is not None:
+            outputs.update(self.camera_output_hook(camera, outputs["rgb"]))
         return outputs
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:

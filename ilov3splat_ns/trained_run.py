@@ -7,7 +7,7 @@
     image, alpha = run.render(camera, values)   # composite any per-Gaussian values [N, C] into a camera
 
 Consumers read nothing else of the model. The run knows its cache and text encoder from the record the model keeps
-in every checkpoint (`SemanticsRecord`), and its clustering from `formats.instances`.
+in every checkpoint (`SemanticsRecord`), and its clustering from `clustering.saved`.
 """
 
 from __future__ import annotations
@@ -23,16 +23,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
-from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.formats.cache import SemanticsRecord
-from ilov3splat_ns.formats.instances import (
+from ilov3splat_ns.clustering.saved import (
     ClusteringFileError,
     CorruptClusteringError,
     InstanceLabels,
     load_clustering,
     save_clustering,
 )
+from ilov3splat_ns.clustering.two_stage import ClusteringConfig, cluster_instances
+from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
+from ilov3splat_ns.errors import Ilov3SplatError
+from ilov3splat_ns.formats.cache import SemanticsRecord
 from ilov3splat_ns.utils.checkpoints import register_safe_globals
 from ilov3splat_ns.utils.progress import status
 
@@ -187,14 +188,7 @@ class TrainedRun:
 
     def views(self, split: str = "eval") -> List[Tuple[str, object]]:
         """(image stem, camera) of each view of a split: "eval", "train" or "all" (train, then eval)."""
-        manager = self.pipeline.datamanager
-        datasets = {"train": [manager.train_dataset], "eval": [manager.eval_dataset],
-                    "all": [manager.train_dataset, manager.eval_dataset]}[split]  # fmt: skip
-        out = []
-        for dataset in datasets:
-            names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
-            out.extend((names[i], dataset.cameras[i : i + 1]) for i in range(len(names)))
-        return out
+        return pipeline_views(self.pipeline, split)
 
     def train_views(self) -> List[Tuple[str, object]]:
         """(image stem, camera) of each training view."""
@@ -213,8 +207,6 @@ class TrainedRun:
         The file records the checkpoint's fingerprint and the settings; a file of another checkpoint or setting,
         or an unreadable one, is rebuilt. A live pipeline (the viewer during training) keeps it in memory.
         """
-        from ilov3splat_ns.query.clustering import ClusteringConfig, cluster_instances
-
         config = config or ClusteringConfig()
         source = _checkpoint_fingerprint(self.checkpoint) if self.checkpoint is not None else "live"
         key = hashlib.sha256(json.dumps({"checkpoint": source, "config": asdict(config)}, sort_keys=True,
@@ -242,6 +234,21 @@ class TrainedRun:
                       f"for this command", file=sys.stderr)  # fmt: skip
         self._clusterings[key] = result
         return result
+
+
+def pipeline_views(pipeline, split: str = "eval") -> List[Tuple[str, object]]:
+    """(image stem, camera) of each view of a pipeline's split: "eval", "train" or "all" (train, then eval); also for
+    a pipeline without semantic heads (the viewer's view list)."""
+    manager = pipeline.datamanager
+    datasets = {"train": [manager.train_dataset], "eval": [manager.eval_dataset],
+                "all": [manager.train_dataset, manager.eval_dataset]}[split]  # fmt: skip
+    out = []
+    for dataset in datasets:
+        if dataset is None:
+            continue
+        names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
+        out.extend((names[i], dataset.cameras[i : i + 1]) for i in range(len(names)))
+    return out
 
 
 def _method_name(config_path: Path) -> str:

@@ -1,11 +1,16 @@
-"""The import rules of docs/architecture.md, checked on the source: formats and encoders stay free of producers and
-nerfstudio, consumers read runs only through TrainedRun, and no user-facing message names a source file."""
+"""The import rules of docs/architecture.md, checked on the source: every module imports only what the owner table
+allows, the table is a layering (no cycle, nothing upward), low-level folders stay free of nerfstudio, the model
+loads no viewer or query code, consumers read runs only through TrainedRun, and no user-facing message names a
+source file."""
 
 from __future__ import annotations
 
 import ast
+import re
+import subprocess
+import sys
 from pathlib import Path
-from typing import Iterator, Tuple
+from typing import Dict, Iterator, Set, Tuple
 
 import pytest
 
@@ -26,31 +31,103 @@ def _modules(folder: str) -> Iterator[Path]:
     yield from sorted((PACKAGE / folder).glob("*.py"))
 
 
-ALLOWED = {
+DOC = PACKAGE.parent / "docs" / "architecture.md"
+ROOT = "ilov3splat_ns"
+
+
+def _unit(module: str) -> str:
+    """The package (or top-level module) of the table a module belongs to: ilov3splat_ns.query.relevancy -> query."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ROOT
+
+
+def _table() -> Dict[str, Set[str]]:
+    """docs/architecture.md's owner table: {package: the packages it may import}."""
+    text = DOC.read_text(encoding="utf8")
+    section = text[text.index("## Who owns what") :]
+    rows = [line for line in section.splitlines() if line.startswith("| `")]
+    table = {}
+    for row in rows:
+        cells = [cell.strip() for cell in row.strip("|").split("|")]
+        table[cells[0].strip("`")] = set(re.findall(r"`([a-z_0-9]+)`", cells[2]))
+    return table
+
+
+def _module(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _source_units() -> Set[str]:
+    return {_unit(_module(path)) for path in PACKAGE.rglob("*.py")} - {ROOT}
+
+
+def test_the_table_names_every_package_and_has_no_cycle() -> None:
+    table = _table()
+    assert set(table) == _source_units(), set(table) ^ _source_units()
+    for allowed in table.values():
+        assert allowed <= set(table), allowed - set(table)
+    # A topological order exists (Kahn): the table is a layering, so an allowed import is never upward.
+    remaining = dict(table)
+    while remaining:
+        ready = [unit for unit, allowed in remaining.items() if not allowed & set(remaining) - {unit}]
+        assert ready, f"cycle among {sorted(remaining)}"
+        for unit in ready:
+            del remaining[unit]
+    assert not any(unit in allowed for unit, allowed in table.items())
+
+
+def test_every_import_is_allowed_by_the_table() -> None:
+    # Imports inside functions count too: a lazy import upward is still upward.
+    table = _table()
+    bad = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        unit = _unit(_module(path))
+        for name in _imports(path):
+            if name.startswith(ROOT + ".") and _unit(name) != unit and unit != ROOT:
+                if _unit(name) not in table[unit]:
+                    bad.append(f"{path.relative_to(PACKAGE)}: {name}")
+    assert not bad, f"imports outside docs/architecture.md's table: {bad}"
+
+
+LOW_LEVEL = {
     "formats": ("ilov3splat_ns.errors", "ilov3splat_ns.utils", "ilov3splat_ns.encoders.base", "ilov3splat_ns.formats"),
     "encoders": ("ilov3splat_ns.errors", "ilov3splat_ns.utils", "ilov3splat_ns.encoders"),
     "utils": ("ilov3splat_ns.errors", "ilov3splat_ns.utils"),
+    "clustering": ("ilov3splat_ns.errors", "ilov3splat_ns.utils", "ilov3splat_ns.clustering"),
 }
 
 
-@pytest.mark.parametrize("folder", sorted(ALLOWED))
-def test_low_level_folders_import_only_what_docs_allow(folder: str) -> None:
+@pytest.mark.parametrize("folder", sorted(LOW_LEVEL))
+def test_low_level_folders_import_no_nerfstudio_and_only_their_modules(folder: str) -> None:
     bad = []
     for path in _modules(folder):
         for name in _imports(path, module_level=True):
             if name.startswith("nerfstudio"):
                 bad.append(f"{path.name}: {name}")
         for name in _imports(path):
-            if name.startswith("ilov3splat_ns") and not name.startswith(ALLOWED[folder]):
+            if name.startswith("ilov3splat_ns") and not name.startswith(LOW_LEVEL[folder]):
                 bad.append(f"{path.name}: {name}")
     assert not bad, f"{folder}/ imports outside its layer: {bad}"
+
+
+def test_importing_the_model_loads_no_viewer_and_no_query() -> None:
+    # A fresh interpreter: what `import ilov3splat_ns.ilov3splat_model` itself loads of this package.
+    code = ("import sys, ilov3splat_ns.ilov3splat_model\n"
+            "print(sorted(m for m in sys.modules if m.startswith('ilov3splat_ns.')))")  # fmt: skip
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    loaded = ast.literal_eval(result.stdout.strip().splitlines()[-1])
+    assert "ilov3splat_ns.ilov3splat_model" in loaded
+    forbidden = ("ilov3splat_ns.viewer", "ilov3splat_ns.query", "ilov3splat_ns.trained_run", "ilov3splat_ns.evaluation")
+    assert not [m for m in loaded if m.startswith(forbidden)], loaded
 
 
 def test_consumers_read_runs_only_through_trained_run() -> None:
     # Attribute names of the model's internals that queries, evaluation and export must not touch.
     internals = {"gauss_params", "semantic_heads", "language_decoder", "language_field", "render_channels"}
     found = []
-    for path in _modules("query"):
+    for path in [*_modules("query"), *_modules("viewer"), *_modules("evaluation"), PACKAGE / "query_cli.py"]:
         for node in ast.walk(ast.parse(path.read_text(encoding="utf8"))):
             if isinstance(node, ast.Attribute) and node.attr in internals:
                 found.append(f"{path.name}:{node.lineno} .{node.attr}")

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scene_layouts import export_lerf_layout, export_scannet_layout
 
+from ilov3splat_ns.evaluation.metrics import mask_iou
 from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.formats.lerf_ovs import (
     LerfLabelError,
@@ -21,7 +22,6 @@ from ilov3splat_ns.formats.lerf_ovs import (
     trace_mask_polygons,
 )
 from ilov3splat_ns.formats.scannet import ScanNetError, load_scannet_annotations, read_ply_vertices
-from ilov3splat_ns.query.metrics import mask_iou
 
 FIGURINES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "lerf_ovs" / "figurines"
 FIGURINES_LABEL = FIGURINES / "frame_00041.json"

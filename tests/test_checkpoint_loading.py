@@ -50,7 +50,7 @@ def test_nothing_that_runs_code_is_allowed() -> None:
 def test_plugin_import_is_quiet() -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONWARNINGS", "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD")}
     code = "import ilov3splat_ns.ilov3splat_config, torch.utils.cpp_extension"
-    for command in (["-c", code], ["-m", "ilov3splat_ns.query.cli", "query", "--help"]):
+    for command in (["-c", code], ["-m", "ilov3splat_ns.query_cli", "--help"]):
         out = subprocess.run([sys.executable, "-W", "default", *command], capture_output=True, text=True, env=env)
         assert out.returncode == 0, out.stderr[-2000:]
         assert "FutureWarning" not in out.stderr and "No CUDA runtime" not in out.stderr, out.stderr[-2000:]

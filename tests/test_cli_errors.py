@@ -48,9 +48,10 @@ def test_demo_output_folder_that_is_a_file(tmp_path: Path, monkeypatch, capsys) 
 
 @pytest.mark.parametrize("script", ["query", "eval_instances", "eval_selection"])
 def test_query_tools_without_a_run(script: str, tmp_path: Path, monkeypatch, capsys) -> None:
-    from ilov3splat_ns.query import cli
+    from ilov3splat_ns import query_cli
+    from ilov3splat_ns.evaluation import cli as evaluation_cli
 
-    entrypoint = getattr(cli, f"{script}_entrypoint")
+    entrypoint = getattr(query_cli if script == "query" else evaluation_cli, f"{script}_entrypoint")
     argv = [f"ilov3splat-{script.replace('_', '-')}", "--load-config", str(tmp_path / "nope" / "config.yml")]
     if script == "query":
         argv.append("red ball")
@@ -59,7 +60,7 @@ def test_query_tools_without_a_run(script: str, tmp_path: Path, monkeypatch, cap
 
 
 def test_query_refuses_a_non_finite_threshold(tmp_path: Path, monkeypatch, capsys) -> None:
-    from ilov3splat_ns.query.cli import query_entrypoint
+    from ilov3splat_ns.query_cli import query_entrypoint
 
     argv = ["ilov3splat-query", "--load-config", str(tmp_path / "config.yml"), "--threshold", "nan", "mug"]
     err = _fails_with_one_line(query_entrypoint, argv, monkeypatch, capsys)
@@ -67,7 +68,7 @@ def test_query_refuses_a_non_finite_threshold(tmp_path: Path, monkeypatch, capsy
 
 
 def test_query_refuses_a_splatfacto_run_before_loading_it(tmp_path: Path, monkeypatch, capsys) -> None:
-    from ilov3splat_ns.query.cli import query_entrypoint
+    from ilov3splat_ns.query_cli import query_entrypoint
 
     run = tmp_path / "run"
     (run / "nerfstudio_models").mkdir(parents=True)
@@ -100,7 +101,7 @@ def test_preprocess_on_a_missing_scene(tmp_path: Path, monkeypatch, capsys) -> N
 
 
 def test_unknown_flag_is_tyros_usage_error(monkeypatch, capsys) -> None:
-    from ilov3splat_ns.query.cli import query_entrypoint
+    from ilov3splat_ns.query_cli import query_entrypoint
 
     monkeypatch.setattr(sys, "argv", ["ilov3splat-query", "--no-such-flag", "1"])
     with pytest.raises(SystemExit) as exit_info:

@@ -7,7 +7,7 @@ import pytest
 import torch
 from sklearn.metrics import adjusted_rand_score
 
-from ilov3splat_ns.query.clustering import (
+from ilov3splat_ns.clustering.two_stage import (
     ClusteringConfig,
     ClusteringInputError,
     cluster_instances,
@@ -288,7 +288,7 @@ def test_stage1_on_an_opacity_weighted_sample_finds_the_same_clusters():
 
 
 def test_stage1_sample_prefers_opaque_gaussians():
-    from ilov3splat_ns.query.clustering import _stage1_indices
+    from ilov3splat_ns.clustering.two_stage import _stage1_indices
 
     opacities = np.where(np.arange(20000) < 10000, 0.02, 0.98)
     picked = _stage1_indices(np.arange(20000), opacities, ClusteringConfig(stage1_points=2000), "hdbscan")

@@ -6,14 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from ilov3splat_ns.query.metrics import (
+from ilov3splat_ns.evaluation.metrics import (
     MetricsInputError,
     SelectionScores,
     instance_segmentation_scores,
     labels_at_points,
     map_gt_points_to_gaussians,
     mask_iou,
-    mean_over_scenes,
     selection_scores,
 )
 
@@ -117,7 +116,3 @@ def test_mask_iou_and_selection_scores():
     assert mask_iou(np.zeros((4, 4), bool), np.zeros((4, 4), bool)) == 1.0
     scene = selection_scores([0.1, 0.3, 0.5, 0.25])
     assert scene == SelectionScores(pytest.approx(0.2875), pytest.approx(0.5), 4)
-    other = selection_scores([1.0, 0.0])
-    mean = mean_over_scenes({"figurines": scene, "ramen": other})
-    # Scenes weigh equally whatever their number of pairs.
-    assert mean.miou == pytest.approx((0.2875 + 0.5) / 2) and mean.macc == pytest.approx(0.5) and mean.count == 6

@@ -24,7 +24,6 @@ from ilov3splat_ns.object_map.format import (
 )
 from ilov3splat_ns.object_map.frames import SceneFrame, sh_rotation
 from ilov3splat_ns.object_map.geometry import object_boxes, oriented_box
-from ilov3splat_ns.object_map.object_map import lerf_relevancy_np
 from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, lerf_relevancy, select_instances
 
 CATEGORIES = ("red mug", "blue plate", "green chair", "armchair")
@@ -122,15 +121,6 @@ def test_map_selection_equals_select_instances_on_constant_instances(tmp_path: P
     assert checked > 20  # the cases select something
 
 
-def test_numpy_relevancy_equals_torch() -> None:
-    gen = torch.Generator().manual_seed(1)
-    emb = torch.nn.functional.normalize(torch.randn(50, 16, generator=gen), dim=-1)
-    pos = torch.nn.functional.normalize(torch.randn(3, 16, generator=gen), dim=-1)
-    neg = torch.nn.functional.normalize(torch.randn(4, 16, generator=gen), dim=-1)
-    expected = lerf_relevancy(emb, pos, neg).numpy()
-    np.testing.assert_allclose(lerf_relevancy_np(emb.numpy(), pos.numpy(), neg.numpy(), 0.1), expected, atol=1e-6)
-
-
 def test_map_files_and_errors(tmp_path: Path) -> None:
     rows = np.stack([category_embedding(c, DIM) for c in CATEGORIES])
     scene = _write_map(tmp_path / "map", rows)
@@ -150,7 +140,7 @@ def test_map_files_and_errors(tmp_path: Path) -> None:
     with pytest.raises(ObjectMapError, match="manifest.json: not found"):
         ObjectMap.load(tmp_path / "map")
     # The CLI: one line, exit 2.
-    command = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--map", str(tmp_path / "map"), "mug"]
+    command = [sys.executable, "-m", "ilov3splat_ns.query_cli", "--map", str(tmp_path / "map"), "mug"]
     result = subprocess.run(command, capture_output=True, text=True, check=False)
     assert result.returncode == 2 and result.stderr.startswith("error: ") and "Traceback" not in result.stderr
 
@@ -235,12 +225,18 @@ def test_map_query_imports_no_model_code(tmp_path: Path) -> None:
         "import sys\n"
         "from ilov3splat_ns.object_map import ObjectMap\n"
         f"print(ObjectMap.load({str(tmp_path / 'map')!r}).query('blue plate').ids)\n"
-        "print(sorted(m for m in sys.modules if m.startswith(('nerfstudio', 'ilov3splat_ns.trained_run', "
-        "'ilov3splat_ns.query', 'gsplat'))))\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('nerfstudio', 'gsplat', 'ilov3splat_ns.'))))\n"
     )
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.split("\n")[:2] == ["[1]", "[]"]
+    ids, modules = result.stdout.split("\n")[:2]
+    assert ids == "[1]"
+    # The map, the encoder protocol and relevancy's scoring: no model, run, query pipeline or nerfstudio.
+    allowed = ("ilov3splat_ns.object_map", "ilov3splat_ns.encoders", "ilov3splat_ns.query.relevancy",
+               "ilov3splat_ns.utils", "ilov3splat_ns.errors")  # fmt: skip
+    loaded = eval(modules)
+    assert "ilov3splat_ns.query.relevancy" in loaded
+    assert all(m.startswith(allowed) or m == "ilov3splat_ns.query" for m in loaded), loaded
 
 
 def test_export_vocabulary_choice(tmp_path: Path) -> None:

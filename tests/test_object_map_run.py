@@ -17,6 +17,7 @@ from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.object_map import ObjectMap
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 from ilov3splat_ns.query.export import read_gaussians_ply
+from ilov3splat_ns.query.relevancy import SelectionConfig
 from ilov3splat_ns.query.scene_query import answer_queries
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.trained_run import TrainedRun
@@ -73,7 +74,8 @@ def test_map_answers_equal_the_full_query(exported) -> None:
     # the full query by its Gaussians' mean relevancy at the query's scale: objects that do not match score within
     # ~0.07 of each other, so a bar placed in that band, e.g. absolute 0.7, can split them differently.)
     for negatives, mode, threshold in ((("blue box",), "relative", 0.85), ((), "absolute", 0.9)):
-        full = answer_queries(run, texts, negatives=negatives, threshold=threshold, threshold_mode=mode)
+        full = answer_queries(run, texts, negatives=negatives,
+                              selection=SelectionConfig(threshold=threshold, threshold_mode=mode))  # fmt: skip
         mapped = scene.query(texts, negatives, threshold, mode)
         assert [sorted(i.id for i in f.selection.instances) for f in full] == [sorted(m.ids) for m in mapped]
         assert sum(len(m.ids) for m in mapped) >= len(categories)
@@ -120,7 +122,7 @@ def test_map_query_cli_needs_no_model(exported) -> None:
     script = (
         "import sys\n"
         "from pathlib import Path\n"
-        "from ilov3splat_ns.query.cli import QueryConfig, run_query\n"
+        "from ilov3splat_ns.query_cli import QueryConfig, run_query\n"
         f"summary = run_query(QueryConfig(queries=('red ball', 'purple elephant'), map=Path({str(folder)!r})))\n"
         "assert not [m for m in sys.modules if m.startswith('nerfstudio')], 'nerfstudio imported'\n"
         "print('instances', len(summary['queries'][0]['instances']), len(summary['queries'][1]['instances']))\n"

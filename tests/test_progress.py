@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from ilov3splat_ns.query.metrics import format_score
+from ilov3splat_ns.evaluation.metrics import format_score
 from ilov3splat_ns.utils.progress import ProgressLog, format_progress, read_new_records
 
 

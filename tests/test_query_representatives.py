@@ -8,6 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from ilov3splat_ns.query.relevancy import SelectionConfig
 from ilov3splat_ns.query.scene_query import answer_queries
 
 DIM = 32
@@ -67,7 +68,7 @@ class StubRun:
 def test_representatives_answer_as_the_full_decode(score_level, negatives):
     run = StubRun()
     texts = ["obj:0", "obj:2", "obj:5", "a thing that is absent"]
-    kwargs = dict(score_level=score_level, negatives=negatives, threshold=0.9)
+    kwargs = dict(selection=SelectionConfig(threshold=0.9, score_level=score_level), negatives=negatives)
     fast = answer_queries(run, texts, decode="representatives", **kwargs)
     assert max(run.calls) <= 256 * len(SIZES)  # never a per-Gaussian decode
     run.calls.clear()

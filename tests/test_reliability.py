@@ -27,12 +27,13 @@ import pytest
 from PIL import Image
 
 import ilov3splat_ns.utils.io as io_module
+from ilov3splat_ns import query_cli
+from ilov3splat_ns.clustering.saved import load_clustering
+from ilov3splat_ns.evaluation import cli as evaluation_cli
 from ilov3splat_ns.formats.cache import SemanticCache
 from ilov3splat_ns.formats.ground_truth import load_ground_truth, save_gt_points
-from ilov3splat_ns.formats.instances import load_clustering
 from ilov3splat_ns.preprocess import oracle as oracle_module
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
-from ilov3splat_ns.query import cli as query_cli
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import one_line_errors
@@ -671,14 +672,14 @@ def test_gt_points_with_an_unlisted_id(run, base_scene, tmp_path, monkeypatch, c
         save_gt_points(gt, data["points"], instance)
     shutil.copy(base_scene / "instances.json", tmp_path / "instances.json")
     before = tree_hashes(tmp_path, run.dir)
-    code, _, err = call(query_cli.eval_instances_entrypoint, ["--load-config", run.config, "--gt", gt,
+    code, _, err = call(evaluation_cli.eval_instances_entrypoint, ["--load-config", run.config, "--gt", gt,
                         "--output-path", tmp_path / "eval.json"], monkeypatch, capsys)  # fmt: skip
     assert_one_line_error(code, err, gt, "[99]", "instances.json")
     assert tree_hashes(tmp_path, run.dir) == before
 
 
 def test_eval_instances_iou_threshold(run, tmp_path, monkeypatch, capsys):
-    code, _, err = call(query_cli.eval_instances_entrypoint, ["--load-config", run.config, "--iou-threshold", "nan",
+    code, _, err = call(evaluation_cli.eval_instances_entrypoint, ["--load-config", run.config, "--iou-threshold", "nan",
                         "--output-path", tmp_path / "eval.json"], monkeypatch, capsys)  # fmt: skip
     assert_one_line_error(code, err, "--iou-threshold")
     assert run.loads == []
@@ -686,7 +687,7 @@ def test_eval_instances_iou_threshold(run, tmp_path, monkeypatch, capsys):
 
 def test_eval_selection_output_under_a_file(run, tmp_path, monkeypatch, capsys):
     (tmp_path / "afile").write_text("keep me")
-    code, _, err = call(query_cli.eval_selection_entrypoint, ["--load-config", run.config, "--output-path",
+    code, _, err = call(evaluation_cli.eval_selection_entrypoint, ["--load-config", run.config, "--output-path",
                         tmp_path / "afile" / "sel.json"], monkeypatch, capsys)  # fmt: skip
     assert_one_line_error(code, err, tmp_path / "afile", "not a folder")
     assert run.loads == [] and (tmp_path / "afile").read_text() == "keep me"

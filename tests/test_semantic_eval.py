@@ -48,10 +48,10 @@ def _ns_eval(config: Path, out: Path) -> Tuple[dict, str]:
 
 
 def test_ns_eval_in_lerf_layout(small_scene: Path, tmp_path: Path) -> None:
+    from ilov3splat_ns.clustering.two_stage import ClusteringConfig
+    from ilov3splat_ns.evaluation.cli import EvalSelectionConfig, eval_selection
     from ilov3splat_ns.evaluation.labels import instance_map_selection_labels
     from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_selection
-    from ilov3splat_ns.query.cli import EvalSelectionConfig, eval_selection
-    from ilov3splat_ns.query.clustering import ClusteringConfig
     from ilov3splat_ns.trained_run import TrainedRun
 
     stems = [f"frame_{i:05d}" for i in range(12)]  # every frame: train and eval views alike
@@ -83,8 +83,8 @@ def test_ns_eval_in_lerf_layout(small_scene: Path, tmp_path: Path) -> None:
 
 
 def test_ns_eval_in_scannet_layout(small_scene: Path, tmp_path: Path) -> None:
-    from ilov3splat_ns.query.cli import EvalInstancesConfig, eval_instances
-    from ilov3splat_ns.query.clustering import ClusteringConfig
+    from ilov3splat_ns.clustering.two_stage import ClusteringConfig
+    from ilov3splat_ns.evaluation.cli import EvalInstancesConfig, eval_instances
 
     scene, expected = export_scannet_layout(small_scene, tmp_path)
     config = _train(tmp_path / "out", "scannet-data", "--data", str(scene), "--ply-file-path",

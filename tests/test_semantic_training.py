@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
+from ilov3splat_ns.evaluation.cli import EvalInstancesConfig, EvalSelectionConfig, eval_instances, eval_selection
 from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
-from ilov3splat_ns.query.cli import EvalInstancesConfig, EvalSelectionConfig, eval_instances, eval_selection
 from ilov3splat_ns.query.scene_query import QueryError, answer_queries
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.trained_run import RunError, TrainedRun
@@ -139,7 +139,7 @@ def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: P
     from ilov3splat_ns.query.export import read_gaussians_ply
 
     out = tmp_path / "q"
-    command = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--load-config", str(trained.config_path),
+    command = [sys.executable, "-m", "ilov3splat_ns.query_cli", "--load-config", str(trained.config_path),
                "--output-dir", str(out), "blue box", "purple elephant"]  # fmt: skip
     result = subprocess.run(command, capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -160,11 +160,11 @@ def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: P
 def test_viewer_panel_selection_matches_the_ground_truth(trained: TrainedRun) -> None:
     """The viewer panel on the trained demo-size scene: relevancy in [0, 1], the highlighted pixels of `selection`
     against the ground-truth mask of the queried category (IoU >= 0.7), RGB restored exactly by Clear."""
-    from ilov3splat_ns.query.metrics import mask_iou
+    from ilov3splat_ns.evaluation.metrics import mask_iou
     from ilov3splat_ns.viewer.outputs import highlighted_pixels
 
     gt, views = _gt_views(trained)
-    model, panel = trained.pipeline.model, trained.pipeline.model.Ilov3Splat
+    model, panel = trained.pipeline.model, trained.pipeline.Ilov3Splat
     panel.attach(trained)
     plain = {stem: model.get_outputs_for_camera(camera)["rgb"] for stem, camera, _ in views}
     ious = []

@@ -127,13 +127,13 @@ def test_non_default_cache_flows_from_training_to_query(small_scene: Path, tmp_p
     assert run.semantics.text_encoder.seed == 7 and run.text_encoder().embedding_dim == 48
     assert run.decode_language(run.language_codes()[:3], 0.1).shape == (3, 48)
 
-    query = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--load-config", str(run_dir / "config.yml"),
+    query = [sys.executable, "-m", "ilov3splat_ns.query_cli", "--load-config", str(run_dir / "config.yml"),
              "--masks", "none", "red ball"]  # fmt: skip
     result = subprocess.run(query, capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads((run_dir / "queries" / "summary.json").read_text())
     assert summary["text_encoder"].startswith("SYNTHETIC oracle encoder") and "48-d" in summary["text_encoder"]
-    evaluation = [sys.executable, "-m", "ilov3splat_ns.query.cli", "eval-selection", "--load-config",
+    evaluation = [sys.executable, "-m", "ilov3splat_ns.evaluation.cli", "eval-selection", "--load-config",
                   str(run_dir / "config.yml")]  # fmt: skip
     result = subprocess.run(evaluation, capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -94,7 +94,7 @@ def test_panel_selects_what_the_query_cli_selects_and_clear_restores_rgb(runs: S
     from ilov3splat_ns.trained_run import TrainedRun
 
     run = TrainedRun.load(runs.semantic)
-    model, panel = run.pipeline.model, run.pipeline.model.Ilov3Splat
+    model, panel = run.pipeline.model, run.pipeline.Ilov3Splat
     panel.attach(run)
     _, camera = run.eval_views()[0]
     before = model.get_outputs_for_camera(camera)
@@ -109,7 +109,7 @@ def test_panel_selects_what_the_query_cli_selects_and_clear_restores_rgb(runs: S
     status = panel._get("status")
     assert "'purple elephant': no match" in status and results[2].selection.is_empty
 
-    command = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--load-config", str(runs.semantic),
+    command = [sys.executable, "-m", "ilov3splat_ns.query_cli", "--load-config", str(runs.semantic),
                "--output-dir", str(tmp_path / "q"), "--masks", "none", "red ball", "blue box", "purple elephant"]  # fmt: skip
     cli = subprocess.run(command, capture_output=True, text=True, check=False, timeout=600)
     assert cli.returncode == 0, cli.stderr[-2000:]
@@ -142,13 +142,13 @@ def test_viewer_on_a_run_without_semantic_heads_says_so(runs: SimpleNamespace) -
     # What nerfstudio's viewer does first: read every attribute of the pipeline for its elements (this raised
     # before the model's instance features became [N, 0] without heads).
     names = [path for path, _ in parse_object(pipeline, ViewerElement, "Custom Elements")]
-    assert any(path.startswith("Custom Elements/model/Ilov3Splat/") for path in names)
+    assert any(path.startswith("Custom Elements/Ilov3Splat/") for path in names)
     viewer = SimpleNamespace(pipeline=pipeline, trainer=None, log_filename=runs.rgb_only.parent / "viewer_log.txt")
-    model.Ilov3Splat.viewer_control._setup(SimpleNamespace(**vars(viewer), viser_server=None))
-    assert model.Ilov3Splat._get("status").startswith("no semantic heads: ")
-    model.Ilov3Splat._elements["query"].value = "red ball"
-    assert model.Ilov3Splat.update_query() == []
-    assert model.Ilov3Splat._get("status").startswith("no semantic heads: ")
+    pipeline.Ilov3Splat.viewer_control._setup(SimpleNamespace(**vars(viewer), viser_server=None))
+    assert pipeline.Ilov3Splat._get("status").startswith("no semantic heads: ")
+    pipeline.Ilov3Splat._elements["query"].value = "red ball"
+    assert pipeline.Ilov3Splat.update_query() == []
+    assert pipeline.Ilov3Splat._get("status").startswith("no semantic heads: ")
     camera = pipeline.datamanager.eval_dataset.cameras[0:1]
     outputs = model.get_outputs_for_camera(camera)
     assert "selection" not in outputs and outputs["rgb"].shape[-1] == 3

@@ -18,6 +18,10 @@ With `--render-output-path DIR`, each labelled frame's selection masks go to DIR
 (GT | selection | overlap). Without labels, or for a model without semantic heads, it is VanillaPipeline's.
 During training (the trainer passes a step) the semantic metrics are off unless asked for: clustering costs
 seconds to minutes.
+
+The pipeline also carries the viewer's query panel (`viewer/panel.py`): nerfstudio's viewer collects its elements
+from the pipeline object (as GARField's pipeline does), and the panel adds its outputs to the model's viewer renders
+through the model's `camera_output_hook`. The model itself imports neither the viewer nor the queries.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_instances, evaluate_selection
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
+from ilov3splat_ns.viewer.panel import QueryPanel
 
 
 @dataclass
@@ -105,6 +110,12 @@ class Ilov3SplatPipeline(VanillaPipeline):
     """VanillaPipeline plus the semantic metrics in `get_average_eval_image_metrics` (module docstring)."""
 
     config: Ilov3SplatPipelineConfig
+
+    def __init__(self, config: Ilov3SplatPipelineConfig, *args, **kwargs) -> None:
+        super().__init__(config, *args, **kwargs)
+        # The viewer's query panel; nerfstudio's viewer names its folder after this attribute ("Ilov3Splat").
+        self.Ilov3Splat = QueryPanel()
+        self.model.camera_output_hook = self.Ilov3Splat.outputs_for_camera
 
     def get_average_eval_image_metrics(
         self, step: Optional[int] = None, output_path: Optional[Path] = None, get_std: bool = False

@@ -8,34 +8,50 @@ fraction of pairs with IoU > 0.25 (OpenGaussian's LERF-OVS protocol).
 
 Class-agnostic instance segmentation: every labelled point takes the instance of its nearest Gaussian (GT ->
 Gaussians, in the scene's frame); each GT instance is matched to the prediction of best IoU; mIoU and mAcc@0.25
-over GT instances (`query.metrics.instance_segmentation_scores`; background evaluated, not scored).
+over GT instances (`evaluation.metrics.instance_segmentation_scores`; background evaluated, not scored).
 
 Both read the model only through `TrainedRun`.
 """
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Annotated, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
+import tyro
 
+from ilov3splat_ns.clustering.two_stage import ClusteringConfig
 from ilov3splat_ns.encoders.base import TextEncoder
 from ilov3splat_ns.evaluation.labels import LabelsError, PointLabels, SelectionLabels
-from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
-from ilov3splat_ns.query.clustering import ClusteringConfig
-from ilov3splat_ns.query.metrics import (
+from ilov3splat_ns.evaluation.metrics import (
     instance_segmentation_scores,
     labels_at_points,
     map_gt_points_to_gaussians,
     mask_iou,
     selection_scores,
 )
+from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
+from ilov3splat_ns.query.relevancy import SelectionConfig
 from ilov3splat_ns.query.scene_query import answer_queries
 from ilov3splat_ns.trained_run import TrainedRun
+from ilov3splat_ns.utils.io import atomic_open, file_slug
+
+_LEGACY = "--pipeline.semantic-eval."  # ns-train's flags from before the selection settings were nested
+
+
+@dataclass
+class EvaluationSelection(SelectionConfig):
+    """`SelectionConfig` with the evaluation's floor; ns-train's older flat flags still set it."""
+
+    threshold: Annotated[float, tyro.conf.arg(aliases=(_LEGACY + "selection-threshold",))] = SelectionConfig.threshold
+    """Keep clusters with mean relevancy >= threshold (absolute) or >= threshold x the best (relative)."""
+    min_score: Annotated[float, tyro.conf.arg(aliases=(_LEGACY + "selection-min-score",))] = 0.0
+    """Mean relevancy a cluster needs to be selected at all. 0 = the authors' protocol: each category the labels name
+    for a view is answered by its best cluster (and those within the threshold of it); ilov3splat-query's floor is
+    for open queries, where "nothing matches" is a valid answer."""
 
 
 @dataclass
@@ -48,20 +64,21 @@ class SemanticEvalConfig:
     """A gt_points.npz for the instance protocol; default: ScanNet's annotation files, else SCENE/gt_points.npz."""
     exclude_classes: Tuple[str, ...] = SCANNET_EXCLUDED_CLASSES
     """ScanNet classes that count as background (not GT instances) in the class-agnostic protocol."""
-    selection_threshold: float = 0.85
-    """Relative selection threshold of the text queries (see ilov3splat-query)."""
-    selection_min_score: float = 0.0
-    """Mean relevancy a cluster needs to be selected at all. 0 = the authors' protocol: each category the labels name
-    for a view is answered by its best cluster (and those within the threshold of it); ilov3splat-query's 0.55 is
-    for open queries, where "nothing matches" is a valid answer."""
+    selection: EvaluationSelection = field(default_factory=EvaluationSelection)
+    """How the text queries select (see ilov3splat-query)."""
     iou_threshold: float = 0.25
     """mAcc counts pairs / GT instances with IoU above this."""
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     """Two-stage clustering settings (per-scene min cluster size: configs/)."""
 
-
-def _slug(text: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "category"
+    def __setstate__(self, state: Dict) -> None:
+        # A run's config.yml written before the selection settings were one `selection` keeps the flat fields.
+        state = dict(state)
+        legacy = {
+            key: state.pop(f"selection_{key}") for key in ("threshold", "min_score") if f"selection_{key}" in state
+        }
+        state.setdefault("selection", EvaluationSelection(**legacy))
+        self.__dict__.update(state)
 
 
 def _camera_at(camera, height: int, width: int):
@@ -83,8 +100,6 @@ def _camera_at(camera, height: int, width: int):
 def _write_comparison(path: Path, gt: np.ndarray, pred: np.ndarray) -> None:
     """PNG of the GT mask | the selection mask | overlap (green both, red GT only, blue selection only)."""
     from PIL import Image
-
-    from ilov3splat_ns.utils.io import atomic_open
 
     white = np.stack([gt, gt, gt], -1).astype(np.uint8) * 255
     selected = np.stack([pred, pred, pred], -1).astype(np.uint8) * 255
@@ -112,8 +127,8 @@ def evaluate_selection(
         mask_dir: when given, one PNG per (frame, category) pair, `<frame>/<category>.png`: GT | selection | overlap.
     """
     categories = labels.categories
-    results = answer_queries(run, categories, text_encoder, threshold=config.selection_threshold,
-                             min_score=config.selection_min_score, clustering=config.clustering)  # fmt: skip
+    results = answer_queries(run, categories, text_encoder, selection=config.selection,
+                             clustering=config.clustering)  # fmt: skip
     selections = torch.stack([result.selection.mask for result in results], dim=-1).to(run.device).float()
     cameras = dict(run.views(labels.split))
     index = {category: q for q, category in enumerate(categories)}
@@ -127,7 +142,9 @@ def evaluate_selection(
             predicted = rendered[..., index[category]]
             pairs.append({"view": frame.stem, "category": category, "iou": mask_iou(predicted, target)})
             if mask_dir is not None:
-                _write_comparison(Path(mask_dir) / frame.stem / f"{_slug(category)}.png", target, predicted)
+                _write_comparison(
+                    Path(mask_dir) / frame.stem / f"{file_slug(category, 'category')}.png", target, predicted
+                )
     scores = selection_scores([p["iou"] for p in pairs], config.iou_threshold)
     per_category = {c: float(np.mean([p["iou"] for p in pairs if p["category"] == c] or [0.0])) for c in categories}
     return {"source": labels.source, "labels": str(labels.location), "miou": scores.miou, "macc": scores.macc,

@@ -9,7 +9,7 @@
     preprocess: foundation           # foundation (ilov3splat-preprocess: SAM, CLIP, DINO) | oracle (synthetic)
     iterations: 30000
     min_cluster_size: 50
-    selection_threshold: 0.85
+    selection_threshold: ...         # default: SelectionConfig's threshold (query/relevancy.py)
     exclude_classes: [wall, floor, ceiling]
     train_args: []                   # any other ns-train flags
     synthetic: {}                    # synthetic scenes only: SyntheticSceneConfig fields (seed, num_views, ...)
@@ -26,6 +26,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
+from ilov3splat_ns.query.relevancy import SelectionConfig
 
 SUITES = ("lerf-ovs", "scannet", "synthetic")
 DATAPARSERS = ("nerfstudio-data", "colmap", "scannet-data")
@@ -59,7 +60,7 @@ class SceneConfig:
     """Training iterations (authors' settings: 30k)."""
     min_cluster_size: int = 50
     """Stage-1 HDBSCAN min cluster size (authors' settings 50; paper: 20-100 by scene complexity)."""
-    selection_threshold: float = 0.85
+    selection_threshold: float = SelectionConfig.threshold
     """Relative threshold of the text selection."""
     exclude_classes: List[str] = field(default_factory=lambda: list(SCANNET_EXCLUDED_CLASSES))
     """ScanNet classes counted as background."""

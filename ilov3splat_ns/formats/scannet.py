@@ -10,7 +10,7 @@ nerfstudio's `scannet-data` dataparser) plus the annotation files ScanNet ships 
 Each vertex takes instance id objectId + 1 from the segGroup holding its segment. Vertices of an excluded class
 (`exclude_classes`, default wall / floor / ceiling, case-insensitive) get id 0: background, which is not a GT
 instance but stays in the evaluated set (a prediction spilling onto the floor is penalised). Vertices no group
-covers (unannotated) get -1 and are ignored. This matches `query.metrics.instance_segmentation_scores`.
+covers (unannotated) get -1 and are ignored. This matches `evaluation.metrics.instance_segmentation_scores`.
 No nerfstudio and no producer is imported here.
 """
 
@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -237,11 +237,3 @@ def write_scannet_annotations(
                         "segments": [int(s) for s in g["segments"]]} for g in groups]}  # fmt: skip
     atomic_write_text(paths.aggregation, json.dumps(aggregation) + "\n")
     return paths
-
-
-def instance_summary(annotations: ScanNetAnnotations) -> List[Tuple[int, str, int]]:
-    """(instance id, label, vertex count) of each kept instance, sorted by id."""
-    counts = np.bincount(np.maximum(annotations.instance, 0))
-    return [
-        (i, annotations.labels[i], int(counts[i]) if i < counts.shape[0] else 0) for i in sorted(annotations.labels)
-    ]

@@ -10,7 +10,6 @@ through `TrainedRun`.
 
 from __future__ import annotations
 
-import inspect
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ import torch
 from torch import Tensor
 
 from ilov3splat_ns import __version__
+from ilov3splat_ns.clustering.two_stage import ClusteringConfig
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.ground_truth import GroundTruthFileNotFoundError, load_ground_truth
 from ilov3splat_ns.object_map.format import (
@@ -36,16 +36,15 @@ from ilov3splat_ns.object_map.format import (
 )
 from ilov3splat_ns.object_map.frames import SceneFrame
 from ilov3splat_ns.object_map.geometry import object_boxes
-from ilov3splat_ns.object_map.object_map import lerf_relevancy_np
-from ilov3splat_ns.query.clustering import ClusteringConfig
 from ilov3splat_ns.query.export import write_gaussians_ply
 from ilov3splat_ns.query.relevancy import (
     CANONICAL_NEGATIVES,
     DEFAULT_TEMPERATURE,
+    SelectionConfig,
     default_scales,
+    lerf_relevancy,
     representative_indices,
 )
-from ilov3splat_ns.query.scene_query import answer_queries
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
 
@@ -166,12 +165,6 @@ def _vocabulary(run: TrainedRun, path: Optional[Path]) -> Tuple[List[str], str]:
         return read_vocabulary(default_vocabulary_path()), "household_vocabulary.txt (packaged default)"
 
 
-def _selection_defaults() -> Dict:
-    """The full query's defaults, so a map query without flags selects as `ilov3splat-query` does."""
-    parameters = inspect.signature(answer_queries).parameters
-    return {name: parameters[name].default for name in ("threshold", "threshold_mode", "min_score")}
-
-
 def export_object_map(run: TrainedRun, config: ExportMapConfig) -> Dict:
     """Write the map of `run` to config.output_dir; returns a summary (counts, seconds per step)."""
     if config.top_labels < 1:
@@ -194,9 +187,9 @@ def export_object_map(run: TrainedRun, config: ExportMapConfig) -> Dict:
     embedded = object_embeddings(run, labels, num_objects, scales)
     encoder = run.text_encoder(config.clip_pretrained)
     vocabulary, vocabulary_source = _vocabulary(run, config.vocabulary)
-    canonical = encoder.encode_text(list(CANONICAL_NEGATIVES)).cpu().numpy()
-    label_scores = lerf_relevancy_np(embedded.embeddings.numpy(), encoder.encode_text(vocabulary).cpu().numpy(),
-                                     canonical, DEFAULT_TEMPERATURE)  # [V, K]  # fmt: skip
+    canonical = encoder.encode_text(list(CANONICAL_NEGATIVES)).cpu()
+    label_scores = lerf_relevancy(embedded.embeddings, encoder.encode_text(vocabulary).cpu(), canonical,
+                                  DEFAULT_TEMPERATURE).numpy()  # [V, K]  # fmt: skip
     timings["embeddings_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -246,7 +239,7 @@ def export_object_map(run: TrainedRun, config: ExportMapConfig) -> Dict:
                 "scene": str(run.scene_dir)},
         frame=frame.to_json(),
         relevancy={"canonical_negatives": list(CANONICAL_NEGATIVES), "temperature": DEFAULT_TEMPERATURE},
-        selection=_selection_defaults(), scales=[float(s) for s in scales],
+        selection=SelectionConfig().manifest(), scales=[float(s) for s in scales],
         vocabulary={"source": vocabulary_source, "labels": vocabulary},
         clustering=dict(instances.parameters or asdict(config.clustering)),
         created_by=f"{EXPORT_COMMAND} (ilov3splat-ns {__version__})",

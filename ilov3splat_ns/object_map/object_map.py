@@ -9,16 +9,18 @@
 A query scores every object by the LERF relevancy of its mean embedding against the canonical negatives recorded in
 the map, then keeps objects the way the full query (`ilov3splat_ns.query.scene_query.answer_queries`) keeps
 instances: negatives drop objects closer to them, objects under min_score never match, the rest pass a relative
-(x the best) or absolute threshold.
+(x the best) or absolute threshold. Both scoring steps are `ilov3splat_ns.query.relevancy`'s (torch on the CPU; that
+module imports no model code).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Dict, List, Literal, Optional, Sequence, Union, overload
 
 import numpy as np
+import torch
 
 from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
 from ilov3splat_ns.errors import Ilov3SplatError
@@ -30,6 +32,9 @@ from ilov3splat_ns.object_map.format import (
     read_manifest,
     read_objects,
 )
+from ilov3splat_ns.query.relevancy import SelectionConfig, cluster_mean_relevancy, keep_clusters, lerf_relevancy
+
+_SELECTION_FIELDS = {f.name for f in fields(SelectionConfig)}
 
 
 class MapQueryError(Ilov3SplatError):
@@ -74,14 +79,6 @@ class MapQueryResult:
 
     def summary(self) -> Dict[str, Any]:
         return {"query": self.text, "matched": bool(self.matches), "instances": [m.summary() for m in self.matches]}
-
-
-def lerf_relevancy_np(embeddings: np.ndarray, positives: np.ndarray, negatives: np.ndarray, temperature: float):
-    """[Q, K] LERF relevancy of unit embeddings [K, D] to queries [Q, D] against canonical negatives [M, D]
-    (numpy twin of `ilov3splat_ns.query.relevancy.lerf_relevancy`: sigmoid((q·e − max_j n_j·e) / τ))."""
-    sims = np.concatenate([positives, negatives]) @ embeddings.T  # [Q + M, K]
-    margin = sims[: len(positives)] - sims[len(positives) :].max(axis=0, keepdims=True)
-    return 1.0 / (1.0 + np.exp(-margin / temperature))
 
 
 def _unit(rows: np.ndarray) -> np.ndarray:
@@ -169,19 +166,22 @@ class ObjectMap:
     def relevancy(self, embeddings: np.ndarray) -> np.ndarray:
         """[Q, K] LERF relevancy of every object to query embeddings [Q, D]."""
         temperature = float(self.manifest.relevancy["temperature"])
-        return lerf_relevancy_np(self.embeddings, _unit(embeddings), self.canonical_negatives(), temperature)
+        scores = lerf_relevancy(torch.from_numpy(self.embeddings), torch.from_numpy(_unit(embeddings)),
+                                torch.from_numpy(self.canonical_negatives()), temperature)  # fmt: skip
+        return scores.numpy()
 
     # ---------------------------------------------------------------------------------------------------------
 
     @overload
     def query(self, texts: str, negatives: Sequence[str] = ..., threshold: Optional[float] = ...,
               threshold_mode: Optional[str] = ..., min_score: Optional[float] = ...,
-              score_level: str = ...) -> MapQueryResult: ...  # fmt: skip
+              score_level: Optional[str] = ..., selection: Optional[SelectionConfig] = ...) -> MapQueryResult: ...  # fmt: skip
 
     @overload
     def query(self, texts: Sequence[str], negatives: Sequence[str] = ..., threshold: Optional[float] = ...,
               threshold_mode: Optional[str] = ..., min_score: Optional[float] = ...,
-              score_level: str = ...) -> List[MapQueryResult]: ...  # fmt: skip
+              score_level: Optional[str] = ...,
+              selection: Optional[SelectionConfig] = ...) -> List[MapQueryResult]: ...  # fmt: skip
 
     def query(
         self,
@@ -190,7 +190,8 @@ class ObjectMap:
         threshold: Optional[float] = None,
         threshold_mode: Optional[Literal["relative", "absolute"]] = None,
         min_score: Optional[float] = None,
-        score_level: Literal["instance", "semantic"] = "instance",
+        score_level: Optional[Literal["instance", "semantic"]] = None,
+        selection: Optional[SelectionConfig] = None,
     ):
         """Objects answering each text (one result for a string, a list for a sequence).
 
@@ -198,27 +199,25 @@ class ObjectMap:
             texts: the queries.
             negatives: prompts whose better-matching objects are dropped.
             threshold: kept objects score >= threshold x the best ("relative") or >= threshold ("absolute");
-                default: the map's recorded default (the full query's, 0.85 relative).
+                default: the map's recorded default (the full query's `SelectionConfig`).
             threshold_mode: how threshold is read; default: the map's.
             min_score: objects below this relevancy never match; default: the map's.
             score_level: score objects, or their stage-1 clusters (Gaussian-weighted) returning every object of
-                a kept cluster, as the full query's --score-level.
+                a kept cluster, as the full query's --score-level; default "instance".
+            selection: all four at once (`ilov3splat-query --map`); the arguments above, when given, override it.
         """
         single = isinstance(texts, str)
         queries = [t.strip() for t in ([texts] if single else list(texts))]
         if not queries or any(not t for t in queries):
             raise MapQueryError('empty query text: pass one or more non-empty strings, e.g. "red mug"')
-        defaults = self.manifest.selection
-        threshold = float(defaults.get("threshold", 0.85) if threshold is None else threshold)
-        mode = threshold_mode or defaults.get("threshold_mode", "relative")
-        min_score = float(defaults.get("min_score", 0.0) if min_score is None else min_score)
-        if mode not in ("relative", "absolute"):
-            raise MapQueryError(f"--threshold-mode {mode}: must be relative or absolute")
-        if score_level not in ("instance", "semantic"):
-            raise MapQueryError(f"--score-level {score_level}: must be instance or semantic")
-        for flag, value in (("--threshold", threshold), ("--min-score", min_score)):
-            if not np.isfinite(value) or not 0.0 <= value <= 1.0:
-                raise MapQueryError(f"{flag} {value}: must be a number in [0, 1]")
+        if selection is None:  # the map's recorded defaults (maps written before min_score was recorded: 0)
+            recorded = {k: v for k, v in self.manifest.selection.items() if k in _SELECTION_FIELDS}
+            selection = SelectionConfig(**{"min_score": 0.0, **recorded})
+        given = {"threshold": threshold, "threshold_mode": threshold_mode, "min_score": min_score,
+                 "score_level": score_level}  # fmt: skip
+        selection = replace(selection, **{k: v for k, v in given.items() if v is not None}).check(MapQueryError)
+        threshold, mode, min_score = float(selection.threshold), selection.threshold_mode, float(selection.min_score)
+        score_level = selection.score_level
         prompts = [p.strip() for p in negatives if p.strip()]
         scores = self.relevancy(self.encode(queries))  # [Q, K]
         negative_scores = self.relevancy(self.encode(prompts)) if prompts else None  # [P, K]
@@ -229,27 +228,21 @@ class ObjectMap:
     def _select(self, text: str, scores: np.ndarray, negative_scores: Optional[np.ndarray], threshold: float,
                 mode: str, min_score: float, score_level: str) -> MapQueryResult:  # fmt: skip
         """`select_instances` on per-object scores [K] (and negative prompts' [P, K])."""
+        rows = torch.from_numpy(np.asarray(scores, dtype=np.float32))[None]  # [1, K]
+        negatives = None if negative_scores is None else torch.from_numpy(np.asarray(negative_scores, np.float32))
         if score_level == "semantic" and len(self.objects):
             # A stage-1 cluster's mean relevancy over its Gaussians: its objects' scores weighted by their counts.
             groups, group_of = np.unique(self._semantic, return_inverse=True)
-            weights = np.bincount(group_of, weights=self._counts, minlength=len(groups))
-
-            def pool(values: np.ndarray) -> np.ndarray:
-                return np.bincount(group_of, weights=values * self._counts, minlength=len(groups)) / weights
-
-            group_scores = pool(scores)
-            group_negatives = None if negative_scores is None else np.stack([pool(row) for row in negative_scores])
+            index = torch.from_numpy(group_of.astype(np.int64))
+            weights = torch.from_numpy(self._counts)
+            _, group_scores = cluster_mean_relevancy(rows, index, weights)
+            group_negatives = None if negatives is None else cluster_mean_relevancy(negatives, index, weights)[1]
         else:
             group_of = np.arange(len(self.objects))
-            group_scores, group_negatives = scores, negative_scores
-        dropped = np.zeros(group_scores.shape, dtype=bool)
-        if group_negatives is not None:
-            dropped = (group_negatives > group_scores[None]).any(axis=0)
-        eligible = ~dropped & (group_scores >= min_score)
-        kept_groups = np.zeros_like(eligible)
-        if eligible.any():
-            bar = threshold * group_scores[eligible].max() if mode == "relative" else threshold
-            kept_groups = eligible & (group_scores >= bar)
+            group_scores, group_negatives = rows, negatives
+        kept_groups, dropped = keep_clusters(group_scores, None if group_negatives is None else group_negatives[None],
+                                             threshold, mode, min_score)  # fmt: skip
+        kept_groups, dropped = kept_groups[0].numpy(), dropped[0].numpy()
         kept = np.flatnonzero(kept_groups[group_of])
         kept = kept[np.argsort(-scores[kept], kind="stable")]
         matches = [MapMatch(self.objects[k], float(scores[k])) for k in kept]

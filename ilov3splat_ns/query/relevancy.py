@@ -7,8 +7,9 @@ negatives, ``P`` negative prompts, ``K`` clusters.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Callable, List, Literal, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Callable, List, Literal, NamedTuple, Optional, Sequence, Tuple, Type, Union
 
 import torch
 import torch.nn.functional as F
@@ -25,6 +26,38 @@ DEFAULT_TEMPERATURE = 0.1
 
 class RelevancyInputError(Ilov3SplatError):
     """The relevancy / selection functions received tensors of the wrong shape."""
+
+
+@dataclass
+class SelectionConfig:
+    """Which clusters a text query keeps (docs/method.md §6): the one set of selection settings that
+    `ilov3splat-query`, the evaluation, the viewer's sliders and the object map's manifest all start from."""
+
+    threshold: float = 0.85
+    """Keep clusters with mean relevancy >= threshold (absolute) or >= threshold x the best (relative)."""
+    threshold_mode: Literal["relative", "absolute"] = "relative"
+    """How threshold is read (the authors' settings: relative, with the threshold above)."""
+    min_score: float = 0.55
+    """Clusters below this mean relevancy never match (0.5 is a tie with the canonical negatives "object", ...; on
+    the oracle unrelated queries score below 0.1), so a query about something absent returns nothing."""
+    score_level: Literal["instance", "semantic"] = "instance"
+    """Score instances, or stage-1 clusters returning all their instances (the paper's order)."""
+
+    def check(self, error: Type[Exception] = RelevancyInputError, prefix: str = "--") -> "SelectionConfig":
+        """Raise `error` naming the flag (`prefix` + field) of the first setting out of range; returns self."""
+        for name in ("threshold", "min_score"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or not 0.0 <= value <= 1.0:
+                raise error(f"{prefix}{name.replace('_', '-')} {value}: must be a number in [0, 1]")
+        if self.threshold_mode not in ("relative", "absolute"):
+            raise error(f"{prefix}threshold-mode {self.threshold_mode}: must be relative or absolute")
+        if self.score_level not in ("instance", "semantic"):
+            raise error(f"{prefix}score-level {self.score_level}: must be instance or semantic")
+        return self
+
+    def manifest(self) -> dict:
+        """The settings an exported object map records as its query defaults (docs/object_map.md)."""
+        return {"threshold": self.threshold, "threshold_mode": self.threshold_mode, "min_score": self.min_score}
 
 
 def default_scales() -> Tensor:
@@ -116,12 +149,16 @@ def cluster_index(labels: Tensor) -> ClusterIndex:
     return ClusterIndex(cluster_ids, members, inverse, counts, int(labels.shape[0]))
 
 
-def cluster_mean_relevancy(relevancy: Tensor, labels: Union[Tensor, ClusterIndex]) -> Tuple[Tensor, Tensor]:
+def cluster_mean_relevancy(
+    relevancy: Tensor, labels: Union[Tensor, ClusterIndex], weights: Optional[Tensor] = None
+) -> Tuple[Tensor, Tensor]:
     """Mean relevancy of every cluster.
 
     Args:
         relevancy: [N] or [..., N] (e.g. [Q, N], [Q, P, N]).
         labels: [N] int cluster id per Gaussian, -1 = noise (ignored), or its :func:`cluster_index`.
+        weights: [N] weight of each point in its cluster's mean (e.g. the Gaussians an object of a map stands
+            for); None: every point counts once.
 
     Returns:
         cluster_ids [K] (sorted, the ids ≥ 0 present in labels), means [..., K] (same leading shape as relevancy).
@@ -131,14 +168,53 @@ def cluster_mean_relevancy(relevancy: Tensor, labels: Union[Tensor, ClusterIndex
         raise RelevancyInputError(
             f"`labels` must be [N] with N = relevancy.shape[-1] = {relevancy.shape[-1]}, got N={index.num_points}."
         )
+    if weights is not None and tuple(weights.shape) != (index.num_points,):
+        raise RelevancyInputError(f"`weights` must be [N] with N={index.num_points}, got {tuple(weights.shape)}.")
     device = relevancy.device
     lead = relevancy.shape[:-1]
     num_clusters = index.cluster_ids.shape[0]
-    flat = relevancy.reshape(-1, relevancy.shape[-1]).float().index_select(1, index.members.to(device))
+    members, inverse = index.members.to(device), index.inverse.to(device)
+    flat = relevancy.reshape(-1, relevancy.shape[-1]).float().index_select(1, members)
+    if weights is None:
+        totals = index.counts.to(device).clamp_min(1)
+    else:
+        member_weights = weights.to(device).float()[members]
+        flat = flat * member_weights
+        totals = torch.zeros(num_clusters, device=device).index_add_(0, inverse, member_weights)
     sums = torch.zeros(flat.shape[0], num_clusters, device=device)
-    sums.index_add_(1, index.inverse.to(device), flat)
-    means = sums / index.counts.to(device).clamp_min(1)
+    sums.index_add_(1, inverse, flat)
+    means = sums / totals
     return index.cluster_ids.to(device), means.reshape(*lead, num_clusters)
+
+
+def keep_clusters(
+    means: Tensor,
+    negative_means: Optional[Tensor] = None,
+    threshold: float = SelectionConfig.threshold,
+    mode: str = "relative",
+    min_score: float = 0.0,
+) -> Tuple[Tensor, Tensor]:
+    """Which clusters a query keeps, from their mean relevancy (steps 2-4 of :func:`select_instances`).
+
+    Args:
+        means: [Q, K] mean relevancy of each cluster to each query.
+        negative_means: [Q, P, K] mean relevancy of each cluster to each negative prompt, or None.
+        threshold, mode, min_score: as in :func:`select_instances`.
+
+    Returns:
+        kept [Q, K] bool, dropped_by_negative [Q, K] bool.
+    """
+    dropped = torch.zeros(means.shape, dtype=torch.bool, device=means.device)
+    if negative_means is not None:
+        dropped = (negative_means > means[:, None, :]).any(dim=1)
+    eligible = ~dropped & (means >= min_score)
+    masked = torch.where(eligible, means, torch.full_like(means, float("-inf")))
+    if means.shape[-1]:
+        best = masked.amax(dim=-1, keepdim=True)
+    else:
+        best = torch.full((means.shape[0], 1), float("-inf"), device=means.device)
+    bar = threshold * best if mode == "relative" else torch.full_like(best, threshold)
+    return eligible & (means >= bar), dropped
 
 
 def representative_indices(labels: Tensor, max_per_cluster: int = 256, seed: int = 0) -> Tensor:
@@ -349,7 +425,7 @@ def _check_selection_inputs(
 def select_instances(
     relevancy: Tensor,
     labels: Tensor,
-    threshold: float = 0.85,
+    threshold: float = SelectionConfig.threshold,
     mode: Literal["relative", "absolute"] = "relative",
     negative_relevancy: Optional[Tensor] = None,
     positions: Optional[Tensor] = None,
@@ -365,7 +441,7 @@ def select_instances(
        relevancy to the query ("chair" with negative "armchair" drops the armchair, keeps the chairs);
     3. clusters below ``min_score`` are not eligible (default 0: the authors always return the best cluster;
        0.5 would demand clusters closer to the query than to the canonical negatives on average);
-    4. kept: mean ≥ threshold × best eligible mean ("relative", authors' settings 0.85) or mean ≥ threshold
+    4. kept: mean ≥ threshold × best eligible mean ("relative", the authors' settings) or mean ≥ threshold
        ("absolute"). No eligible cluster (or none passing an absolute threshold) gives an empty selection.
 
     With ``semantic_labels`` the clusters are scored and kept at stage-1 level and every instance of a kept
@@ -402,7 +478,7 @@ def select_instances(
     instance_ids, instance_means = cluster_mean_relevancy(rel, instance_index)
     num_groups = group_ids.shape[0]
 
-    dropped = torch.zeros(num_queries, num_groups, dtype=torch.bool, device=device)
+    neg_means = None
     if negative_relevancy is not None:
         neg = negative_relevancy.to(device).float()
         if neg.ndim == 1:
@@ -410,16 +486,7 @@ def select_instances(
         if neg.ndim == 2:
             neg = neg[None].expand(num_queries, -1, -1)
         _, neg_means = cluster_mean_relevancy(neg, group_index)  # [Q, P, K]
-        dropped = (neg_means > group_means[:, None, :]).any(dim=1)
-
-    eligible = ~dropped & (group_means >= min_score)
-    masked = torch.where(eligible, group_means, torch.full_like(group_means, float("-inf")))
-    if num_groups:
-        best = masked.amax(dim=-1, keepdim=True)
-    else:
-        best = torch.full((num_queries, 1), float("-inf"), device=device)
-    bar = threshold * best if mode == "relative" else torch.full_like(best, threshold)
-    kept = eligible & (group_means >= bar)
+    kept, dropped = keep_clusters(group_means, neg_means, threshold, mode, min_score)
 
     # Gaussian indices per instance, grouped once for all queries by a sort.
     members = instance_index.members.to(device)

@@ -4,8 +4,8 @@
     result = answer_queries(run, ["red ball"])[0]        # QueryResult: instances, scale, Gaussian mask
     masks = render_selection(run, result.selection.mask)   # per eval camera, bool [H, W]
 
-Reads the run only through `TrainedRun` (its text encoder, saved clustering, codes and renders). The CLIs in
-`ilov3splat_ns.query.cli` are thin wrappers around this.
+Reads the run only through `TrainedRun` (its text encoder, saved clustering, codes and renders). The console
+scripts (`ilov3splat_ns.query_cli`, `ilov3splat_ns.evaluation.cli`) and the viewer are thin wrappers around this.
 """
 
 from __future__ import annotations
@@ -19,12 +19,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ilov3splat_ns.clustering.two_stage import ClusteringConfig
 from ilov3splat_ns.encoders.base import TextEncoder
 from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.query.clustering import ClusteringConfig
 from ilov3splat_ns.query.relevancy import (
     CANONICAL_NEGATIVES,
     Selection,
+    SelectionConfig,
     best_scale_relevancy,
     cluster_mean_relevancy,
     lerf_relevancy,
@@ -34,11 +35,6 @@ from ilov3splat_ns.query.relevancy import (
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.io import atomic_write_text
 from ilov3splat_ns.utils.progress import track
-
-DEFAULT_MIN_SCORE = 0.55
-"""A cluster must be clearly closer to the query than to the canonical negatives on average (relevancy 0.5 is a
-tie; on the oracle, unrelated queries score below 0.1 against its generic negatives), so a query about something
-absent returns nothing instead of the least bad cluster."""
 
 
 class LanguageSource(Protocol):
@@ -51,6 +47,29 @@ class LanguageSource(Protocol):
 
 class QueryError(Ilov3SplatError):
     """Bad input to a query (empty text, a bad threshold)."""
+
+
+@dataclass
+class TextEncoderOptions:
+    """The text encoder: by default the one the run's semantic cache recorded (nothing to choose)."""
+
+    kind: Literal["auto", "oracle", "clip"] = "auto"
+    """auto: the run's own encoder; oracle / clip only assert which kind it must be."""
+    clip_model: Optional[str] = None
+    """Only asserts the run's open_clip model (the run records it)."""
+    clip_pretrained: Optional[str] = None
+    """A local checkpoint file (or tag) of the run's CLIP model, used instead of the recorded weights (e.g. offline)."""
+
+
+def run_text_encoder(run: TrainedRun, options: TextEncoderOptions) -> TextEncoder:
+    """The run's recorded text encoder; `options` may only confirm it (or point at local weights)."""
+    spec = run.semantics.text_encoder
+    if options.kind != "auto" and options.kind != spec.kind:
+        raise QueryError(f"--text.kind {options.kind}: the run was trained with {spec.describe()}; drop the flag")
+    if options.clip_model is not None and options.clip_model != spec.model:
+        raise QueryError(f"--text.clip-model {options.clip_model}: the run was trained with {spec.describe()}; drop "
+                         f"the flag")  # fmt: skip
+    return run.text_encoder(options.clip_pretrained)
 
 
 @dataclass
@@ -99,12 +118,9 @@ def answer_queries(
     texts: Sequence[str],
     text_encoder: Optional[TextEncoder] = None,
     negatives: Sequence[str] = (),
-    threshold: float = 0.85,
-    threshold_mode: Literal["relative", "absolute"] = "relative",
+    selection: Optional[SelectionConfig] = None,
     scales: Optional[Sequence[float]] = None,
     clustering: Optional[ClusteringConfig] = None,
-    min_score: float = DEFAULT_MIN_SCORE,
-    score_level: Literal["instance", "semantic"] = "instance",
     decode: Literal["representatives", "all"] = "representatives",
 ) -> List[QueryResult]:
     """Answer text queries: LERF relevancy of every Gaussian at the best scale, kept instances (docs/method.md §6).
@@ -114,13 +130,10 @@ def answer_queries(
         texts: the queries.
         text_encoder: default: the run's own (the one its semantic cache recorded).
         negatives: prompts whose better-matching clusters are dropped.
-        threshold: kept clusters score >= threshold x the best ("relative") or >= threshold ("absolute").
-        threshold_mode: how `threshold` is read.
+        selection: threshold, its mode, the score floor and the level clusters are scored at; default
+            `SelectionConfig()` (the defaults of `ilov3splat-query`).
         scales: tile scales of the sweep; default 20 in [0.05, 0.5].
         clustering: clustering settings (the run's saved clustering with these settings is used).
-        min_score: clusters below this mean relevancy never match.
-        score_level: score instances directly, or stage-1 clusters and return all their instances (the paper's
-            order: score, keep, then split spatially).
         decode: "representatives" decodes only up to 256 Gaussians per cluster (`representative_indices`; at
             score_level "semantic" also 256 per stage-1 cluster) and scores clusters by their mean relevancy there:
             no per-Gaussian decode, so a query costs about the same at 100k or 3M Gaussians. "all"
@@ -130,6 +143,7 @@ def answer_queries(
     texts = [t.strip() for t in texts]
     if not texts or any(not t for t in texts):
         raise QueryError('empty query text: pass one or more non-empty strings, e.g. "red toy chair"')
+    selection = (selection or SelectionConfig()).check(QueryError)
     encoder = text_encoder if text_encoder is not None else run.text_encoder()
     device = run.device
     instances = run.clustering(clustering)
@@ -141,9 +155,9 @@ def answer_queries(
     canonical = encoder.encode_text(list(CANONICAL_NEGATIVES)).to(device)
     prompts = encoder.encode_text(list(negatives)).to(device) if negatives else None
     if decode == "representatives":
-        semantic = instances.semantic_labels.to(device) if score_level == "semantic" else None
+        semantic = instances.semantic_labels.to(device) if selection.score_level == "semantic" else None
         return answer_on_representatives(run, texts, instances, labels, semantic, positives, canonical, prompts,
-                                          threshold, threshold_mode, scales, min_score)  # fmt: skip
+                                          selection, scales)  # fmt: skip
     codes = run.language_codes()
 
     # The sweep scores scales by cluster means, which a few hundred Gaussians per cluster estimate well: the
@@ -167,10 +181,10 @@ def answer_queries(
             negative_relevancy[q] = scored[len(at_scale) :]
     boxes = (instances.centroids.to(device), instances.bbox_min.to(device), instances.bbox_max.to(device))
     selections = select_instances(
-        torch.stack(relevancy), labels, threshold=threshold, mode=threshold_mode,
+        torch.stack(relevancy), labels, threshold=selection.threshold, mode=selection.threshold_mode,
         negative_relevancy=torch.stack(negative_relevancy) if prompts is not None else None,
-        semantic_labels=instances.semantic_labels.to(device) if score_level == "semantic" else None,
-        min_score=min_score, instance_boxes=boxes,
+        semantic_labels=instances.semantic_labels.to(device) if selection.score_level == "semantic" else None,
+        min_score=selection.min_score, instance_boxes=boxes,
     )  # fmt: skip
     return [QueryResult(text, float(sweep.best_scale[i]), selections[i], relevancy[i]) for i, text in enumerate(texts)]
 
@@ -184,17 +198,16 @@ def answer_on_representatives(
     positives,
     canonical,
     prompts,
-    threshold,
-    threshold_mode,
+    selection: SelectionConfig,
     scales,
-    min_score,
 ) -> List[QueryResult]:
     """`answer_queries` with decode="representatives": the sweep, negatives and selection on representatives,
     then the kept instances expanded to all their Gaussians by label (no decode over all Gaussians).
 
     `run` is anything with `language_codes(indices)` and `decode_language(codes, scale)` (a `TrainedRun`, or the
     model's language field and decoder in `benchmarks/clustering_speed.py`); the other arguments are
-    `answer_queries`'s, its text embeddings already encoded."""
+    `answer_queries`'s, its text embeddings already encoded (`semantic`: the stage-1 labels when `selection` scores
+    at that level, else None)."""
     device = labels.device
     reps = representative_indices(labels)  # the sweep's, as with decode="all"
     rep_codes = run.language_codes(reps)
@@ -203,7 +216,8 @@ def answer_on_representatives(
         negative_prompts=prompts,
     )  # fmt: skip
     boxes = (instances.centroids.to(device), instances.bbox_min.to(device), instances.bbox_max.to(device))
-    select = dict(threshold=threshold, mode=threshold_mode, min_score=min_score, instance_boxes=boxes)
+    select = dict(threshold=selection.threshold, mode=selection.threshold_mode, min_score=selection.min_score,
+                  instance_boxes=boxes)  # fmt: skip
     if semantic is None:
         selections = select_instances(sweep.relevancy, labels[reps], negative_relevancy=sweep.negative_relevancy,
                                       **select)  # fmt: skip

@@ -51,7 +51,8 @@ def check_finite_options(config: Any, prefix: str = "--") -> None:
         value = getattr(config, field.name, None)
         flag = prefix + field.name.replace("_", "-")
         if dataclasses.is_dataclass(value):
-            check_finite_options(value, flag + ".")
+            # tyro.conf.OmitArgPrefixes on the field: its options are flat (`--threshold`, not `--selection.threshold`)
+            check_finite_options(value, prefix if "OmitArgPrefixes" in str(field.type) else flag + ".")
             continue
         values = value if isinstance(value, (tuple, list)) else (value,)
         for item in values:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import re
 import shutil
 import tempfile
 import threading
@@ -113,3 +114,9 @@ def free_bytes(path: Union[str, Path]) -> Optional[int]:
 
 def _megabytes(count: int) -> str:
     return f"{count / 2**20:.1f} MiB"
+
+
+def file_slug(text: str, fallback: str = "query") -> str:
+    """A file name for a query or category text: lower-case letters and digits, other runs of characters as "_",
+    at most 60 characters ("red toy chair" -> red_toy_chair); `fallback` when nothing is left."""
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or fallback

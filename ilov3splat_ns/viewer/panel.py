@@ -1,9 +1,10 @@
 """The "Ilov3Splat" panel of the Nerfstudio viewer: text queries, click to select, export (METHOD.md §6).
 
-The model owns one `QueryPanel` (an attribute, so nerfstudio's viewer finds its elements and installs them in the
-Control tab, in `ns-train ilov3splat --vis viewer` and in `ns-viewer --load-config RUN/config.yml`). The panel
-reads the run only through `TrainedRun` and answers queries with `answer_queries`, the function behind
-`ilov3splat-query`, with the same defaults: a query typed here selects the same instances as on the command line.
+The Ilov3Splat pipeline owns one `QueryPanel` (an attribute, so nerfstudio's viewer finds its elements and installs
+them in the Control tab, in `ns-train ilov3splat --vis viewer` and in `ns-viewer --load-config RUN/config.yml`);
+its outputs reach the viewer's renders through the model's `camera_output_hook`. The panel reads the run only
+through `TrainedRun` and answers queries with `answer_queries`, the function behind `ilov3splat-query`, with the
+same defaults (`SelectionConfig`): a query typed here selects the same instances as on the command line.
 
 A query is answered once per Gaussian; each frame then costs one extra five-channel rasterisation
 (`ilov3splat_ns.viewer.outputs`), whatever the number of queries and instances. Without a query (or click) the
@@ -15,7 +16,6 @@ the panel's state never changes during a frame; the click callback takes that lo
 
 from __future__ import annotations
 
-import re
 import threading
 from contextlib import nullcontext
 from pathlib import Path
@@ -35,18 +35,19 @@ from nerfstudio.viewer.viewer_elements import (
 )
 from torch import Tensor
 
+from ilov3splat_ns.clustering.two_stage import ClusteringConfig
 from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.query.clustering import ClusteringConfig
 from ilov3splat_ns.query.export import instance_colors, write_mask_png
-from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, default_scales, lerf_relevancy, representative_indices
-from ilov3splat_ns.query.scene_query import (
-    DEFAULT_MIN_SCORE,
-    QueryResult,
-    answer_queries,
-    gaussian_relevancy,
-    write_json,
+from ilov3splat_ns.query.relevancy import (
+    CANONICAL_NEGATIVES,
+    SelectionConfig,
+    default_scales,
+    lerf_relevancy,
+    representative_indices,
 )
-from ilov3splat_ns.trained_run import RunError, TrainedRun
+from ilov3splat_ns.query.scene_query import QueryResult, answer_queries, gaussian_relevancy, write_json
+from ilov3splat_ns.trained_run import RunError, TrainedRun, pipeline_views
+from ilov3splat_ns.utils.io import file_slug
 from ilov3splat_ns.viewer.outputs import (
     compose_outputs,
     gaussian_values,
@@ -59,15 +60,13 @@ NO_VIEW = "(free camera)"
 NO_QUERY = "type a query (e.g. red ball), or press Cluster instances / Click to select"
 TOP_MATCHES = 3
 """Text matches shown for a clicked instance."""
+DEFAULTS = SelectionConfig()
+"""The sliders start at `ilov3splat-query`'s settings (relative threshold, floor, instance level)."""
 
 
 def split_queries(text: str) -> List[str]:
     """The comma-separated queries of a text box, stripped, empty ones dropped."""
     return [part.strip() for part in text.split(",") if part.strip()]
-
-
-def _slug(text: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "query"
 
 
 class _PanelControl(ViewerControl):
@@ -109,10 +108,10 @@ class QueryPanel(torch.nn.Module):
                                     hint="Comma-separated negative prompts: instances closer to one of them are "
                                          "dropped; the canonical negatives (" + ", ".join(CANONICAL_NEGATIVES)
                                          + ") always apply"),
-            "threshold": ViewerSlider("Relative threshold", 0.85, 0.0, 1.0, 0.01,
+            "threshold": ViewerSlider("Relative threshold", DEFAULTS.threshold, 0.0, 1.0, 0.01,
                                       cb_hook=lambda _: self.update_query(),
                                       hint="Keep instances scoring at least this times the best instance"),
-            "min_score": ViewerSlider("Absolute floor", DEFAULT_MIN_SCORE, 0.0, 1.0, 0.01,
+            "min_score": ViewerSlider("Absolute floor", DEFAULTS.min_score, 0.0, 1.0, 0.01,
                                       cb_hook=lambda _: self.update_query(),
                                       hint="Instances below this mean relevancy never match (0.5 is a tie with "
                                            "the canonical negatives)"),
@@ -155,11 +154,7 @@ class QueryPanel(torch.nn.Module):
     def _eval_cameras(self) -> List[tuple]:
         if self._run is not None:
             return self._run.eval_views()
-        dataset = self._viewer.pipeline.datamanager.eval_dataset if self._viewer is not None else None
-        if dataset is None:
-            return []
-        names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
-        return [(names[i], dataset.cameras[i : i + 1]) for i in range(len(names))]
+        return pipeline_views(self._viewer.pipeline, "eval") if self._viewer is not None else []
 
     def go_to_view(self, stem: str) -> None:
         """Move every connected browser's camera to the eval view `stem` (pose and vertical field of view)."""
@@ -246,9 +241,10 @@ class QueryPanel(torch.nn.Module):
             run = self._run
             assert run is not None
             scales = None if self._get("auto_scale") else [float(self._get("scale"))]
+            selection = SelectionConfig(threshold=float(self._get("threshold")), threshold_mode="relative",
+                                        min_score=float(self._get("min_score")))  # fmt: skip
             self._results = answer_queries(run, texts, negatives=split_queries(self._get("negatives")),
-                                           threshold=float(self._get("threshold")), threshold_mode="relative",
-                                           scales=scales, min_score=float(self._get("min_score")))  # fmt: skip
+                                           selection=selection, scales=scales)  # fmt: skip
             self._history = list(dict.fromkeys(self._history + texts))
             self._show_selection = True
             self._refresh(run)
@@ -418,8 +414,8 @@ class QueryPanel(torch.nn.Module):
                 )
             for text, mask, entry in selections:
                 if bool(mask.any()):
-                    entry["ply"] = str(out / f"{_slug(text)}.ply")
-                    write_selection_ply(run, out / f"{_slug(text)}.ply", mask)
+                    entry["ply"] = str(out / f"{file_slug(text)}.ply")
+                    write_selection_ply(run, out / f"{file_slug(text)}.ply", mask)
                 summary["queries"].append(entry)
             if self._last_view is not None:
                 camera = self._last_view["camera"]

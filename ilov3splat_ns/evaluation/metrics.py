@@ -12,7 +12,7 @@ All scores are fractions in [0, 1] (the paper prints them × 100).
 
 from __future__ import annotations
 
-from typing import Literal, Mapping, NamedTuple, Optional, Sequence, Union
+from typing import Literal, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 from torch import Tensor
@@ -131,7 +131,7 @@ def map_gt_points_to_gaussians(
     Returns:
         [M] int64 Gaussian index, -1 where none within max_distance.
     """
-    from ilov3splat_ns.query.clustering import nearest_neighbors
+    from ilov3splat_ns.clustering.two_stage import nearest_neighbors
 
     points = _np(gt_points, np.float64)
     means = _np(gaussian_means, np.float64)
@@ -188,18 +188,6 @@ def selection_scores(ious: Union[Sequence[float], np.ndarray], iou_threshold: fl
     if values.shape[0] == 0:
         raise MetricsInputError("no IoUs to score; the scene has no annotated (frame, category) pair.")
     return SelectionScores(float(values.mean()), float((values > iou_threshold).mean()), int(values.shape[0]))
-
-
-def mean_over_scenes(per_scene: Mapping[str, SelectionScores]) -> SelectionScores:
-    """Unweighted mean of the scene scores (the paper's "mean" column); count = all pairs."""
-    if not per_scene:
-        raise MetricsInputError("no scenes to average.")
-    scores = list(per_scene.values())
-    return SelectionScores(
-        float(np.mean([s.miou for s in scores])),
-        float(np.mean([s.macc for s in scores])),
-        int(sum(s.count for s in scores)),
-    )
 
 
 def format_score(value: float, decimals: int = 3) -> str:

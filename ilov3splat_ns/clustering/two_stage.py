@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ilov3splat_ns.clustering.saved import InstanceLabels
 from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.formats.instances import InstanceLabels
 
 ArrayLike = Union[Tensor, np.ndarray]
 
