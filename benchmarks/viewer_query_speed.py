@@ -30,7 +30,7 @@ def main() -> None:
     from ilov3splat_ns.trained_run import TrainedRun
 
     run = TrainedRun.load(args.load_config)
-    model, panel = run.pipeline.model, run.pipeline.model.Ilov3Splat
+    model, panel = run.pipeline.model, run.pipeline.Ilov3Splat
     panel.attach(run)
     panel.cluster()
     _, camera = run.eval_views()[0]
