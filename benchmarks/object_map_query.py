@@ -28,7 +28,7 @@ from ilov3splat_ns.encoders.base import TextEncoderSpec
 from ilov3splat_ns.encoders.oracle import ORACLE_SCHEME
 from ilov3splat_ns.object_map import MapObject, ObjectMap
 from ilov3splat_ns.object_map.format import MapManifest, write_object_map
-from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, DEFAULT_TEMPERATURE
+from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, DEFAULT_TEMPERATURE, SelectionConfig
 
 
 def write_random_map(folder: Path, num_objects: int, spec: TextEncoderSpec, seed: int = 0) -> None:
@@ -46,7 +46,7 @@ def write_random_map(folder: Path, num_objects: int, spec: TextEncoderSpec, seed
     manifest = MapManifest(text_encoder=spec, num_objects=num_objects, num_gaussians=num_objects * 100,
                            relevancy={"canonical_negatives": list(CANONICAL_NEGATIVES),
                                       "temperature": DEFAULT_TEMPERATURE},
-                           selection={"threshold": 0.85, "threshold_mode": "relative", "min_score": 0.55})  # fmt: skip
+                           selection=SelectionConfig().manifest())  # fmt: skip
     write_object_map(folder, manifest, objects, embeddings, np.repeat(np.arange(num_objects), 100))
 
 

@@ -150,3 +150,19 @@ def test_synthetic_scene_in_scannet_layout(small_scene: Path, tmp_path: Path) ->
     segs.write_text(json.dumps({**data, "segIndices": data["segIndices"][:-1]}))
     with pytest.raises(ScanNetError, match="segs.json: .* segIndices for .* mesh vertices"):
         load_scannet_annotations(scene)
+
+
+def test_a_run_config_from_before_the_selection_settings_were_nested_still_loads() -> None:
+    # nerfstudio reads config.yml with yaml's full loader; runs written earlier kept the flat selection fields.
+    import yaml
+
+    from ilov3splat_ns.evaluation.protocols import EvaluationSelection, SemanticEvalConfig
+
+    old = yaml.load("!!python/object:ilov3splat_ns.evaluation.protocols.SemanticEvalConfig\n"
+                    "selection_threshold: 0.7\nselection_min_score: 0.1\niou_threshold: 0.3\n",
+                    Loader=yaml.Loader)  # fmt: skip
+    assert old.selection == EvaluationSelection(threshold=0.7, min_score=0.1) and old.iou_threshold == 0.3
+    assert not hasattr(old, "selection_threshold")
+    # Today's file round-trips, with the evaluation's floor of 0 (every labelled category gets its best cluster).
+    again = yaml.load(yaml.dump(SemanticEvalConfig()), Loader=yaml.Loader)
+    assert again.selection == EvaluationSelection() and again.selection.min_score == 0.0

@@ -21,6 +21,7 @@ from ilov3splat_ns.query.export import (
 from ilov3splat_ns.query.relevancy import (
     CANONICAL_NEGATIVES,
     RelevancyInputError,
+    SelectionConfig,
     best_scale_relevancy,
     cluster_mean_relevancy,
     default_scales,
@@ -149,6 +150,31 @@ def test_relative_vs_absolute_threshold():
     assert [i.id for i in absolute_high.instances] == [0]
     relative_loose = select_instances(rel, labels, threshold=0.7, mode="relative")  # bar 0.63
     assert [i.id for i in relative_loose.instances] == [0, 1, 3]  # highest score first
+
+
+def test_weighted_cluster_means():
+    # Points 0, 1 in cluster 0 with weights 1 and 3; point 2 alone in cluster 5; point 3 is noise.
+    rel = torch.tensor([[0.2, 0.6, 0.9, 1.0]])
+    ids, means = cluster_mean_relevancy(rel, torch.tensor([0, 0, 5, -1]), torch.tensor([1.0, 3.0, 2.0, 7.0]))
+    assert ids.tolist() == [0, 5]
+    torch.testing.assert_close(means, torch.tensor([[(0.2 + 3 * 0.6) / 4, 0.9]]))
+    with pytest.raises(RelevancyInputError, match="weights"):
+        cluster_mean_relevancy(rel, torch.tensor([0, 0, 5, -1]), torch.ones(3))
+
+
+def test_selection_config_defaults_and_checks():
+    # The one set of defaults: ilov3splat-query's (relative 0.85 of the best, floor 0.55, instance level).
+    default = SelectionConfig()
+    assert (default.threshold, default.threshold_mode, default.min_score, default.score_level) == (
+        0.85, "relative", 0.55, "instance")  # fmt: skip
+    assert default.manifest() == {"threshold": 0.85, "threshold_mode": "relative", "min_score": 0.55}
+    for bad, flag in ((SelectionConfig(threshold=float("nan")), "--threshold nan"),
+                      (SelectionConfig(min_score=1.5), "--min-score 1.5"),
+                      (SelectionConfig(threshold_mode="best"), "--threshold-mode best"),
+                      (SelectionConfig(score_level="pixel"), "--score-level pixel")):  # fmt: skip
+        with pytest.raises(ValueError, match=flag):
+            bad.check(ValueError)
+    assert default.check() is default
 
 
 def test_negative_prompt_removes_a_cluster():
