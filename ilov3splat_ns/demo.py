@@ -32,6 +32,7 @@ from typing import Dict, List, Optional, Tuple
 
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import CacheError, SemanticCache
+from ilov3splat_ns.losses import check_semantic_schedule
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 from ilov3splat_ns.query.metrics import format_score
 from ilov3splat_ns.synthetic.scene import SCENE_MARKER, SyntheticSceneConfig, generate_scene
@@ -151,9 +152,7 @@ def _existing_scene_seed(scene_dir: Path) -> Optional[int]:
 
 
 def run_demo(config: DemoConfig) -> Dict:
-    if config.max_num_iterations < 1 or not 0 <= config.semantic_start_step < config.max_num_iterations:
-        raise Ilov3SplatError(f"--semantic-start-step {config.semantic_start_step} / --max-num-iterations "
-                              f"{config.max_num_iterations}: need 0 <= start < iterations")  # fmt: skip
+    check_semantic_schedule(config.max_num_iterations, config.semantic_start_step, start_flag="--semantic-start-step")
     apply_thread_policy(config.threads or None)  # this process generates the scene and its cache
     out = config.output_dir.resolve()
     check_output_dir(out, expected_bytes=50 * 2**20)  # scene, run and renders: a few tens of MB

@@ -186,6 +186,20 @@ def dino_loss(pred: Tensor, target: Tensor, valid: Optional[Tensor] = None) -> T
     return F.mse_loss(pred, target.to(pred.dtype))
 
 
+def check_semantic_schedule(
+    max_num_iterations: int,
+    semantic_start_step: int,
+    iterations_flag: str = "--max-num-iterations",
+    start_flag: str = "--pipeline.model.semantic-start-step",
+) -> None:
+    """A training run of `max_num_iterations` steps must reach the semantic losses' start step: otherwise the heads
+    are never trained and every selection scores an mIoU of 0. Raises LossInputError naming both flags."""
+    if max_num_iterations < 1 or not 0 <= semantic_start_step < max_num_iterations:
+        raise LossInputError(f"{start_flag} {semantic_start_step} / {iterations_flag} {max_num_iterations}: need 0 <= "
+                             f"start < iterations (semantic training starts at the start step; a run that ends "
+                             f"before it has untrained semantic heads)")  # fmt: skip
+
+
 @dataclass
 class SemanticLossSchedule:
     """When a semantic loss is on, and how strongly (multiplies the loss weight).

@@ -17,7 +17,7 @@ import json
 import sys
 from dataclasses import asdict
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -33,7 +33,7 @@ from ilov3splat_ns.formats.instances import (
     load_clustering,
     save_clustering,
 )
-from ilov3splat_ns.utils.checkpoints import register_safe_globals
+from ilov3splat_ns.utils.checkpoints import check_checkpoint_file, register_safe_globals
 from ilov3splat_ns.utils.progress import status
 
 METHOD_NAME = "ilov3splat"
@@ -80,7 +80,8 @@ class TrainedRun:
         if not config_path.is_file():
             raise RunError(f"--load-config {config_path}: no such file; pass a run's config.yml")
         checkpoint_dir = config_path.parent / "nerfstudio_models"
-        if not sorted(checkpoint_dir.glob("step-*.ckpt")):
+        checkpoints = _checkpoints(checkpoint_dir)
+        if not checkpoints:
             raise RunError(f"{checkpoint_dir}: no checkpoint (step-*.ckpt); train the run (or let it save) first")
         method = _method_name(config_path)
         if method != METHOD_NAME:
@@ -88,6 +89,7 @@ class TrainedRun:
                            f"train with `ns-train {METHOD_NAME}`")  # fmt: skip
         from nerfstudio.utils.eval_utils import eval_setup
 
+        check_checkpoint_file(checkpoints[-1])  # the one nerfstudio loads: a damaged file is one line, not torch's
         register_safe_globals()  # nerfstudio's checkpoints hold numpy scalars (weights-only loading)
 
         def locate(config):
@@ -252,25 +254,92 @@ def _method_name(config_path: Path) -> str:
     return "unknown"
 
 
-def _resolve_run_paths(config, config_path: Path):
-    """Make a saved run's relative `output_dir` and `--data` absolute, so it opens from any directory.
+def _checkpoints(folder: Path) -> List[Path]:
+    """step-*.ckpt of a folder by step, last = the one nerfstudio's eval_setup loads."""
+    found = []
+    for path in Path(folder).glob("step-*.ckpt"):
+        try:
+            found.append((int(path.name[len("step-") : -len(".ckpt")]), path))
+        except ValueError:
+            continue
+    return [path for _, path in sorted(found)]
 
-    nerfstudio stores both as typed, relative to the directory training ran in; config.yml sits at
-    output_dir/experiment/method/timestamp/, which gives both the output folder and that directory.
+
+def _recorded_run_parts(config) -> Tuple[str, str, str]:
+    """(experiment, method, timestamp): the folders nerfstudio made above config.yml when it saved the run."""
+    return str(config.experiment_name), str(config.method_name), str(config.timestamp)
+
+
+def _resolve_run_paths(config, config_path: Path):
+    """Open a saved run from the folder its config.yml is in, from any working directory.
+
+    nerfstudio finds the checkpoints through the paths the config recorded (output_dir/experiment/method/timestamp),
+    so a copied run would load the original's checkpoints, or none when copied under another name; here they come
+    from config.yml's own folder, with a notice when the record points elsewhere. A relative `--data` (stored as
+    typed, relative to the directory training ran in) is made absolute: tried from that directory (known from a
+    relative output_dir when the run is where it was saved), then the run's ancestors, then here, never taking the
+    folders nerfstudio made for the run (an experiment name or timestamp equal to the data's name).
     """
+    run_dir = config_path.resolve().parent
     saved_output = Path(config.output_dir)
-    output_dir = config_path.resolve().parent.parents[2]
+    parts = _recorded_run_parts(config)
+    in_place = len(run_dir.parents) >= 3 and (run_dir.parent.parent.name, run_dir.parent.name, run_dir.name) == parts
+    recorded = saved_output.joinpath(*parts)
+    if (saved_output.is_absolute() and recorded.resolve() != run_dir) or not in_place:
+        print(f"notice: {config_path}: the run was saved as {recorded}; it is opened from {run_dir} (this folder's "
+              f"checkpoints)", file=sys.stderr)  # fmt: skip
+    output_dir = run_dir.parents[2] if in_place else run_dir.parent
     config.output_dir = output_dir
+    config.relative_model_dir = run_dir / Path(config.relative_model_dir)  # absolute: get_checkpoint_dir is here
     datamanager = config.pipeline.datamanager
     data = datamanager.data if datamanager.data is not None else datamanager.dataparser.data
     if data is not None and not Path(data).is_absolute():
-        # Where training ran: given by a relative output_dir; otherwise try the run's ancestors, then here.
-        candidates = [] if saved_output.is_absolute() else [output_dir.parents[len(saved_output.parts) - 1]]
-        candidates += [*config_path.resolve().parents, Path.cwd()]
-        found = next((folder / data for folder in candidates if (folder / data).exists()), None)
+        candidates = []
+        if in_place and not saved_output.is_absolute():  # where training ran
+            depth = len(saved_output.parts)
+            candidates.append(output_dir.parents[depth - 1] if depth else output_dir)
+        candidates += [*run_dir.parents, Path.cwd()]
+        made = {run_dir, run_dir.parent, run_dir.parent.parent} if in_place else {run_dir}
+        found = next((folder / data for folder in candidates
+                      if (folder / data).exists() and (folder / data).resolve() not in made), None)  # fmt: skip
         if found is None:
             raise RunError(f"{config_path}: the run's data path '{data}' is relative and exists neither beside the "
                            f"run nor here; run the command from the folder training ran in, or make 'data' "
                            f"absolute in {config_path.name}")  # fmt: skip
         datamanager.data = datamanager.dataparser.data = found.resolve()
     return config
+
+
+def check_run_for_nerfstudio(argv: Sequence[str]) -> None:
+    """Under ns-eval / ns-viewer / ns-render (nerfstudio's eval_setup, which loads the checkpoints the config
+    recorded): refuse, in one line, a run whose record points away from its config.yml's folder (a copy would load
+    the original's checkpoints, or fail on "no checkpoint directory"), and a damaged latest checkpoint."""
+    config_path = _flag_path(argv, "--load-config")
+    if config_path is None or not config_path.is_file():
+        return
+    import yaml
+
+    config = yaml.load(config_path.read_text(encoding="utf8"), Loader=yaml.Loader)
+    if not hasattr(config, "get_checkpoint_dir"):
+        return
+    recorded = Path(config.get_checkpoint_dir())
+    own = config_path.parent / Path(config.relative_model_dir)
+    if recorded.resolve() != own.resolve():
+        state = "another run's checkpoints" if recorded.is_dir() else "no checkpoint"
+        raise RunError(f"{config_path}: records its checkpoints at {recorded}, not beside it in {own} (a copied or "
+                       f"moved run): nerfstudio would load {state}; open it with the ilov3splat-* tools, which read "
+                       f"this folder, or set output_dir, experiment_name and timestamp in {config_path.name} to where "
+                       f"it is now")  # fmt: skip
+    checkpoints = _checkpoints(own)
+    if checkpoints:
+        check_checkpoint_file(checkpoints[-1])
+
+
+def _flag_path(argv: Sequence[str], flag: str) -> Optional[Path]:
+    """The value of `--flag VALUE` or `--flag=VALUE` (tyro accepts both)."""
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            return Path(argv[i + 1])
+        if arg.startswith(flag + "="):
+            return Path(arg.split("=", 1)[1])
+    return None

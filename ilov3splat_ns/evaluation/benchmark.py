@@ -16,11 +16,11 @@ Scenes run on a job engine: `--executor local` (default; `--jobs N` scenes at a 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shlex
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -31,8 +31,12 @@ from typing import Dict, List, Literal, Optional, Tuple
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.evaluation.scenes import SceneConfig, load_suite
 from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
+from ilov3splat_ns.losses import check_semantic_schedule
+from ilov3splat_ns.utils.checkpoints import CheckpointFileError, check_checkpoint_file
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import atomic_write_text
+from ilov3splat_ns.utils.processes import children_end_with_this_process, run_child
+from ilov3splat_ns.utils.run_lock import RunFolderLock
 
 STAGES = ("preprocess", "train", "eval")
 RESULT_FILE = "result.json"
@@ -105,9 +109,9 @@ def _run_logged(command: List[str], log: Path) -> None:
     with open(log, "w", encoding="utf8") as f:
         f.write("$ " + shlex.join(command) + "\n")
         f.flush()
-        result = subprocess.run(command, stdout=f, stderr=subprocess.STDOUT, env=env, check=False)
-    if result.returncode != 0:
-        raise BenchmarkError(f"{shlex.join(command[:4])} ... exited {result.returncode}; log: {log}")
+        returncode = run_child(command, stdout=f, env=env)  # dies with this process: no orphaned training
+    if returncode != 0:
+        raise BenchmarkError(f"{shlex.join(command[:4])} ... exited {returncode}; log: {log}")
 
 
 def _preprocess(scene: SceneConfig, scene_dir: Path, logs: Path) -> None:
@@ -166,7 +170,7 @@ def run_scene(scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Op
     run_dir = folder / "runs" / scene.scene / "ilov3splat" / "run"
     start = time.perf_counter()
     train_window = [time.time()]
-    if not (run_dir / "nerfstudio_models" / f"step-{iterations - 1:09d}.ckpt").is_file():
+    if not _finished(run_dir / "nerfstudio_models" / f"step-{iterations - 1:09d}.ckpt"):
         _run_logged(train_command(scene, scene_dir, folder / "runs", iterations, labels), logs / "train.log")
     timings["train"] = time.perf_counter() - start
     train_window.append(time.time())
@@ -189,6 +193,30 @@ def run_scene(scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Op
     atomic_write_text(folder / RESULT_FILE, json.dumps(result, indent=2) + "\n")
     _status(folder, "done")
     return result
+
+
+def _finished(checkpoint: Path) -> bool:
+    """Whether the final checkpoint is there and whole (a training killed while saving it is redone)."""
+    if not checkpoint.is_file():
+        return False
+    try:
+        check_checkpoint_file(checkpoint)
+    except CheckpointFileError:
+        return False
+    return True
+
+
+def check_scene_schedule(scene: SceneConfig, iterations: int) -> None:
+    """Refuse, before anything runs, an iteration count that ends before the scene's semantic start step (its
+    mIoU would be 0): the same check as the demo's."""
+    start = scene.semantic_start_step()
+    if start is None:
+        from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
+
+        start = Ilov3SplatModelConfig.__dataclass_fields__["semantic_start_step"].default
+    where = "--iterations" if iterations != scene.iterations else f"{scene.path or scene.key}: iterations"
+    check_semantic_schedule(iterations, start, iterations_flag=where,
+                            start_flag=f"{scene.key}: --pipeline.model.semantic-start-step")  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -225,10 +253,6 @@ def _executor(config: BenchmarkConfig, log_dir: Path):
 
 def run_benchmark(config: BenchmarkConfig) -> Dict:
     """`ilov3splat-benchmark`; returns the suite's JSON table."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from ilov3splat_ns.evaluation.tables import suite_tables
-
     if config.jobs < 1:
         raise BenchmarkError(f"--jobs {config.jobs}: must be >= 1")
     if config.iterations is not None and config.iterations < 1:
@@ -240,6 +264,8 @@ def run_benchmark(config: BenchmarkConfig) -> Dict:
             raise BenchmarkError(f"--scenes {unknown[0]}: no such {config.suite} scene; known: "
                                  f"{', '.join(s.scene for s in scenes)}")  # fmt: skip
         scenes = [s for s in scenes if s.scene in config.scenes]
+    for scene in scenes:
+        check_scene_schedule(scene, config.iterations or scene.iterations)
     data_root = config.data_root.resolve()
     out_dir = (config.output_dir / config.suite).resolve()
     results: Dict[str, Dict] = {}
@@ -258,6 +284,18 @@ def run_benchmark(config: BenchmarkConfig) -> Dict:
     missing = [s for s, r in results.items() if r["status"] == "missing"]
     if missing:
         print(f"missing under {data_root} (skipped): " + ", ".join(f"{s} ({results[s]['data']})" for s in missing))
+    with contextlib.ExitStack() as held, children_end_with_this_process():
+        for scene in todo:  # one benchmark per scene folder: a second one (or a rerun beside a live one) stops here
+            held.enter_context(RunFolderLock(out_dir / scene.scene, "ilov3splat-benchmark"))
+        return _run_scenes(config, scenes, todo, results, data_root, out_dir)
+
+
+def _run_scenes(config: BenchmarkConfig, scenes: List[SceneConfig], todo: List[SceneConfig], results: Dict[str, Dict],
+                data_root: Path, out_dir: Path) -> Dict:  # fmt: skip
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from ilov3splat_ns.evaluation.tables import suite_tables
+
     failures: List[str] = []
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} stages"),
                TimeElapsedColumn())  # fmt: skip

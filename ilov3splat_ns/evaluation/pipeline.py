@@ -22,6 +22,7 @@ seconds to minutes.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Type
@@ -30,7 +31,9 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineC
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_instances, evaluate_selection
-from ilov3splat_ns.utils.cli import nerfstudio_boundary
+from ilov3splat_ns.trained_run import check_run_for_nerfstudio
+from ilov3splat_ns.utils.cli import nerfstudio_boundary, under_nerfstudio_cli
+from ilov3splat_ns.utils.run_lock import hold_run_folder
 
 
 @dataclass
@@ -105,6 +108,19 @@ class Ilov3SplatPipeline(VanillaPipeline):
     """VanillaPipeline plus the semantic metrics in `get_average_eval_image_metrics` (module docstring)."""
 
     config: Ilov3SplatPipelineConfig
+
+    def __init__(self, config: Ilov3SplatPipelineConfig, device, test_mode="val", *args, **kwargs) -> None:
+        if test_mode in ("test", "inference"):  # ns-eval, ns-viewer, ns-render: a copied run or damaged checkpoint
+            with nerfstudio_boundary():
+                check_run_for_nerfstudio(sys.argv if under_nerfstudio_cli() else ())
+        super().__init__(config, device, test_mode, *args, **kwargs)
+
+    def get_training_callbacks(self, training_callback_attributes):
+        trainer = getattr(training_callback_attributes, "trainer", None)
+        if trainer is not None:  # ns-train: one writer per run folder, held until the process ends
+            with nerfstudio_boundary():
+                hold_run_folder(trainer.base_dir, "ns-train")
+        return super().get_training_callbacks(training_callback_attributes)
 
     def get_average_eval_image_metrics(
         self, step: Optional[int] = None, output_path: Optional[Path] = None, get_std: bool = False

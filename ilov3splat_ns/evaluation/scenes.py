@@ -75,6 +75,20 @@ class SceneConfig:
         """suite/scene."""
         return f"{self.suite}/{self.scene}"
 
+    def semantic_start_step(self) -> Optional[int]:
+        """The --pipeline.model.semantic-start-step of train_args (None: not given, the model's default)."""
+        flag = "--pipeline.model.semantic-start-step"
+        for i, arg in enumerate(self.train_args):
+            value = self.train_args[i + 1] if arg == flag and i + 1 < len(self.train_args) else None
+            value = arg.split("=", 1)[1] if arg.startswith(flag + "=") else value
+            if value is not None:
+                try:
+                    return int(value)
+                except ValueError:
+                    raise SceneConfigError(f"{self.path or self.key}: train_args {flag} {value!r}: must be an "
+                                           f"integer") from None  # fmt: skip
+        return None
+
     def as_dict(self) -> Dict[str, Any]:
         """Plain values (no path), for hashing and result files."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "path"}

@@ -11,6 +11,7 @@ through `TrainedRun`.
 from __future__ import annotations
 
 import inspect
+import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,6 +27,7 @@ from ilov3splat_ns.formats.ground_truth import GroundTruthFileNotFoundError, loa
 from ilov3splat_ns.object_map.format import (
     EXPORT_COMMAND,
     MANIFEST_NAME,
+    MAP_FORMAT,
     OBJECT_PLY_DIR,
     SCENE_PLY,
     MapManifest,
@@ -48,6 +50,7 @@ from ilov3splat_ns.query.relevancy import (
 from ilov3splat_ns.query.scene_query import answer_queries
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
+from ilov3splat_ns.utils.owned_folder import claim_output_folder
 
 DECODE_CHUNK = 1 << 18
 """Gaussians decoded at once (bounds the [chunk, D] embedding block)."""
@@ -66,7 +69,7 @@ class ExportMapConfig:
     load_config: Path = Path("config.yml")
     """The run's config.yml."""
     output_dir: Path = Path("map")
-    """The map folder (created; an earlier map there is replaced)."""
+    """The map folder (created; an earlier map there is replaced; a folder of other files is refused)."""
     vocabulary: Optional[Path] = None
     """Labels to name objects with, one per line; default: the scene's instances.json categories when present, else
     the packaged household vocabulary (ilov3splat_ns/object_map/household_vocabulary.txt)."""
@@ -172,14 +175,26 @@ def _selection_defaults() -> Dict:
     return {name: parameters[name].default for name in ("threshold", "threshold_mode", "min_score")}
 
 
+def claim_map_folder(folder: Path) -> Path:
+    """The map folder, refused unless it is new, empty or an earlier map (it is replaced file by file)."""
+    return claim_output_folder(folder, EXPORT_COMMAND, legacy=_holds_a_map)
+
+
+def _holds_a_map(folder: Path) -> bool:
+    """A map exported before folders carried an ownership marker: its manifest names the map format."""
+    try:
+        return json.loads((folder / MANIFEST_NAME).read_text(encoding="utf8")).get("format") == MAP_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def export_object_map(run: TrainedRun, config: ExportMapConfig) -> Dict:
     """Write the map of `run` to config.output_dir; returns a summary (counts, seconds per step)."""
     if config.top_labels < 1:
         raise ExportMapError(f"--top-labels {config.top_labels}: must be at least 1")
     timings: Dict[str, float] = {}
     start = time.perf_counter()
-    out = Path(config.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = claim_map_folder(config.output_dir)
     (out / MANIFEST_NAME).unlink(missing_ok=True)  # until the new one is written, the folder is not a map
     instances = run.clustering(config.clustering)
     labels = instances.labels.cpu().long()
@@ -259,6 +274,8 @@ def export_object_map(run: TrainedRun, config: ExportMapConfig) -> Dict:
 
 def run_export(config: ExportMapConfig) -> Dict:
     """`ilov3splat-export-map`."""
+    if Path(config.load_config).is_file():
+        claim_map_folder(config.output_dir)  # a folder of other files is refused before the run is loaded
     run = TrainedRun.load(config.load_config)
     summary = export_object_map(run, config)
     print(f"object map: {summary['num_objects']} objects ({summary['num_gaussians']} Gaussians) in {summary['map']}; "

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Sequence, Tuple
@@ -277,6 +279,10 @@ def read_objects(folder: Path, manifest: MapManifest) -> Tuple[List[MapObject], 
                              f"re-export the map")  # fmt: skip
     if [o.id for o in objects] != ids.tolist():
         raise ObjectMapError(f"{path}: object ids differ from {ARRAYS_NPZ}'s; re-export the map")
+    bad = np.flatnonzero(~np.isfinite(embeddings).all(axis=-1))
+    if bad.size:  # a NaN row scores NaN against every text: every query would answer "no match"
+        raise ObjectMapError(f"{Path(folder) / ARRAYS_NPZ}: non-finite embeddings of {bad.size} object(s) (ids "
+                             f"{ids[bad[:5]].tolist()}); re-export the map with {EXPORT_COMMAND}")  # fmt: skip
     return objects, embeddings.astype(np.float32)
 
 
@@ -286,6 +292,9 @@ def read_gaussian_labels(folder: Path, manifest: MapManifest) -> np.ndarray:
     if labels.shape != (manifest.num_gaussians,):
         raise ObjectMapError(f"{Path(folder) / ARRAYS_NPZ}: {labels.shape} Gaussian labels, the manifest says "
                              f"{manifest.num_gaussians}; re-export the map")  # fmt: skip
+    if labels.size and (labels.min() < -1 or labels.max() >= manifest.num_objects):
+        raise ObjectMapError(f"{Path(folder) / ARRAYS_NPZ}: Gaussian labels outside -1..{manifest.num_objects - 1}; "
+                             f"re-export the map with {EXPORT_COMMAND}")  # fmt: skip
     return labels
 
 
@@ -296,7 +305,8 @@ def _open_arrays(folder: Path, names: Sequence[str] = ("ids", "embeddings")) -> 
     try:
         with np.load(path, allow_pickle=False) as data:
             return {name: np.array(data[name]) for name in names}
-    except (OSError, ValueError, KeyError, EOFError) as err:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+        # a truncated or partly overwritten file: a bad zip directory, a bad member CRC or a short read
         raise ObjectMapError(f"{path}: unreadable ({type(err).__name__}: {err}); re-export the map with "
                              f"{EXPORT_COMMAND}") from None  # fmt: skip
 

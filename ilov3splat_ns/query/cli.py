@@ -12,6 +12,7 @@ features, missing ground truth) prints `error: <one line>` and exits 2. Outputs 
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import sys
@@ -39,6 +40,9 @@ from ilov3splat_ns.query.scene_query import (
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import check_output_dir
+from ilov3splat_ns.utils.owned_folder import claim_output_folder
+
+QUERY_COMMAND = "ilov3splat-query"
 
 
 @dataclass
@@ -102,6 +106,19 @@ def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "query"
 
 
+def claim_query_folder(folder: Path) -> Path:
+    """The answers' folder, refused unless new, empty or earlier answers (summary.json and PLYs are replaced)."""
+    return claim_output_folder(folder, QUERY_COMMAND, legacy=_holds_answers)
+
+
+def _holds_answers(folder: Path) -> bool:
+    """Answers written before folders carried an ownership marker: a summary.json with a 'queries' list."""
+    try:
+        return isinstance(json.loads((folder / "summary.json").read_text(encoding="utf8")).get("queries"), list)
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def run_query(config: QueryConfig) -> Dict:
     """`ilov3splat-query`; returns the JSON summary."""
     from ilov3splat_ns.query.export import write_mask_png
@@ -115,7 +132,7 @@ def run_query(config: QueryConfig) -> Dict:
         return _run_map_query(config)
     out = config.output_dir or config.load_config.parent / "queries"
     if config.load_config.is_file():
-        check_output_dir(out)  # a file, read-only or full output folder stops here, before loading and clustering
+        claim_query_folder(out)  # another's folder, a file, a read-only or full folder: before loading, clustering
     run = TrainedRun.load(config.load_config)
     start = time.perf_counter()
     instances = run.clustering(config.clustering)
@@ -156,6 +173,7 @@ def _run_map_query(config: QueryConfig) -> Dict:
     from ilov3splat_ns.object_map import ObjectMap
 
     object_map = ObjectMap.load(config.map)
+    out = claim_query_folder(config.output_dir or config.map / "queries")
     spec = object_map.manifest.text_encoder
     if config.text.kind not in ("auto", spec.kind) or config.text.clip_model not in (None, spec.model):
         raise QueryError(f"--text.*: the map was exported with {spec.describe()}; drop the flag")
@@ -172,7 +190,6 @@ def _run_map_query(config: QueryConfig) -> Dict:
                           f"{m.score:.3f}, centroid {np.round(m.object.centroid, 3).tolist()})"
                           for m in result.matches)  # fmt: skip
         print(f"{result.text!r}: " + (f"{len(result.matches)} object(s): {found}" if found else "no match"))
-    out = config.output_dir or config.map / "queries"
     write_json(out / "summary.json", summary)
     print(f"Summary: {out / 'summary.json'}")
     return summary

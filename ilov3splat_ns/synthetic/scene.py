@@ -57,6 +57,7 @@ from ilov3splat_ns.synthetic.primitives import (
     cast_rays,
 )
 from ilov3splat_ns.utils.cli import run_cli
+from ilov3splat_ns.utils.processes import exit_on_termination_signals, process_alive
 
 SCENE_MARKER = "synthetic_scene.json"
 """File that marks a folder as written by this generator (only such folders are replaced by --overwrite)."""
@@ -647,12 +648,14 @@ def generate_scene(config: SyntheticSceneConfig, output_dir: Path, overwrite: bo
             f"replace it even with --overwrite"
         )
     output_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=output_dir.parent))
+    _clean_stale_temporaries(output_dir)
+    # The pid in the name tells a later run whether the folder's writer is gone (killed: its folder is stale).
+    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-{os.getpid()}-", dir=output_dir.parent))
     try:
         _write_scene(config, tmp_dir)
         os.chmod(tmp_dir, 0o755)  # mkdtemp makes it private
         if output_dir.is_dir():
-            old_dir = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.old-", dir=output_dir.parent))
+            old_dir = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.old-{os.getpid()}-", dir=output_dir.parent))
             os.replace(output_dir, old_dir)  # old_dir is empty, so the rename replaces it
             os.replace(tmp_dir, output_dir)
             shutil.rmtree(old_dir)
@@ -662,6 +665,20 @@ def generate_scene(config: SyntheticSceneConfig, output_dir: Path, overwrite: bo
         shutil.rmtree(tmp_dir, ignore_errors=True)
         raise
     return output_dir
+
+
+def _clean_stale_temporaries(output_dir: Path) -> None:
+    """Remove the temporary folders that a killed generator left beside output_dir (`.NAME.tmp-PID-*`, whose PID is
+    gone); a replaced scene it had moved aside (`.NAME.old-PID-*`) is put back when output_dir is missing."""
+    for kind in ("tmp", "old"):
+        for folder in sorted(output_dir.parent.glob(f".{output_dir.name}.{kind}-*-*")):
+            pid = folder.name[len(f".{output_dir.name}.{kind}-") :].split("-", 1)[0]
+            if not folder.is_dir() or not pid.isdigit() or process_alive(int(pid)):
+                continue
+            if kind == "old" and not output_dir.exists():
+                os.replace(folder, output_dir)  # killed between the two renames: the old scene comes back
+            else:
+                shutil.rmtree(folder, ignore_errors=True)
 
 
 def summarize_scene(scene_dir: Path) -> str:
@@ -710,7 +727,8 @@ def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
         print(f"Wrote synthetic scene: {summarize_scene(path)}")
 
     # OmitArgPrefixes: scene flags read --seed rather than --scene.seed.
-    run_cli(generate, SyntheticSceneCLI, argv, (tyro.conf.OmitArgPrefixes,))
+    with exit_on_termination_signals():  # a killed (SIGTERM) generator removes its temporary folder
+        run_cli(generate, SyntheticSceneCLI, argv, (tyro.conf.OmitArgPrefixes,))
 
 
 if __name__ == "__main__":

@@ -6,13 +6,21 @@ numpy.core.multiarray.scalar"). `register_safe_globals` allow-lists exactly what
 reconstructor and its numeric dtypes, plain data) and nothing that runs code; it never switches to unsafe loading.
 It runs when the plugin is imported, which `ns-eval`, `ns-viewer`, `ns-render` and resuming `ns-train` do through
 the `nerfstudio.method_configs` entry point.
+
+`check_checkpoint_file` reads a checkpoint's zip archive through once before torch does: a truncated or partly
+overwritten file (a full disk, a killed copy) is one line naming it instead of torch's reader traceback, and damaged
+tensor bytes, which torch would load as they are, are caught by the archive's checksums.
 """
 
 from __future__ import annotations
 
+import zipfile
+from pathlib import Path
 from typing import List, Tuple
 
 import numpy as np
+
+from ilov3splat_ns.errors import Ilov3SplatError
 
 # Names under which numpy's scalar reconstructor is pickled: numpy 1.x writes numpy.core, numpy 2.x numpy._core.
 _SCALAR_NAMES = ("numpy.core.multiarray.scalar", "numpy._core.multiarray.scalar")
@@ -50,3 +58,23 @@ def register_safe_globals() -> Tuple[object, ...]:
         torch.serialization.add_safe_globals(list(entries))
         _registered = True
     return entries
+
+
+class CheckpointFileError(Ilov3SplatError):
+    """A checkpoint file is truncated or damaged; the message names it and the fix."""
+
+
+def check_checkpoint_file(path: Path) -> Path:
+    """Raise CheckpointFileError unless `path` is a complete torch checkpoint (a zip archive whose every member
+    matches its CRC-32); reads the file once."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+        reason = f"{damaged} fails its checksum" if damaged is not None else None
+    except (zipfile.BadZipFile, EOFError, ValueError) as err:  # truncated: no central directory; bad headers
+        reason = f"{type(err).__name__}: {err}"
+    if reason is not None:
+        raise CheckpointFileError(f"{path}: truncated or damaged checkpoint ({reason}); restore it from a copy, or "
+                                  f"delete it to open the run's previous step-*.ckpt, or retrain")  # fmt: skip
+    return path

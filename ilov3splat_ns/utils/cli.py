@@ -100,6 +100,11 @@ def run_cli(
         main(config)
 
 
+def under_nerfstudio_cli() -> bool:
+    """Whether this process is one of nerfstudio's CLIs (ns-train, ns-eval, ns-viewer, ...)."""
+    return _under_nerfstudio_cli()
+
+
 def _under_nerfstudio_cli() -> bool:
     """ns-train & co., also run as `python -m nerfstudio.scripts.train` (argv[0] is then that file)."""
     script = os.path.abspath(sys.argv[0]) if sys.argv and sys.argv[0] else ""

@@ -45,9 +45,12 @@ def atomic_open(path: Union[str, Path]) -> Iterator[BinaryIO]:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.remove(tmp)
+        if isinstance(err, OSError) and err.filename is None and err.errno is not None:
+            # write() and fsync() report a full disk without a path: name the file being written
+            raise OSError(err.errno, err.strerror, str(path)) from err
         raise
 
 
