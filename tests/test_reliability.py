@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -767,3 +768,361 @@ def test_relative_data_that_exists_nowhere(trained, tmp_path, monkeypatch, capsy
     monkeypatch.chdir(tmp_path)
     code, err = call_guarded(lambda: _resolve_run_paths(config, config_path), capsys)
     assert_one_line_error(code, err, config_path, "'scene'", "relative")
+
+
+# --- new paths (issue 27) ---
+# Map export and query answers replace only their own folders; copied runs open from their own folder; one writer
+# per run folder and children that die with their parent; settings that cannot work; damaged checkpoints and maps;
+# full disks name the file; a killed generator leaves no temporary folder.
+
+
+def assert_kept(before: Dict[str, str], *folders: Path) -> None:
+    """Every file hashed in `before` is still there, byte-identical (new files may have been added)."""
+    after = tree_hashes(*folders)
+    assert {path: after.get(path) for path in before} == before
+
+
+def _user_folder(root: Path) -> Path:
+    """A folder of a user's own files with names an object map or query answers also use."""
+    folder = root / "mine"
+    (folder / "objects").mkdir(parents=True)
+    (folder / "manifest.json").write_text('{"name": "my web app"}')
+    (folder / "summary.json").write_text('{"mine": true}')
+    (folder / "objects" / "0.ply").write_text("my mesh")
+    (folder / "notes.txt").write_text("keep me")
+    return folder
+
+
+def test_export_map_refuses_a_folder_of_other_files(run, tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns.object_map import export
+
+    folder = _user_folder(tmp_path)
+    before = tree_hashes(folder, run.dir)
+    code, _, err = call(export.entrypoint, ["--load-config", run.config, "--output-dir", folder], monkeypatch, capsys)
+    assert_one_line_error(code, err, f"--output-dir {folder}", "did not write", "nothing was changed")
+    assert run.loads == []  # refused before the run was loaded
+    assert tree_hashes(folder, run.dir) == before
+
+
+def test_export_map_refuses_another_commands_folder_and_replaces_its_own(run, tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns.object_map import export
+
+    answers = tmp_path / "answers"
+    code, _, err = query(run, monkeypatch, capsys, "--output-dir", answers, "red ball")
+    assert code == 0, err
+    before = tree_hashes(answers)
+    code, _, err = call(export.entrypoint, ["--load-config", run.config, "--output-dir", answers], monkeypatch, capsys)
+    assert_one_line_error(code, err, str(answers), "ilov3splat-query")
+    assert tree_hashes(answers) == before
+    mapped = tmp_path / "map"
+    argv = ["--load-config", run.config, "--output-dir", mapped, "--max-views", "2", "--no-object-plys"]
+    assert call(export.entrypoint, argv, monkeypatch, capsys)[0] == 0
+    (mapped / "objects").mkdir(exist_ok=True)
+    (mapped / "objects" / "99.ply").write_text("an earlier map's object")
+    code, _, err = call(export.entrypoint, argv, monkeypatch, capsys)  # its own map: replaced, stale PLYs gone
+    assert code == 0 and "error" not in err, err
+    assert not (mapped / "objects" / "99.ply").exists() and (mapped / "manifest.json").is_file()
+
+
+def test_query_refuses_an_output_folder_of_other_files(run, tmp_path, monkeypatch, capsys):
+    folder = _user_folder(tmp_path)
+    before = tree_hashes(folder, run.dir)
+    code, _, err = query(run, monkeypatch, capsys, "--output-dir", folder, "red ball")
+    assert_one_line_error(code, err, f"--output-dir {folder}", "ilov3splat-query did not write")
+    assert run.loads == [] and tree_hashes(folder, run.dir) == before
+
+
+def _copy_run(trained, destination: Path, record_here: bool = False) -> Path:
+    """The trained run copied to `destination` (config.yml's record still names the original, unless
+    `record_here`: then it is rewritten as if trained at the copy's place); returns the copy's config.yml."""
+    import yaml
+
+    config_path, _ = trained
+    shutil.copytree(config_path.parent, destination, ignore=shutil.ignore_patterns("*.instances.npz", "queries"))
+    if record_here:
+        config = yaml.load((destination / "config.yml").read_text(), Loader=yaml.Loader)
+        config.output_dir = destination.parents[2]
+        config.experiment_name, config.timestamp = destination.parent.parent.name, destination.name
+        (destination / "config.yml").write_text(yaml.dump(config))
+    return destination / "config.yml"
+
+
+def test_copied_run_under_a_new_name_loads_its_own_checkpoint(trained, tmp_path, monkeypatch, capsys):
+    copy = _copy_run(trained, tmp_path / "archive" / "my run").parent
+    # The copy's checkpoint under another step: loading the original's (step 9) would show in the summary.
+    (copy / "nerfstudio_models" / "step-000000009.ckpt").rename(copy / "nerfstudio_models" / "step-000000042.ckpt")
+    before = tree_hashes(copy, trained[0].parent / "nerfstudio_models")
+    code, _, err = call(query_cli.query_entrypoint, ["--load-config", copy / "config.yml", "--masks", "none",
+                        "--output-dir", tmp_path / "q", "red ball"], monkeypatch, capsys)  # fmt: skip
+    assert code == 0, err
+    notices = [line for line in err.splitlines() if line.startswith("notice: ")]
+    assert len(notices) == 1 and str(copy / "config.yml") in notices[0] and "saved as" in notices[0], err
+    summary = json.loads((tmp_path / "q" / "summary.json").read_text())
+    assert summary["checkpoint"] == str((copy / "nerfstudio_models" / "step-000000042.ckpt").resolve())
+    assert_kept(before, copy, trained[0].parent / "nerfstudio_models")
+
+
+@pytest.mark.parametrize("name", ["rel", "run"])  # the experiment name, the timestamp
+def test_relative_data_named_like_the_runs_own_folders(trained, tmp_path, name, monkeypatch, capsys):
+    from ilov3splat_ns.trained_run import _resolve_run_paths
+
+    config, config_path, work = _relative_run(trained, tmp_path)
+    config.output_dir = work / "outputs"  # trained with an absolute --output-dir: where training ran is unknown
+    os.symlink(trained[1].scene_dir, work / name)
+    config.pipeline.datamanager.dataparser.data = Path(name)
+    monkeypatch.chdir(work)
+    before = tree_hashes(work / "outputs")
+    code, err = call_guarded(lambda: _resolve_run_paths(config, config_path), capsys)
+    assert code == 0 and "error:" not in err, err
+    assert Path(config.pipeline.datamanager.dataparser.data) == trained[1].scene_dir.resolve()
+    assert tree_hashes(work / "outputs") == before
+
+
+def _ns_eval_pipeline(config_path: Path, monkeypatch, capsys) -> Tuple[int, str]:
+    """Set up the plugin's pipeline as `ns-eval --load-config config_path` does (up to its first check)."""
+    from ilov3splat_ns.evaluation.pipeline import Ilov3SplatPipeline
+
+    monkeypatch.setattr(sys, "argv", ["/usr/local/bin/ns-eval", "--load-config", str(config_path)])
+    code = 0
+    try:
+        Ilov3SplatPipeline(None, "cpu", test_mode="test")  # a TypeError past the checks: the config is None
+    except SystemExit as exit_:
+        code = int(exit_.code)
+    return code, capsys.readouterr().err
+
+
+def test_ns_eval_on_a_copied_run_is_one_line(trained, tmp_path, monkeypatch, capsys):
+    config_path = _copy_run(trained, tmp_path / "out" / "rel" / "ilov3splat" / "copy")
+    before = tree_hashes(tmp_path, trained[0].parent / "nerfstudio_models")
+    code, err = _ns_eval_pipeline(config_path, monkeypatch, capsys)
+    line = assert_one_line_error(code, err, config_path, trained[0].parent / "nerfstudio_models", "another run's")
+    assert "experiment_name" in line
+    assert tree_hashes(tmp_path, trained[0].parent / "nerfstudio_models") == before
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _zero_middle(path: Path) -> None:
+    """4 KiB zeroed from the first non-zero byte past the middle (a checkpoint holds long runs of zeros already)."""
+    data = bytearray(path.read_bytes())
+    start = len(data) // 2 + next(i for i, byte in enumerate(data[len(data) // 2 :]) if byte)
+    data[start : start + 4096] = bytes(len(data[start : start + 4096]))
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("damage", [_truncate, _zero_middle])
+@pytest.mark.parametrize("command", ["query", "export"])
+def test_damaged_checkpoint_is_one_line(trained, tmp_path, damage, command, monkeypatch, capsys):
+    from ilov3splat_ns.object_map import export
+
+    config_path = _copy_run(trained, tmp_path / "out" / "rel" / "ilov3splat" / "run", record_here=True)
+    checkpoint = config_path.parent / "nerfstudio_models" / "step-000000009.ckpt"
+    damage(checkpoint)
+    before = tree_hashes(config_path.parent)
+    entry, out = (query_cli.query_entrypoint, "q") if command == "query" else (export.entrypoint, "map")
+    code, _, err = call(entry, ["--load-config", config_path, "--output-dir", tmp_path / out, *(["red ball"]
+                        if command == "query" else [])], monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(code, err, checkpoint, "truncated or damaged", "previous step-*.ckpt")
+    assert tree_hashes(config_path.parent) == before
+
+
+def test_ns_eval_on_a_damaged_checkpoint_is_one_line(trained, tmp_path, monkeypatch, capsys):
+    config_path = _copy_run(trained, tmp_path / "out" / "rel" / "ilov3splat" / "run", record_here=True)
+    checkpoint = config_path.parent / "nerfstudio_models" / "step-000000009.ckpt"
+    _zero_middle(checkpoint)
+    before = tree_hashes(tmp_path)
+    code, err = _ns_eval_pipeline(config_path, monkeypatch, capsys)
+    assert_one_line_error(code, err, checkpoint, "truncated or damaged")
+    assert tree_hashes(tmp_path) == before
+
+
+def _small_map(folder: Path) -> Path:
+    from test_object_map import DIM, _write_map
+
+    _write_map(folder, np.eye(DIM, dtype=np.float32)[:2])
+    return folder
+
+
+def _poison_embeddings(folder: Path) -> None:
+    with np.load(folder / "objects.npz") as data:
+        arrays = {name: np.array(data[name]) for name in data.files}
+    arrays["embeddings"][1, 3] = np.nan
+    with open(folder / "objects.npz", "wb") as f:
+        np.savez(f, **arrays)
+
+
+@pytest.mark.parametrize(
+    ("damage", "expected"),
+    [(_truncate, "unreadable"), (_zero_middle, "unreadable"), (_poison_embeddings, "non-finite embeddings")],
+)
+def test_damaged_map_arrays_are_one_line(tmp_path, damage, expected, monkeypatch, capsys):
+    folder = _small_map(tmp_path / "map")
+    if damage is _poison_embeddings:
+        damage(folder)
+    else:
+        damage(folder / "objects.npz")
+    before = tree_hashes(tmp_path)
+    code, _, err = call(query_cli.query_entrypoint, ["--map", folder, "red mug"], monkeypatch, capsys)
+    assert_one_line_error(code, err, folder / "objects.npz", expected, "re-export")
+    assert tree_hashes(tmp_path) == before and not (folder / "queries").exists()
+
+
+def _enospc_on_fsync_of(monkeypatch, name: str) -> None:
+    """fsync of a temporary file of `name` fails as on a full disk: ENOSPC without a path, as write() reports it."""
+    real = os.fsync
+
+    def fsync(fd):
+        if f".{name}." in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd)
+
+    monkeypatch.setattr(io_module.os, "fsync", fsync)
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc")
+def test_full_disk_while_writing_query_outputs_names_the_file(run, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "q"
+    _enospc_on_fsync_of(monkeypatch, "summary.json")
+    before = tree_hashes(run.dir)
+    code, _, err = query(run, monkeypatch, capsys, "--output-dir", out, "red ball")
+    line = assert_one_line_error(code, err, out / "summary.json", "No space left on device", "disk is full")
+    assert "(no path)" not in line
+    assert not list(out.glob(".summary.json.*"))  # no temporary file left
+    assert_kept(before, run.dir)  # (the clustering is saved beside the checkpoint: a new file)
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc")
+def test_full_disk_while_writing_the_map_names_the_file(run, tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns.object_map import export
+
+    folder = tmp_path / "map"
+    _enospc_on_fsync_of(monkeypatch, "objects.json")
+    before = tree_hashes(run.dir)
+    code, _, err = call(export.entrypoint, ["--load-config", run.config, "--output-dir", folder, "--max-views", "2"],
+                        monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(code, err, folder / "objects.json", "disk is full")
+    assert not (folder / "manifest.json").exists() and not list(folder.glob(".objects.json.*"))  # never complete
+    assert_kept(before, run.dir)
+
+
+def test_benchmark_iterations_below_the_semantic_start_step(tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns.evaluation import benchmark
+
+    (tmp_path / "data").mkdir()
+    before = tree_hashes(tmp_path)
+    code, _, err = call(benchmark.entrypoint, ["--suite", "synthetic", "--iterations", "150", "--data-root",
+                        tmp_path / "data", "--output-dir", tmp_path / "out"], monkeypatch, capsys)  # fmt: skip
+    assert_one_line_error(
+        code, err, "--iterations 150", "--pipeline.model.semantic-start-step 200", "start < iterations"
+    )
+    assert tree_hashes(tmp_path) == before and not (tmp_path / "out").exists()
+
+
+def _lock_holder(folder: Path) -> subprocess.Popen:
+    """Another process holding FOLDER's run lock until its stdin closes (returns once the lock is held)."""
+    code = ("import sys\nfrom ilov3splat_ns.utils.run_lock import RunFolderLock\n"
+            "lock = RunFolderLock(sys.argv[1], 'ns-train').acquire()\nprint('locked', flush=True)\nsys.stdin.read()\n")  # fmt: skip
+    holder = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True)  # fmt: skip
+    assert holder.stdout.readline().strip() == "locked"
+    return holder
+
+
+def _release(holder: subprocess.Popen) -> None:
+    holder.stdin.close()
+    assert holder.wait(timeout=60) == 0
+
+
+def test_second_benchmark_on_a_live_scene_folder_is_one_line(tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns.evaluation import benchmark
+
+    scene_folder = tmp_path / "out" / "synthetic" / "demo"
+    holder = _lock_holder(scene_folder)
+    try:
+        before = tree_hashes(tmp_path)
+        code, _, err = call(benchmark.entrypoint, ["--suite", "synthetic", "--scenes", "demo", "--data-root",
+                            tmp_path / "data", "--output-dir", tmp_path / "out"], monkeypatch, capsys)  # fmt: skip
+        assert_one_line_error(code, err, scene_folder, f"pid {holder.pid}", "another process is writing")
+        assert tree_hashes(tmp_path) == before and not (tmp_path / "data").exists()  # nothing generated
+    finally:
+        _release(holder)
+
+
+def test_ns_train_on_a_run_folder_another_writer_holds(tmp_path, capsys):
+    from nerfstudio.engine.callbacks import TrainingCallbackAttributes
+
+    from ilov3splat_ns.evaluation.pipeline import Ilov3SplatPipeline
+
+    run_dir = tmp_path / "out" / "rel" / "ilov3splat" / "run"
+    holder = _lock_holder(run_dir)
+    pipeline = Ilov3SplatPipeline.__new__(Ilov3SplatPipeline)  # training set-up: the trainer's callbacks
+    attributes = TrainingCallbackAttributes(None, None, pipeline, SimpleNamespace(base_dir=run_dir))
+    try:
+        before = tree_hashes(tmp_path)
+        code, err = call_guarded(lambda: pipeline.get_training_callbacks(attributes), capsys)
+        assert_one_line_error(code, err, run_dir, f"pid {holder.pid}, ns-train")
+        assert tree_hashes(tmp_path) == before
+    finally:
+        _release(holder)
+    holder = _lock_holder(run_dir)  # a writer that was killed leaves no stale lock
+    holder.kill()
+    holder.wait()
+    from ilov3splat_ns.utils.run_lock import RunFolderLock
+
+    with RunFolderLock(run_dir, "test"):
+        pass
+
+
+_PARENT = """
+import sys
+from ilov3splat_ns.utils.processes import children_end_with_this_process, run_child
+child = [sys.executable, "-c", "import os, sys; print(os.getpid(), flush=True); sys.stdin.read()"]
+with children_end_with_this_process():
+    run_child(child)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+@pytest.mark.parametrize(("signum", "status"), [(9, -9), (15, 143)])  # kill -9 (the kernel), kill (the handler)
+def test_a_killed_runner_leaves_no_child_running(signum, status):
+    import select
+
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert parent.stdout.readline().strip().isdigit()  # the child runs (it blocks on the shared stdin)
+        os.kill(parent.pid, signum)
+        assert parent.wait(timeout=60) == status
+        # The child holds the stdout pipe open for as long as it lives: end of file means it is gone.
+        readable, _, _ = select.select([parent.stdout], [], [], 60)
+        assert readable and parent.stdout.read() == b""
+    finally:
+        parent.stdin.close()
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+
+
+def test_synthetic_cleans_a_killed_runs_temporary_folder(tmp_path, monkeypatch, capsys):
+    from ilov3splat_ns.synthetic import scene as scene_module
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f".scene.tmp-{int(dead.stdout)}-abcd"
+    (stale / "images").mkdir(parents=True)  # what kill -9 in the middle of a generation leaves
+    (tmp_path / "mine.txt").write_text("keep me")
+    before = tree_hashes(tmp_path / "mine.txt")
+    flags = ["--output-dir", tmp_path / "scene", "--num-views", "2", "--width", "16", "--height", "12"]
+    code, _, err = call(lambda: scene_module.entrypoint(None), flags, monkeypatch, capsys)
+    assert code == 0 and "error" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.txt", "scene"]
+    assert tree_hashes(tmp_path / "mine.txt") == before
+
+    def terminated(config, folder):  # SIGTERM while the views are written
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(scene_module, "_write_scene", terminated)
+    before = tree_hashes(tmp_path)
+    code, _, err = call(lambda: scene_module.entrypoint(None), [*flags, "--overwrite"], monkeypatch, capsys)
+    assert code == 143 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.txt", "scene"] and tree_hashes(tmp_path) == before
