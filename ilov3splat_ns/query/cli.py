@@ -269,7 +269,7 @@ class EvalSelectionConfig:
     iou_threshold: float = 0.25
     """mAcc counts pairs with IoU above this."""
     masks_dir: Optional[Path] = None
-    """Write each (frame, category) pair's GT | selection | overlap PNG here."""
+    """Write each (frame, category) pair's GT | selection | overlap PNG here (a new folder, or one it wrote)."""
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     """Two-stage clustering settings."""
     text: TextEncoderOptions = field(default_factory=TextEncoderOptions)
@@ -285,6 +285,8 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     output_path = config.output_path or config.load_config.parent / "eval_selection.json"
     if config.load_config.is_file():
         check_output_dir(output_path.parent)
+        if config.masks_dir is not None:  # replaces PNGs by name: only in a folder of its own
+            claim_output_folder(config.masks_dir, "ilov3splat-eval-selection", flag="--masks-dir")
     run = TrainedRun.load(config.load_config)
     labels = find_selection_labels(run.scene_dir, [s for s, _ in run.views("all")], [s for s, _ in run.views("eval")],
                                    config.labels)  # fmt: skip
