@@ -50,7 +50,7 @@ class RunFolderLock:
             os.close(fd)
             other = _read_holder(path)
             raise RunFolderBusyError(f"{self.folder}: another process is writing this run folder ({other}); wait "
-                                     f"for it to finish or stop it, then run again (nothing was changed)") from None  # fmt: skip
+                                     f"for it to finish or stop it, then run again") from None  # fmt: skip
         except BaseException:
             os.close(fd)
             raise
