@@ -11,6 +11,7 @@ Outputs are written atomically. The evaluation scripts are in `ilov3splat_ns.eva
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +34,10 @@ from ilov3splat_ns.query.scene_query import (
 )
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
-from ilov3splat_ns.utils.io import check_output_dir, file_slug
+from ilov3splat_ns.utils.io import file_slug
+from ilov3splat_ns.utils.owned_folder import claim_output_folder
+
+QUERY_COMMAND = "ilov3splat-query"
 
 
 @dataclass
@@ -60,6 +64,19 @@ class QueryConfig:
     """Text encoder."""
 
 
+def claim_query_folder(folder: Path) -> Path:
+    """The answers' folder, refused unless new, empty or earlier answers (summary.json and PLYs are replaced)."""
+    return claim_output_folder(folder, QUERY_COMMAND, legacy=_holds_answers)
+
+
+def _holds_answers(folder: Path) -> bool:
+    """Answers written before folders carried an ownership marker: a summary.json with a 'queries' list."""
+    try:
+        return isinstance(json.loads((folder / "summary.json").read_text(encoding="utf8")).get("queries"), list)
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def run_query(config: QueryConfig) -> Dict:
     """`ilov3splat-query`; returns the JSON summary."""
     from ilov3splat_ns.query.export import write_mask_png
@@ -72,7 +89,7 @@ def run_query(config: QueryConfig) -> Dict:
         return _run_map_query(config)
     out = config.output_dir or config.load_config.parent / "queries"
     if config.load_config.is_file():
-        check_output_dir(out)  # a file, read-only or full output folder stops here, before loading and clustering
+        claim_query_folder(out)  # another's folder, a file, a read-only or full folder: before loading, clustering
     run = TrainedRun.load(config.load_config)
     start = time.perf_counter()
     instances = run.clustering(config.clustering)
@@ -112,6 +129,7 @@ def _run_map_query(config: QueryConfig) -> Dict:
     from ilov3splat_ns.object_map import ObjectMap
 
     object_map = ObjectMap.load(config.map)
+    out = claim_query_folder(config.output_dir or config.map / "queries")
     spec = object_map.manifest.text_encoder
     if config.text.kind not in ("auto", spec.kind) or config.text.clip_model not in (None, spec.model):
         raise QueryError(f"--text.*: the map was exported with {spec.describe()}; drop the flag")
@@ -127,7 +145,6 @@ def _run_map_query(config: QueryConfig) -> Dict:
                           f"{m.score:.3f}, centroid {np.round(m.object.centroid, 3).tolist()})"
                           for m in result.matches)  # fmt: skip
         print(f"{result.text!r}: " + (f"{len(result.matches)} object(s): {found}" if found else "no match"))
-    out = config.output_dir or config.map / "queries"
     write_json(out / "summary.json", summary)
     print(f"Summary: {out / 'summary.json'}")
     return summary

@@ -36,6 +36,7 @@ from ilov3splat_ns.query.scene_query import (
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import atomic_open, check_output_dir
+from ilov3splat_ns.utils.owned_folder import claim_output_folder
 
 
 def _check_threshold(flag: str, value: float, low: float, high: float) -> None:
@@ -126,6 +127,8 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     output_path = config.output_path or config.load_config.parent / "eval_selection.json"
     if config.load_config.is_file():
         check_output_dir(output_path.parent)
+        if config.masks_dir is not None:  # replaces PNGs by name: only in a folder of its own
+            claim_output_folder(config.masks_dir, "ilov3splat-eval-selection", flag="--masks-dir")
     run = TrainedRun.load(config.load_config)
     labels = find_selection_labels(run.scene_dir, [s for s, _ in run.views("all")], [s for s, _ in run.views("eval")],
                                    config.labels)  # fmt: skip

@@ -26,6 +26,7 @@ through the model's `camera_output_hook`. The model itself imports neither the v
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Type
@@ -34,7 +35,9 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineC
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_instances, evaluate_selection
-from ilov3splat_ns.utils.cli import nerfstudio_boundary
+from ilov3splat_ns.trained_run import check_run_for_nerfstudio
+from ilov3splat_ns.utils.cli import nerfstudio_boundary, under_nerfstudio_cli
+from ilov3splat_ns.utils.run_lock import hold_run_folder
 from ilov3splat_ns.viewer.panel import QueryPanel
 
 
@@ -111,11 +114,21 @@ class Ilov3SplatPipeline(VanillaPipeline):
 
     config: Ilov3SplatPipelineConfig
 
-    def __init__(self, config: Ilov3SplatPipelineConfig, *args, **kwargs) -> None:
-        super().__init__(config, *args, **kwargs)
+    def __init__(self, config: Ilov3SplatPipelineConfig, device, test_mode="val", *args, **kwargs) -> None:
+        if test_mode in ("test", "inference"):  # ns-eval, ns-viewer, ns-render: a copied run or damaged checkpoint
+            with nerfstudio_boundary():
+                check_run_for_nerfstudio(sys.argv if under_nerfstudio_cli() else ())
+        super().__init__(config, device, test_mode, *args, **kwargs)
         # The viewer's query panel; nerfstudio's viewer names its folder after this attribute ("Ilov3Splat").
         self.Ilov3Splat = QueryPanel()
         self.model.camera_output_hook = self.Ilov3Splat.outputs_for_camera
+
+    def get_training_callbacks(self, training_callback_attributes):
+        trainer = getattr(training_callback_attributes, "trainer", None)
+        if trainer is not None:  # ns-train: one writer per run folder, held until the process ends
+            with nerfstudio_boundary():
+                hold_run_folder(trainer.base_dir, "ns-train")
+        return super().get_training_callbacks(training_callback_attributes)
 
     def get_average_eval_image_metrics(
         self, step: Optional[int] = None, output_path: Optional[Path] = None, get_std: bool = False
