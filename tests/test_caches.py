@@ -15,8 +15,8 @@ from PIL import Image
 
 from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
 from ilov3splat_ns.encoders.base import TextEncoder, TextEncoderSpec
-from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.encoders.oracle import category_embedding
+from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.formats.cache import (
     CacheError,
     CacheNotFoundError,

@@ -19,8 +19,8 @@ import torch
 from PIL import Image
 from tiny_models import tiny_test_dino
 
-from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.encoders.clip import ClipError, build_clip, clip_text_encoder_spec, resolve_clip_weights
+from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.encoders.weights import MissingWeightsError, WeightsError
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import CacheNotFoundError, SemanticCache, grid_shape
