@@ -7,7 +7,7 @@
 #   PART=1: hash grid, garden and the RGB comparison; PART=2: joint model, clustering, preprocessing, CUDA tests
 #     (default both; two calls keep each under the device tool's 10-minute limit when iterations are high)
 #   MINIMAL=1: CUDA tests of the Triton hash grid and the visible-only language field, hash grid speed
-#     (reference / batched / Triton at 300k and 1M points), one joint step's time and peak memory at the authors'
+#     (torch reference / Triton at 300k and 1M points), one joint step's time and peak memory at the authors'
 #     capacity, garden, then splatfacto / ilov3splat RGB / ilov3splat joint at ITERS in one lego run
 #     (for a short device budget)
 #   SPEED=1: issue 13's joint-step speed: CUDA tests (lattice render, compiled losses, device targets), the
@@ -137,7 +137,7 @@ if [ -n "${MINIMAL:-}" ]; then
 fi
 
 if [ "$PART" != 2 ]; then
-    echo "== hash grid: per-level reference vs all-levels torch path vs Triton"
+    echo "== hash grid: torch reference vs Triton"
     timeout 150 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-100000 300000 1000000} \
         > "$OUT/hash_grid.log" 2>&1; tail -6 "$OUT/hash_grid.log"
     echo "== one joint step at the authors' capacity (300k Gaussians, 1000x750)"

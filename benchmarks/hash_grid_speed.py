@@ -1,5 +1,5 @@
-"""Hash-grid encoding forward+backward time and peak memory: per-level reference, all-levels torch path, Triton
-kernels (CUDA), and tcnn if present.
+"""Hash-grid encoding forward+backward time and peak memory: the torch reference, the Triton kernels (CUDA), and tcnn
+if present.
 
 Uses the language field's grids (the authors' two 12-level grids, docs/method.md §3) at the Gaussian counts of a
 trained scene, gradients to the tables and to the positions (as the language field needs). Prints a table; numbers
@@ -50,17 +50,16 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda")
     parser.add_argument("--points", type=int, nargs="+", default=[100_000, 300_000], help="numbers of points")
     parser.add_argument("--repeats", type=int, default=5, help="timed repetitions (median reported)")
-    parser.add_argument("--skip-reference", action="store_true", help="leave out the slow per-level reference")
+    parser.add_argument("--skip-reference", action="store_true", help="leave out the slow torch reference")
     args = parser.parse_args()
     device = torch.device(args.device)
-    # (implementation, chunk_size): the default chunk, and a 4x larger one for the all-levels path
+    # (implementation, chunk_size)
     implementations = [] if args.skip_reference else [("reference", 1 << 16)]
-    implementations += [("torch", 1 << 16), ("torch", 1 << 18)]
     implementations += [("triton", 0)] if device.type == "cuda" and triton_available(device) else []
     implementations += [("tcnn", 1 << 16)] if device.type == "cuda" and tcnn_available() else []
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     print(f"device: {name}; grids: authors' two 12-level grids, 4 features, 2^19 entries (96-d)")
-    names = [impl if impl == "triton" else f"{impl} (chunk 2^{c.bit_length() - 1})" for impl, c in implementations]
+    names = [impl if impl != "reference" else f"{impl} (chunk 2^{c.bit_length() - 1})" for impl, c in implementations]
     print("fwd+bwd ms (peak extra MB)")
     print("| points | " + " | ".join(names) + " |")
     print("| --- |" + " --- |" * len(implementations))

@@ -198,7 +198,7 @@ def main() -> None:
     ]
     if args.all_variants:
         rows += [
-            ("joint, torch grid, all Gaussians, fused", "all", "torch"),
+            ("joint, torch reference grid, all Gaussians, fused", "all", "reference"),
             ("joint, Triton grid, all Gaussians, fused", "all", "triton"),
             ("joint, Triton grid, visible only, recompute, fused", "visible+recompute", "triton"),
         ]

@@ -218,10 +218,9 @@ def test_per_level_scale_matches_nerfstudio():
 # ------------------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("implementation", ["torch", "reference"])
 @pytest.mark.parametrize("cfg", [CFG_DENSE_AND_HASHED, CFG_MOSTLY_HASHED, CFG_ALL_HASHED])
-def test_reference_matches_brute_force(cfg, implementation):
-    enc = encoding_with_random_tables(cfg, implementation=implementation)
+def test_reference_matches_brute_force(cfg):
+    enc = encoding_with_random_tables(cfg, implementation="reference")
     points = np.concatenate([special_points(), random_points(48, seed=1)])
     expected = brute_force(cfg, points, enc.params.detach().numpy())
     with torch.no_grad():
@@ -310,10 +309,9 @@ def test_gradient_reaches_exactly_the_touched_entries():
     np.testing.assert_allclose(grad, expected, rtol=1e-5, atol=1e-7)
 
 
-@pytest.mark.parametrize("implementation", ["torch", "reference"])
-def test_gradients_match_brute_force(implementation):
+def test_gradients_match_brute_force():
     cfg = CFG_DENSE_AND_HASHED
-    enc = encoding_with_random_tables(cfg, implementation=implementation)
+    enc = encoding_with_random_tables(cfg, implementation="reference")
     points = np.concatenate([special_points(), random_points(32, seed=4)])
     g = np.random.default_rng(5).standard_normal((len(points), 16))
     _, d_params, d_points = brute_force(cfg, points, enc.params.detach().numpy(), grad_out=g)
@@ -341,25 +339,6 @@ def test_position_gradient_matches_finite_differences():
             step[0, d] = eps
             fd.append(((enc(x0 + step) - enc(x0 - step)) * g).sum() / (2 * eps))
     torch.testing.assert_close(x.grad[0], torch.stack(fd), rtol=2e-3, atol=2e-3)
-
-
-@pytest.mark.parametrize("cfg", [CFG_DENSE_AND_HASHED, CFG_MOSTLY_HASHED, CFG_ALL_HASHED])
-def test_all_levels_path_equals_per_level_reference(cfg):
-    # The default torch path evaluates every level in one batch; the per-level reference is its oracle. Points
-    # include ones outside [0, 1] (wrapped vertices) and several chunks.
-    fused = encoding_with_random_tables(cfg, implementation="torch")
-    reference = encoding_with_random_tables(cfg, implementation="reference")
-    fused.config.chunk_size = reference.config.chunk_size = 37
-    torch.manual_seed(7)
-    x = (torch.rand(300, 3) * 1.4 - 0.2).requires_grad_(True)
-    grad_out = torch.randn(300, fused.out_dim)
-    results = []
-    for enc in (fused, reference):
-        out = enc(x)
-        results.append((out, *torch.autograd.grad(out, [x, enc.params], grad_out)))
-    for got, expected in zip(results[0], results[1]):
-        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
-    assert results[0][2].count_nonzero() > 0.5 * min(results[0][2].numel(), 300 * 8 * cfg["num_levels"] // 2)
 
 
 # ------------------------------------------------------------------------------------------------------------

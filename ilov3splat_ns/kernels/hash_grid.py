@@ -3,8 +3,8 @@
 The language field evaluates the encoding at each Gaussian's mean, contracted and normalised to [0, 1]^3
 (:func:`contract_to_unit_cube`). Three implementations share one parameter tensor:
 
-- the pure-PyTorch reference (always available, CPU or GPU),
-- Triton kernels (``hash_grid_triton.py``; CUDA, or CPU through Triton's interpreter for tests), and
+- the pure-PyTorch reference (always available, CPU or GPU; the CPU path),
+- Triton kernels (``hash_grid_triton.py``; the CUDA path, or CPU through Triton's interpreter for tests), and
 - ``tinycudann.Encoding`` (only when importable and the input is on CUDA).
 
 Both store one flat ``params`` tensor laid out exactly as tcnn's ``GridEncodingTemplated`` stores it, so a
@@ -79,14 +79,15 @@ class HashGridConfig(InstantiateConfig):
     interpolation: Literal["Linear"] = "Linear"
     """Interpolation between the 8 vertices of a cell (only tcnn's "Linear" is implemented)."""
     implementation: Literal["auto", "tcnn", "triton", "torch", "reference"] = "auto"
-    """auto: on CUDA tcnn if importable, else Triton, else torch; reference on CPU. torch: all levels batched;
-    triton: the Triton kernels (CPU tensors run them in Triton's interpreter: exact but slow, for tests)."""
+    """auto: on CUDA tcnn if importable, else Triton, else the torch reference; the reference on CPU. reference
+    (alias torch): always the torch reference; triton: the Triton kernels (CPU tensors run them in Triton's
+    interpreter: exact but slow, for tests)."""
     tcnn_dtype: Literal["auto", "float16", "float32"] = "auto"
     """Precision tcnn evaluates in; auto is tcnn's preferred one (float16 on most GPUs, see docs/hash_grid.md)."""
     init_scale: float = TCNN_INIT_SCALE
     """Parameters are initialised uniform in [-init_scale, init_scale]."""
     chunk_size: int = 1 << 16
-    """Points processed at once by the torch paths (bounds their temporary memory: ~L * 8 * 50 bytes a point)."""
+    """Points processed at once by the torch reference (bounds its temporary memory: ~8 * 50 bytes a point)."""
 
     def resolved_per_level_scale(self) -> float:
         """The growth factor between levels, as handed to tcnn."""
@@ -331,125 +332,6 @@ def hash_grid_reference(
     return _HashGridFunction.apply(x.float(), params, tuple(levels), features_per_level, chunk_size)
 
 
-# All levels at once: the same arithmetic as the reference with the level loop turned into a tensor dimension,
-# so a chunk costs ~40 kernel launches instead of ~40 per level. On CUDA the per-level loop is launch-bound (a
-# 24-level, 300k-point forward+backward took 0.2 s on an H200), so this path is the default there; on CPU the
-# per-level loop is faster. Tests hold the two equal (tests/test_hash_grid.py).
-
-_CORNER_DX = (0, 1, 0, 1, 0, 1, 0, 1)
-_CORNER_DY = (0, 0, 1, 1, 0, 0, 1, 1)
-_CORNER_DZ = (0, 0, 0, 0, 1, 1, 1, 1)
-
-
-class _LevelTensors:
-    """Per-level constants of :class:`GridLevel` as [L] tensors on one device (built once per device)."""
-
-    def __init__(self, levels: Sequence[GridLevel], device: torch.device) -> None:
-        self.scale64 = torch.tensor([lv.scale for lv in levels], dtype=torch.float64, device=device)
-        self.scale32 = self.scale64.float()
-        self.stride_y = torch.tensor([lv.resolution for lv in levels], dtype=torch.int64, device=device)
-        self.stride_z = self.stride_y * self.stride_y
-        self.table_size = torch.tensor([lv.table_size for lv in levels], dtype=torch.int64, device=device)
-        self.offset = torch.tensor([lv.offset for lv in levels], dtype=torch.int64, device=device)
-        self.dense = torch.tensor([lv.dense for lv in levels], dtype=torch.bool, device=device)
-        self.any_hashed = not all(lv.dense for lv in levels)
-        self.corner_index = [torch.tensor(c, device=device) for c in (_CORNER_DX, _CORNER_DY, _CORNER_DZ)]
-
-
-def _all_level_corners(x: Tensor, lt: _LevelTensors) -> Tuple[Tensor, Tensor, Tensor]:
-    """Rows (into the concatenated tables) and trilinear weights of the 8 corners of each point at every level.
-
-    Args:
-        x: [n, 3] float32 positions.
-        lt: the levels' constants.
-
-    Returns:
-        rows: [n, L, 8] int64 rows of the flat [sum T_l, F] table, corner c = 4 dz + 2 dy + dx.
-        weights: [n, L, 8] float32, ((w_x * w_y) * w_z) as in the reference.
-        axis_weights: [n, L, 3, 2] float32 per-axis (1 - t, t).
-    """
-    pos = (x.double()[:, None, :] * lt.scale64[None, :, None] + 0.5).float()  # [n, L, 3], fmaf as in the reference
-    vertex = torch.floor(pos)
-    frac = pos - vertex
-    lo = vertex.long() & _UINT32
-    corner = torch.stack([lo, (lo + 1) & _UINT32], dim=-1)  # [n, L, 3, 2]
-    cdx, cdy, cdz = lt.corner_index
-    ix, iy, iz = corner[:, :, 0][..., cdx], corner[:, :, 1][..., cdy], corner[:, :, 2][..., cdz]  # [n, L, 8]
-    rows = (ix + iy * lt.stride_y[None, :, None] + iz * lt.stride_z[None, :, None]) & _UINT32
-    if lt.any_hashed:
-        hashed = ix ^ _mul_uint32(iy, COHERENT_PRIMES[1]) ^ _mul_uint32(iz, COHERENT_PRIMES[2])
-        rows = torch.where(lt.dense[None, :, None], rows, hashed)
-    rows = rows % lt.table_size[None, :, None] + lt.offset[None, :, None]
-    axis_weights = torch.stack([1.0 - frac, frac], dim=-1)  # [n, L, 3, 2]
-    weights = (axis_weights[:, :, 0][..., cdx] * axis_weights[:, :, 1][..., cdy]) * axis_weights[:, :, 2][..., cdz]
-    return rows, weights, axis_weights
-
-
-class _FusedHashGridFunction(torch.autograd.Function):
-    """Forward and backward over all levels per chunk; backward recomputes the corners (no saved [n, L, 8])."""
-
-    @staticmethod
-    def forward(ctx, x, params, lt, features_per_level, chunk_size):  # type: ignore[override]
-        ctx.save_for_backward(x, params)
-        ctx.lt, ctx.features_per_level, ctx.chunk_size = lt, features_per_level, chunk_size
-        f, n_levels = features_per_level, lt.scale64.shape[0]
-        table = params.view(-1, f)
-        out = x.new_empty((x.shape[0], n_levels * f), dtype=params.dtype)
-        for start in range(0, x.shape[0], chunk_size):
-            xc = x[start : start + chunk_size]
-            n = xc.shape[0]
-            rows, weights, _ = _all_level_corners(xc, lt)
-            values = table.index_select(0, rows.reshape(-1)).view(n, n_levels, 8, f)
-            out[start : start + n] = (weights[..., None].to(params.dtype) * values).sum(dim=2).reshape(n, -1)
-        return out
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad_out):  # type: ignore[override]
-        x, params = ctx.saved_tensors
-        lt, f, chunk_size = ctx.lt, ctx.features_per_level, ctx.chunk_size
-        n_levels = lt.scale64.shape[0]
-        need_x, need_params = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        grad_x = torch.zeros_like(x) if need_x else None
-        grad_params = torch.zeros_like(params) if need_params else None
-        table = params.view(-1, f)
-        grad_out = grad_out.to(params.dtype)
-        for start in range(0, x.shape[0], chunk_size):
-            xc = x[start : start + chunk_size]
-            n = xc.shape[0]
-            rows, weights, axis_weights = _all_level_corners(xc, lt)
-            g = grad_out[start : start + n].view(n, n_levels, 1, f)
-            if need_params:
-                contrib = weights[..., None].to(params.dtype) * g  # [n, L, 8, F]
-                grad_params.view(-1, f).index_add_(0, rows.reshape(-1), contrib.reshape(-1, f))
-            if need_x:
-                values = table.index_select(0, rows.reshape(-1)).view(n, n_levels, 8, f)
-                dot = (values * g).sum(-1).view(n, n_levels, 2, 2, 2).to(x.dtype)  # [z][y][x]
-                grad = _trilinear_position_grad(dot, axis_weights) * lt.scale32[None, :, None]  # [n, L, 3]
-                grad_x[start : start + n] += grad.sum(dim=1)
-        return grad_x, grad_params, None, None, None
-
-
-_LEVEL_TENSOR_CACHE: Dict[Tuple[Tuple[GridLevel, ...], str], _LevelTensors] = {}
-
-
-def hash_grid_fused(
-    x: Tensor,
-    params: Tensor,
-    levels: Sequence[GridLevel],
-    features_per_level: int,
-    chunk_size: int = 1 << 16,
-) -> Tensor:
-    """:func:`hash_grid_reference` with all levels evaluated together (same arguments and result, up to float
-    summation order); the default on CUDA when neither tcnn nor Triton is usable. Memory per chunk is
-    O(chunk_size * L * 8 * F)."""
-    key = (tuple(levels), str(x.device))
-    lt = _LEVEL_TENSOR_CACHE.get(key)
-    if lt is None:
-        lt = _LEVEL_TENSOR_CACHE[key] = _LevelTensors(levels, x.device)
-    return _FusedHashGridFunction.apply(x.float(), params, lt, features_per_level, chunk_size)
-
-
 # --------------------------------------------------------------------------------------------------------------
 # tinycudann
 # --------------------------------------------------------------------------------------------------------------
@@ -457,7 +339,7 @@ def hash_grid_fused(
 _TCNN_MODULE: Any = None
 _TCNN_IMPORT_ERROR: Optional[str] = None
 _TRITON_RUNTIME_ERROR: str | None = None
-"""Set when the Triton kernels failed under implementation='auto' (that process then uses the torch path)."""
+"""Set when the Triton kernels failed under implementation='auto' (that process then uses the torch reference)."""
 
 
 def _import_tcnn() -> Any:
@@ -521,7 +403,7 @@ class HashGridEncoding(nn.Module):
         if config.implementation == "triton" and hash_grid_triton.triton_import_error() is not None:
             warnings.warn(
                 f"implementation='triton' but Triton does not import "
-                f"({hash_grid_triton.triton_import_error()}); using the pure-PyTorch paths (same parameters).",
+                f"({hash_grid_triton.triton_import_error()}); using the pure-PyTorch reference (same parameters).",
                 stacklevel=2,
             )
 
@@ -561,7 +443,7 @@ class HashGridEncoding(nn.Module):
         impl = self.config.implementation
         if impl == "triton":
             return hash_grid_triton.triton_available(x.device)
-        # auto on CUDA without tcnn: Triton, unless its first compile failed (then the batched torch path)
+        # auto on CUDA without tcnn: Triton, unless its first compile failed (then the torch reference)
         return impl == "auto" and x.is_cuda and _TRITON_RUNTIME_ERROR is None and hash_grid_triton.triton_available()
 
     def _triton_forward(self, x: Tensor) -> Tensor:
@@ -574,11 +456,11 @@ class HashGridEncoding(nn.Module):
         except hash_grid_triton.TRITON_ERRORS as error:  # a GPU/driver Triton cannot compile for
             _TRITON_RUNTIME_ERROR = f"{type(error).__name__}: {error}"
             warnings.warn(
-                f"the Triton hash-grid kernels failed ({_TRITON_RUNTIME_ERROR}); using the batched "
-                f"torch path from now on (pass implementation='triton' to see the error).",
+                f"the Triton hash-grid kernels failed ({_TRITON_RUNTIME_ERROR}); using the torch "
+                f"reference from now on (pass implementation='triton' to see the error).",
                 stacklevel=3,
             )
-            return hash_grid_fused(*args, self.config.chunk_size)
+            return hash_grid_reference(*args, self.config.chunk_size)
 
     def _tcnn_forward(self, x: Tensor) -> Tensor:
         if self._tcnn_encoding is None:
@@ -622,9 +504,5 @@ class HashGridEncoding(nn.Module):
         elif self._uses_triton(flat):
             out = self._triton_forward(flat)
         else:
-            # batching the levels pays on CUDA (launch-bound); on CPU the per-level loop is faster (cache-bound)
-            impl = self.config.implementation
-            batched = impl == "torch" or (impl in ("auto", "tcnn", "triton") and flat.is_cuda)
-            torch_impl = hash_grid_fused if batched else hash_grid_reference
-            out = torch_impl(flat, self.params, self.levels, self.features_per_level, self.config.chunk_size)
+            out = hash_grid_reference(flat, self.params, self.levels, self.features_per_level, self.config.chunk_size)
         return out.reshape(*lead, self.out_dim)

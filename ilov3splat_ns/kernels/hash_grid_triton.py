@@ -22,6 +22,7 @@ CUDA tensors run the compiled kernels; CPU tensors run the same kernels through 
 slow: meant for tests, ``tests/test_hash_grid_triton.py``).
 """
 
+import types
 from collections.abc import Sequence
 from typing import Any
 
@@ -66,6 +67,38 @@ def triton_available(device: torch.device | None = None) -> bool:
 
 if triton is not None:
 
+    def _level_cells(x_ptr, idx, mask, scale):
+        """Cell of each point at one level: its low vertex (uint32, wrapping outside [0, 1] like tcnn) and the
+        position inside the cell (t in [0, 1)) per axis, from ``p = fmaf(s, x, 0.5)`` rounded once."""
+        px = (tl.load(x_ptr + idx * 3, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
+        py = (tl.load(x_ptr + idx * 3 + 1, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
+        pz = (tl.load(x_ptr + idx * 3 + 2, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
+        vx, vy, vz = tl.floor(px), tl.floor(py), tl.floor(pz)
+        # (uint32)(int)floor(p)
+        lx = vx.to(tl.int32).to(tl.uint32, bitcast=True)
+        ly = vy.to(tl.int32).to(tl.uint32, bitcast=True)
+        lz = vz.to(tl.int32).to(tl.uint32, bitcast=True)
+        return lx, ly, lz, px - vx, py - vy, pz - vz
+
+    def _corner(lx, ly, lz, tx, ty, tz, res, size, dense, DX: tl.constexpr, DY: tl.constexpr, DZ: tl.constexpr):
+        """Table row (within the level) and per-axis weights of corner (DX, DY, DZ) of each point's cell: dense
+        ``i + j R + k R^2`` or tcnn's CoherentPrime hash (primes 1, 2654435761, 805459861) in uint32, ``mod T``."""
+        if DX == 1:
+            ix, wx = lx + 1, tx
+        else:
+            ix, wx = lx, 1.0 - tx
+        if DY == 1:
+            iy, wy = ly + 1, ty
+        else:
+            iy, wy = ly, 1.0 - ty
+        if DZ == 1:
+            iz, wz = lz + 1, tz
+        else:
+            iz, wz = lz, 1.0 - tz
+        hashed = ix ^ (iy * 2654435761) ^ (iz * 805459861)
+        row = tl.where(dense, ix + iy * res + iz * (res * res), hashed) % size
+        return row, wx, wy, wz
+
     def _hash_grid_fwd(
         x_ptr,  # [N, 3] float32
         params_ptr,  # [n_params] float32
@@ -84,41 +117,16 @@ if triton is not None:
         idx = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
         mask = idx < n_points
         feat = tl.arange(0, F)
-        scale = tl.load(scale_ptr + level)
         res = tl.load(res_ptr + level).to(tl.uint32, bitcast=True)
         size = tl.load(size_ptr + level).to(tl.uint32, bitcast=True)
         offset = tl.load(offset_ptr + level)
         dense = tl.load(dense_ptr + level) != 0
-        res2 = res * res
-        # fmaf(s, x, 0.5) with one rounding, as the reference computes it
-        px = (tl.load(x_ptr + idx * 3, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
-        py = (tl.load(x_ptr + idx * 3 + 1, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
-        pz = (tl.load(x_ptr + idx * 3 + 2, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
-        vx, vy, vz = tl.floor(px), tl.floor(py), tl.floor(pz)
-        tx, ty, tz = px - vx, py - vy, pz - vz
-        # (uint32)(int)floor(p): outside [0, 1] the vertices wrap
-        lx = vx.to(tl.int32).to(tl.uint32, bitcast=True)
-        ly = vy.to(tl.int32).to(tl.uint32, bitcast=True)
-        lz = vz.to(tl.int32).to(tl.uint32, bitcast=True)
+        lx, ly, lz, tx, ty, tz = _level_cells(x_ptr, idx, mask, tl.load(scale_ptr + level))
         acc = tl.full([BLOCK, F], 0.0, tl.float32)
         for dz in tl.static_range(2):
             for dy in tl.static_range(2):
                 for dx in tl.static_range(2):
-                    if dx == 1:
-                        ix, wx = lx + 1, tx
-                    else:
-                        ix, wx = lx, 1.0 - tx
-                    if dy == 1:
-                        iy, wy = ly + 1, ty
-                    else:
-                        iy, wy = ly, 1.0 - ty
-                    if dz == 1:
-                        iz, wz = lz + 1, tz
-                    else:
-                        iz, wz = lz, 1.0 - tz
-                    # tcnn's CoherentPrime hash (primes 1, 2654435761, 805459861), uint32 arithmetic
-                    hashed = ix ^ (iy * 2654435761) ^ (iz * 805459861)
-                    row = tl.where(dense, ix + iy * res + iz * res2, hashed) % size
+                    row, wx, wy, wz = _corner(lx, ly, lz, tx, ty, tz, res, size, dense, dx, dy, dz)
                     base = (row.to(tl.int64) + offset) * F
                     values = tl.load(params_ptr + base[:, None] + feat[None, :], mask=mask[:, None], other=0.0)
                     acc += ((wx * wy) * wz)[:, None] * values
@@ -151,16 +159,8 @@ if triton is not None:
         size = tl.load(size_ptr + level).to(tl.uint32, bitcast=True)
         offset = tl.load(offset_ptr + level)
         dense = tl.load(dense_ptr + level) != 0
-        res2 = res * res
-        # the forward's positions, rows and weights, recomputed instead of saved
-        px = (tl.load(x_ptr + idx * 3, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
-        py = (tl.load(x_ptr + idx * 3 + 1, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
-        pz = (tl.load(x_ptr + idx * 3 + 2, mask=mask, other=0.0).to(tl.float64) * scale + 0.5).to(tl.float32)
-        vx, vy, vz = tl.floor(px), tl.floor(py), tl.floor(pz)
-        tx, ty, tz = px - vx, py - vy, pz - vz
-        lx = vx.to(tl.int32).to(tl.uint32, bitcast=True)
-        ly = vy.to(tl.int32).to(tl.uint32, bitcast=True)
-        lz = vz.to(tl.int32).to(tl.uint32, bitcast=True)
+        # the forward's cells, rows and weights, recomputed instead of saved
+        lx, ly, lz, tx, ty, tz = _level_cells(x_ptr, idx, mask, scale)
         g = tl.load(grad_out_ptr + idx[:, None] * out_stride + level * F + feat[None, :], mask=mask[:, None], other=0.0)
         gtx = tl.full([BLOCK], 0.0, tl.float32)
         gty = tl.full([BLOCK], 0.0, tl.float32)
@@ -168,20 +168,7 @@ if triton is not None:
         for dz in tl.static_range(2):
             for dy in tl.static_range(2):
                 for dx in tl.static_range(2):
-                    if dx == 1:
-                        ix, wx = lx + 1, tx
-                    else:
-                        ix, wx = lx, 1.0 - tx
-                    if dy == 1:
-                        iy, wy = ly + 1, ty
-                    else:
-                        iy, wy = ly, 1.0 - ty
-                    if dz == 1:
-                        iz, wz = lz + 1, tz
-                    else:
-                        iz, wz = lz, 1.0 - tz
-                    hashed = ix ^ (iy * 2654435761) ^ (iz * 805459861)
-                    row = tl.where(dense, ix + iy * res + iz * res2, hashed) % size
+                    row, wx, wy, wz = _corner(lx, ly, lz, tx, ty, tz, res, size, dense, dx, dy, dz)
                     offs = (row.to(tl.int64) + offset) * F
                     offs = offs[:, None] + feat[None, :]
                     if NEED_PARAMS:
@@ -217,18 +204,28 @@ def _kernels(interpret: bool) -> tuple[Any, Any]:
     """(forward, backward) kernels: compiled (``triton.jit``) or run by Triton's interpreter (CPU tensors).
 
     Built on first use and explicitly, so CPU tests get the interpreter and CUDA calls the compiler in one
-    process, whatever TRITON_INTERPRET says at import time.
+    process, whatever TRITON_INTERPRET says at import time. The kernels call the device functions
+    ``_level_cells`` and ``_corner`` by name: each mode's kernels are bound to that mode's versions of them
+    (``triton.jit`` functions, or interpreted ones), in a namespace of their own.
     """
     if triton is None:
         raise RuntimeError(f"Triton is not importable ({_TRITON_IMPORT_ERROR}).")
     if interpret not in _KERNELS:
         if interpret:
-            from triton.runtime.interpreter import InterpretedFunction
-
-            _KERNELS[interpret] = (InterpretedFunction(_hash_grid_fwd), InterpretedFunction(_hash_grid_bwd))
+            from triton.runtime.interpreter import InterpretedFunction as wrap
         else:
-            _KERNELS[interpret] = (triton.jit(_hash_grid_fwd), triton.jit(_hash_grid_bwd))
+            wrap = triton.jit
+        scope = dict(globals())
+        scope.update(_level_cells=wrap(_bound(_level_cells, scope)), _corner=wrap(_bound(_corner, scope)))
+        _KERNELS[interpret] = (wrap(_bound(_hash_grid_fwd, scope)), wrap(_bound(_hash_grid_bwd, scope)))
     return _KERNELS[interpret]
+
+
+def _bound(fn: Any, scope: dict[str, Any]) -> Any:
+    """``fn`` (same code and source) resolving its global names in ``scope``."""
+    bound = types.FunctionType(fn.__code__, scope, fn.__name__, fn.__defaults__, fn.__closure__)
+    bound.__qualname__, bound.__doc__ = fn.__qualname__, fn.__doc__
+    return bound
 
 
 class TritonLevels:
