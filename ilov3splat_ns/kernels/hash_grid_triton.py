@@ -67,6 +67,17 @@ def triton_available(device: torch.device | None = None) -> bool:
 
 if triton is not None:
 
+    def _program_level(scale_ptr, res_ptr, size_ptr, offset_ptr, dense_ptr, n_points, BLOCK: tl.constexpr):
+        """This program's level and points (grid ``[ceil(N / BLOCK), L]``): the point indices [BLOCK] and their
+        in-range mask, the level's grid scale s (float64), resolution R and table size T (uint32), first row
+        (int64) and dense flag."""
+        level = tl.program_id(1)
+        idx = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
+        res = tl.load(res_ptr + level).to(tl.uint32, bitcast=True)
+        size = tl.load(size_ptr + level).to(tl.uint32, bitcast=True)
+        offset, dense = tl.load(offset_ptr + level), tl.load(dense_ptr + level) != 0
+        return level, idx, idx < n_points, tl.load(scale_ptr + level), res, size, offset, dense
+
     def _level_cells(x_ptr, idx, mask, scale):
         """Cell of each point at one level: its low vertex (uint32, wrapping outside [0, 1] like tcnn) and the
         position inside the cell (t in [0, 1)) per axis, from ``p = fmaf(s, x, 0.5)`` rounded once."""
@@ -80,9 +91,11 @@ if triton is not None:
         lz = vz.to(tl.int32).to(tl.uint32, bitcast=True)
         return lx, ly, lz, px - vx, py - vy, pz - vz
 
-    def _corner(lx, ly, lz, tx, ty, tz, res, size, dense, DX: tl.constexpr, DY: tl.constexpr, DZ: tl.constexpr):
-        """Table row (within the level) and per-axis weights of corner (DX, DY, DZ) of each point's cell: dense
-        ``i + j R + k R^2`` or tcnn's CoherentPrime hash (primes 1, 2654435761, 805459861) in uint32, ``mod T``."""
+    def _corner(lx, ly, lz, tx, ty, tz, res, size, offset, dense, F: tl.constexpr, DX: tl.constexpr,
+                DY: tl.constexpr, DZ: tl.constexpr):  # fmt: skip
+        """Offset [BLOCK] into ``params`` of the first feature of corner (DX, DY, DZ) of each point's cell, and its
+        per-axis weights [BLOCK]: row dense ``i + j R + k R^2`` or tcnn's CoherentPrime hash (primes 1, 2654435761,
+        805459861) in uint32, ``mod T``, after the level's ``offset``."""
         if DX == 1:
             ix, wx = lx + 1, tx
         else:
@@ -97,7 +110,7 @@ if triton is not None:
             iz, wz = lz, 1.0 - tz
         hashed = ix ^ (iy * 2654435761) ^ (iz * 805459861)
         row = tl.where(dense, ix + iy * res + iz * (res * res), hashed) % size
-        return row, wx, wy, wz
+        return (row.to(tl.int64) + offset) * F, wx, wy, wz
 
     def _hash_grid_fwd(
         x_ptr,  # [N, 3] float32
@@ -113,21 +126,16 @@ if triton is not None:
         F: tl.constexpr,
         BLOCK: tl.constexpr,
     ):
-        level = tl.program_id(1)
-        idx = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
-        mask = idx < n_points
+        level, idx, mask, scale, res, size, offset, dense = _program_level(
+            scale_ptr, res_ptr, size_ptr, offset_ptr, dense_ptr, n_points, BLOCK
+        )
         feat = tl.arange(0, F)
-        res = tl.load(res_ptr + level).to(tl.uint32, bitcast=True)
-        size = tl.load(size_ptr + level).to(tl.uint32, bitcast=True)
-        offset = tl.load(offset_ptr + level)
-        dense = tl.load(dense_ptr + level) != 0
-        lx, ly, lz, tx, ty, tz = _level_cells(x_ptr, idx, mask, tl.load(scale_ptr + level))
+        lx, ly, lz, tx, ty, tz = _level_cells(x_ptr, idx, mask, scale)
         acc = tl.full([BLOCK, F], 0.0, tl.float32)
         for dz in tl.static_range(2):
             for dy in tl.static_range(2):
                 for dx in tl.static_range(2):
-                    row, wx, wy, wz = _corner(lx, ly, lz, tx, ty, tz, res, size, dense, dx, dy, dz)
-                    base = (row.to(tl.int64) + offset) * F
+                    base, wx, wy, wz = _corner(lx, ly, lz, tx, ty, tz, res, size, offset, dense, F, dx, dy, dz)
                     values = tl.load(params_ptr + base[:, None] + feat[None, :], mask=mask[:, None], other=0.0)
                     acc += ((wx * wy) * wz)[:, None] * values
         tl.store(out_ptr + idx[:, None] * out_stride + level * F + feat[None, :], acc, mask=mask[:, None])
@@ -150,27 +158,21 @@ if triton is not None:
         NEED_PARAMS: tl.constexpr,
         NEED_X: tl.constexpr,
     ):
-        level = tl.program_id(1)
-        idx = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
-        mask = idx < n_points
+        level, idx, mask, scale, res, size, offset, dense = _program_level(
+            scale_ptr, res_ptr, size_ptr, offset_ptr, dense_ptr, n_points, BLOCK
+        )
         feat = tl.arange(0, F)
-        scale = tl.load(scale_ptr + level)
-        res = tl.load(res_ptr + level).to(tl.uint32, bitcast=True)
-        size = tl.load(size_ptr + level).to(tl.uint32, bitcast=True)
-        offset = tl.load(offset_ptr + level)
-        dense = tl.load(dense_ptr + level) != 0
+        g = tl.load(grad_out_ptr + idx[:, None] * out_stride + level * F + feat[None, :], mask=mask[:, None], other=0.0)
         # the forward's cells, rows and weights, recomputed instead of saved
         lx, ly, lz, tx, ty, tz = _level_cells(x_ptr, idx, mask, scale)
-        g = tl.load(grad_out_ptr + idx[:, None] * out_stride + level * F + feat[None, :], mask=mask[:, None], other=0.0)
         gtx = tl.full([BLOCK], 0.0, tl.float32)
         gty = tl.full([BLOCK], 0.0, tl.float32)
         gtz = tl.full([BLOCK], 0.0, tl.float32)
         for dz in tl.static_range(2):
             for dy in tl.static_range(2):
                 for dx in tl.static_range(2):
-                    row, wx, wy, wz = _corner(lx, ly, lz, tx, ty, tz, res, size, dense, dx, dy, dz)
-                    offs = (row.to(tl.int64) + offset) * F
-                    offs = offs[:, None] + feat[None, :]
+                    base, wx, wy, wz = _corner(lx, ly, lz, tx, ty, tz, res, size, offset, dense, F, dx, dy, dz)
+                    offs = base[:, None] + feat[None, :]
                     if NEED_PARAMS:
                         contrib = ((wx * wy) * wz)[:, None] * g
                         tl.atomic_add(grad_params_ptr + offs, contrib, mask=mask[:, None], sem="relaxed")
@@ -205,8 +207,8 @@ def _kernels(interpret: bool) -> tuple[Any, Any]:
 
     Built on first use and explicitly, so CPU tests get the interpreter and CUDA calls the compiler in one
     process, whatever TRITON_INTERPRET says at import time. The kernels call the device functions
-    ``_level_cells`` and ``_corner`` by name: each mode's kernels are bound to that mode's versions of them
-    (``triton.jit`` functions, or interpreted ones), in a namespace of their own.
+    ``_program_level``, ``_level_cells`` and ``_corner`` by name: each mode's kernels are bound to that mode's
+    versions of them (``triton.jit`` functions, or interpreted ones), in a namespace of their own.
     """
     if triton is None:
         raise RuntimeError(f"Triton is not importable ({_TRITON_IMPORT_ERROR}).")
@@ -216,7 +218,8 @@ def _kernels(interpret: bool) -> tuple[Any, Any]:
         else:
             wrap = triton.jit
         scope = dict(globals())
-        scope.update(_level_cells=wrap(_bound(_level_cells, scope)), _corner=wrap(_bound(_corner, scope)))
+        for helper in (_program_level, _level_cells, _corner):
+            scope[helper.__name__] = wrap(_bound(helper, scope))
         _KERNELS[interpret] = (wrap(_bound(_hash_grid_fwd, scope)), wrap(_bound(_hash_grid_bwd, scope)))
     return _KERNELS[interpret]
 
