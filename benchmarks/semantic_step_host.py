@@ -2,7 +2,7 @@
 
 One view of the size `benchmarks/random_cache.py` writes for lego-400 (400x400 masks with 40 masks, 512-d CLIP, a
 10-scale 24x24 pyramid, DINO at 1/8), 4096 pixels per step, a random rendered feature map [H, W, 32]. Compares the
-per-step numpy reads of the memory-mapped cache (`targets_on_device` off) with the device path (the view read once
+per-step host reads of the memory-mapped cache (`targets_on_device` off) with the device path (the view read once
 into host memory, uploaded per step, sampled there), and the device path through torch.compile (the model's
 `semantic_compile`: sampling, decoders and losses as one compiled graph; modes "default" and "reduce-overhead"
 on CUDA). On CUDA also counts the host-GPU syncs of one step (torch.cuda.set_sync_debug_mode) and reports host
@@ -80,7 +80,7 @@ def main() -> None:
         cache = ViewTensorCache(1 << 30, pin_memory=cuda)
         print(f"torch {torch.__version__}, device {torch.cuda.get_device_name(device) if cuda else 'cpu'}, threads "
               f"{torch.get_num_threads()}, view {args.size}x{args.size}, {args.pixels} pixels")  # fmt: skip
-        variants = [("numpy reads per step", None, None), ("device sampling", cache, None)]
+        variants = [("memory-mapped reads per step", None, None), ("device sampling", cache, None)]
         variants += [(f"device sampling, compiled {mode}", cache, mode) for mode in modes]
         for name, tensor_cache, mode in variants:
             functions = (CompiledFunction(_semantic_terms, mode), CompiledFunction(_sampled_semantic_terms, mode))

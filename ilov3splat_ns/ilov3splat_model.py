@@ -18,8 +18,8 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from ilov3splat_ns.data.backdrop import BACKDROP_METADATA_KEY, Backdrop
-from ilov3splat_ns.data.targets import pixel_centers_uv
-from ilov3splat_ns.data.view_tensors import same_device, sample_view_tensors
+from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
+from ilov3splat_ns.data.view_tensors import same_device
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights, weighted_losses
@@ -176,8 +176,8 @@ def _semantic_terms(heads, weights, pixel_features, scale, clip_target, clip_val
 
 def _sampled_semantic_terms(heads, weights, pixel_features, rows, cols, H, W, scale, view, mask_weight, num_masks,
                             with_instance, with_dino):  # fmt: skip
-    """`_semantic_terms` with the targets sampled from the view's tensors on the device (`sample_view_tensors`)."""
-    targets = sample_view_tensors(view, pixel_centers_uv(rows, cols, H, W), scale, mask_weight)
+    """`_semantic_terms` with the targets sampled from the view's tensors on the device (`sample_view_targets`)."""
+    targets = sample_view_targets(view, pixel_centers_uv(rows, cols, H, W), scale, mask_weight)
     return heads.loss_terms(
         pixel_features, targets.clip_target, targets.clip_valid, targets.mask_ids,
         targets.dino_target if with_dino else None, scale, weights, num_masks, with_instance,

@@ -2,10 +2,11 @@
 
 Splatfacto's `FullImageDatamanager` with one extra batch entry, `batch["semantics"]`: a `ViewSemantics` of the
 batch image, matched by image file-name stem to the scene's semantic cache (SCENE/ilov3splat_cache/, or
-LangSplat's SCENE/language_features/). It is built per batch; its targets are sampled on the training device from the
-view read once into a bounded host-memory cache (`ilov3splat_ns.data.view_tensors`), or, with
-`targets_on_device` off, from the memory-mapped files at every step. Views without a cache (when `require_semantics` is off) get no "semantics" entry and
-train RGB only.
+LangSplat's SCENE/language_features/). It is built per batch; its targets are sampled by
+`ilov3splat_ns.data.targets.sample_view_targets` on the training device from the view read once into a bounded
+host-memory cache (`ilov3splat_ns.data.view_tensors`), or, with `targets_on_device` off, from the memory-mapped
+files at every step. Views without a cache (when `require_semantics` is off) get no "semantics" entry and train
+RGB only.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from ilov3splat_ns.data.targets import (
     pixel_centers_uv,
     sample_view_targets,
 )
-from ilov3splat_ns.data.view_tensors import ViewTensorCache, ViewTensors, same_device, sample_view_tensors
+from ilov3splat_ns.data.view_tensors import ViewTensorCache, ViewTensors, check_mask_ids, same_device
 from ilov3splat_ns.formats.cache import (
     DEFAULT_CACHE_DIR_NAME,
     SEMANTICS_METADATA_KEY,
@@ -78,7 +79,7 @@ class ViewSemantics:
         device: where returned tensors live.
         mask_weight: w of the hybrid CLIP target (see `ilov3splat_ns.data.targets`).
         tensor_cache: where the view's tensors are kept in host memory; given, `sample` runs on `device` from them
-            (`ilov3splat_ns.data.view_tensors`), else from numpy reads of the memory-mapped files.
+            (`ilov3splat_ns.data.view_tensors`), else on the host from lazy reads of the memory-mapped files.
     """
 
     def __init__(
@@ -109,17 +110,12 @@ class ViewSemantics:
     @cached_property
     def mask_ids(self) -> Tensor:
         """[H, W] int64 local mask id per image pixel, -1 = no mask (nearest cache cell of each pixel centre)."""
-        # the nearest-cell rule of sample_view_targets, at every pixel centre
-        rows = nearest_indices((np.arange(self.image_height) + 0.5) / self.image_height, self.view.height)
-        cols = nearest_indices((np.arange(self.image_width) + 0.5) / self.image_width, self.view.width)
-        ids = np.asarray(self.view.masks[rows][:, cols]).astype(np.int64)
-        if ids.size and (ids.max() >= self.num_masks or ids.min() < -1):
-            bad = int(ids.max()) if ids.max() >= self.num_masks else int(ids.min())
-            raise CacheError(
-                f"{self.view.location}: mask id {bad} of view '{self.stem}' outside "
-                f"-1..{self.num_masks - 1} (corrupt cache); rebuild with {self.view.rebuild_command}"
-            )
-        return torch.from_numpy(ids).to(self.device)
+        # the nearest-cell rule of sample_view_targets at every pixel centre (`pixel_centers_uv`'s float32 values)
+        rows = nearest_indices((torch.arange(self.image_height) + 0.5) / self.image_height, self.view.height)
+        cols = nearest_indices((torch.arange(self.image_width) + 0.5) / self.image_width, self.view.width)
+        ids = torch.from_numpy(np.asarray(self.view.masks)[rows.numpy()][:, cols.numpy()].astype(np.int64))
+        check_mask_ids(self.view, ids)
+        return ids.to(self.device)
 
     @cached_property
     def mask_embeddings(self) -> Tensor:
@@ -139,8 +135,8 @@ class ViewSemantics:
     def sample(self, pixel_uv: Tensor, scale: Optional[Tensor] = None) -> SampledTargets:
         """Hybrid CLIP target, validity, mask ids and DINO target at pixel_uv [P, 2] and tile scale [P] (or None)."""
         if self.tensor_cache is not None and same_device(pixel_uv.device, self.device):
-            return sample_view_tensors(self.tensors, pixel_uv, scale, self.mask_weight)
-        return sample_view_targets(self.view, pixel_uv, scale, self.mask_weight, self.mask_embeddings)
+            return sample_view_targets(self.tensors, pixel_uv, scale, self.mask_weight)
+        return sample_view_targets(self.view, pixel_uv, scale, self.mask_weight)
 
     def __repr__(self) -> str:
         return (
@@ -164,7 +160,7 @@ class Ilov3SplatDataManagerConfig(FullImageDatamanagerConfig):
     """w of the hybrid CLIP target normalize(w·mask + (1−w)·tile); 1 = mask embeddings only."""
     targets_on_device: bool = True
     """Sample each step's semantic targets on the training device, from views read once into (pinned) host memory;
-    off: numpy reads of the memory-mapped cache at every step (host work and a GPU sync per step)."""
+    off: lazy reads of the memory-mapped cache on the host at every step (host work and a GPU sync per step)."""
     host_cache_mb: float = 4096.0
     """Host memory for the views that targets_on_device reads (least recently used dropped beyond it)."""
 
