@@ -77,7 +77,7 @@ if [ -n "${SPEED:-}" ]; then
             tests/test_clustering.py tests/test_optimizers.py -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
     step)
         if [ "${STEP_HOST:-1}" != 0 ]; then
-            echo "== semantic part of a joint step: numpy reads, device sampling, compiled"
+            echo "== semantic part of a joint step: memory-mapped reads, device sampling, compiled"
             timeout ${STEP_TIMEOUT:-150} python benchmarks/semantic_step_host.py --device cuda > "$OUT/step.log" 2>&1
             tail -4 "$OUT/step.log"
         fi
