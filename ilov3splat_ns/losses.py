@@ -13,11 +13,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ilov3splat_ns.errors import InternalError
+from ilov3splat_ns.errors import Ilov3SplatError, InternalError
 
 
 class LossInputError(InternalError):
     """A semantic loss received tensors of the wrong shape or dtype."""
+
+
+class SemanticScheduleError(Ilov3SplatError):
+    """A semantic start step or ramp that the run's flags set and that cannot work."""
 
 
 def _check_pixels(name: str, tensor: Tensor, num_pixels: int, ndim: int) -> None:
@@ -193,9 +197,9 @@ def check_semantic_schedule(
     start_flag: str = "--pipeline.model.semantic-start-step",
 ) -> None:
     """A training run of `max_num_iterations` steps must reach the semantic losses' start step: otherwise the heads
-    are never trained and every selection scores an mIoU of 0. Raises LossInputError naming both flags."""
+    are never trained and every selection scores an mIoU of 0. Raises SemanticScheduleError naming both flags."""
     if max_num_iterations < 1 or not 0 <= semantic_start_step < max_num_iterations:
-        raise LossInputError(f"{start_flag} {semantic_start_step} / {iterations_flag} {max_num_iterations}: need 0 <= "
+        raise SemanticScheduleError(f"{start_flag} {semantic_start_step} / {iterations_flag} {max_num_iterations}: need 0 <= "
                              f"start < iterations (semantic training starts at the start step; a run that ends "
                              f"before it has untrained semantic heads)")  # fmt: skip
 
@@ -215,10 +219,10 @@ class SemanticLossSchedule:
     """Steps of linear ramp-in from start_step; 0 = full weight at once."""
 
     def __post_init__(self) -> None:
-        if self.start_step < 0 or self.ramp_steps < 0:
-            raise LossInputError(
-                f"SemanticLossSchedule needs start_step >= 0 and ramp_steps >= 0, "
-                f"got start_step={self.start_step}, ramp_steps={self.ramp_steps}."
+        if self.start_step < 0 or self.ramp_steps < 0:  # both come from flags (--pipeline.model.*)
+            raise SemanticScheduleError(
+                f"semantic loss schedule: start step {self.start_step} and ramp {self.ramp_steps} must be >= 0 "
+                f"(--pipeline.model.semantic-start-step, --pipeline.model.instance-ramp-steps)"
             )
 
     def active(self, step: int) -> bool:

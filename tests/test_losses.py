@@ -8,6 +8,7 @@ import torch
 from ilov3splat_ns.losses import (
     LossInputError,
     SemanticLossSchedule,
+    SemanticScheduleError,
     dino_loss,
     instance_contrastive_loss,
     language_huber_loss,
@@ -288,5 +289,5 @@ def test_schedule_ramp():
 def test_schedule_no_ramp_and_validation():
     schedule = SemanticLossSchedule(start_step=5, ramp_steps=0)
     assert [schedule.factor(s) for s in (0, 4, 5, 6)] == [0.0, 0.0, 1.0, 1.0]
-    with pytest.raises(LossInputError, match="ramp_steps"):
+    with pytest.raises(SemanticScheduleError, match="must be >= 0"):
         SemanticLossSchedule(start_step=0, ramp_steps=-1)
