@@ -44,12 +44,16 @@ lego_compare() {  # lego_compare TAG ITERATIONS COMMON_ARGS: splatfacto, the joi
     # and the compiled losses ("before": stride 1, compile off) and the joint model's defaults, in one run each
     local tag=$1 iters=$2 common=$3 joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0"
     local before="$joint --pipeline.model.semantic-render-stride 1 --pipeline.model.semantic-compile off"
+    # (LEGO_METHODS / FULL_METHODS may add ilov3splat:graphs, the semantic losses as CUDA graphs, and
+    # ilov3splat:allvis, the language field at every Gaussian: no visible-set sync)
     local methods=${4:-"splatfacto ilov3splat:before ilov3splat:joint"}
     mkdir -p /tmp/speed
     [ -f /tmp/speed/random_cache.log ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
     timeout "${5:-${JOINT_TIMEOUT:-420}}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$iters" \
         --methods $methods --output-dir /tmp/bench_$tag \
         --extra-args splatfacto="$common" ilov3splat:before="$common $before" ilov3splat:joint="$common $joint" \
+        ilov3splat:graphs="$common $joint --pipeline.model.semantic-compile reduce-overhead" \
+        ilov3splat:allvis="$common $joint --pipeline.model.visible-only-language False" \
         --out /tmp/speed/$tag/lego.json > "$OUT/$tag.log" 2>&1; tail -6 "$OUT/$tag.log"
     cp /tmp/speed/$tag/lego.json "$OUT/$tag.json" 2>/dev/null
     # the per-method train logs' tails (compile warnings, errors) go into the same log: at most 8 files come back
@@ -68,13 +72,16 @@ if [ -n "${SPEED:-}" ]; then
     #   cluster  clustering and query at CLUSTER_SIZES
     #   profile  host ms per Python function of a training run (cProfile), splatfacto and the joint model,
     #            PROFILE_ITERS (default 1000), PROFILE_ARGS extra ns-train flags for both
+    #   trace    torch.profiler over TRACE_STEPS (20) iterations of splatfacto and the joint model on lego at full
+    #            resolution (benchmarks/train_step_trace.py): host ms per op, GPU busy/idle, syncs, one step's peak
+    #            memory and the memory per optimiser group; TRACE_ARGS extra ns-train flags for both
     python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
     for part in ${SPEED_PARTS:-tests step lego full cluster}; do case $part in
     tests)
         echo "== CUDA tests: lattice render, compiled losses, visible-only field, device-side targets"
         timeout ${TESTS_TIMEOUT:-180} python -m pytest -q -m gpu tests/test_lattice_render.py \
             tests/test_semantic_compile.py tests/test_visible_language.py tests/test_view_tensors.py \
-            tests/test_clustering.py tests/test_optimizers.py -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
+            tests/test_clustering.py tests/test_optimizers.py tests/test_losses_sync_free.py -p no:cacheprovider > "$OUT/pytest_gpu_speed.log" 2>&1; tail -3 "$OUT/pytest_gpu_speed.log" ;;
     step)
         if [ "${STEP_HOST:-1}" != 0 ]; then
             echo "== semantic part of a joint step: numpy reads, device sampling, compiled"
@@ -106,6 +113,18 @@ if [ -n "${SPEED:-}" ]; then
             --out /tmp/speed/profile/profile.json > "$OUT/profile.log" 2>&1; tail -3 "$OUT/profile.log"
         cp /tmp/speed/profile/profile_*.txt "$OUT/" 2>/dev/null
         for f in /tmp/speed/profile/train_*.log; do echo "--- $f" >> "$OUT/profile.log"; tail -8 "$f" >> "$OUT/profile.log"; done ;;
+    trace)
+        echo "== torch.profiler over ${TRACE_STEPS:-20} iterations at full resolution (TRACE_ARGS), splatfacto vs the joint model"
+        mkdir -p /tmp/speed
+        [ -f /tmp/speed/random_cache.log ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
+        joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0"
+        for m in ${TRACE_METHODS:-splatfacto ilov3splat}; do
+            extra="--pipeline.model.num-downscales 0 ${TRACE_ARGS:-}"; [ "$m" = ilov3splat ] && extra="$extra $joint"
+            timeout ${TRACE_TIMEOUT:-150} python benchmarks/train_step_trace.py --method $m --data $lego \
+                --steps ${TRACE_STEPS:-20} --out "$OUT/trace_$m.txt" -- $extra > /tmp/speed/trace_$m.log 2>&1 \
+                || { echo "trace $m: stopped or failed (rc $?)"; tail -20 /tmp/speed/trace_$m.log >> "$OUT/trace_$m.txt"; }
+            grep -E "^wall|^GPU over|^memory|^CUDA runtime" "$OUT/trace_$m.txt"
+        done ;;
     *) echo "unknown SPEED_PARTS entry: $part" ;;
     esac; done
     exit 0

@@ -102,3 +102,37 @@ def test_instance_loss_equals_the_unique_reference(reduction, case):
         torch.testing.assert_close(new_grad[0], old_grad[0], rtol=1e-12, atol=1e-12)
     if case in ("many masks", "absent and non-contiguous ids"):
         assert new[2].item() > 0  # the hinge is exercised
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("mode", [None, "default", "reduce-overhead"])
+def test_the_semantic_part_of_a_step_never_waits_for_the_gpu(mode):
+    """Pixel sampling, target sampling on the device, decoders, losses and their backward, eager, compiled and as
+    CUDA graphs: no host-device sync once warm (torch.cuda.set_sync_debug_mode raises on any it sees)."""
+    from test_semantic_compile import _view_semantics, make_model
+
+    from ilov3splat_ns.ilov3splat_model import _sampled_semantic_terms, _semantic_terms
+    from ilov3splat_ns.kernels.compiled import CompiledFunction
+    from ilov3splat_ns.kernels.lattice import random_lattice
+
+    model = make_model("cuda", clip_dim=24)
+    model._semantic_functions = (
+        CompiledFunction(_semantic_terms, mode),
+        CompiledFunction(_sampled_semantic_terms, mode),
+    )
+    semantics = _view_semantics("cuda")
+    lattice = random_lattice(33, 43, 2)
+    features = torch.randn(lattice.lattice_height, lattice.lattice_width, model.semantic_heads.feature_dim,
+                           device="cuda", requires_grad=True)  # fmt: skip
+    for warm in (True, True, False):  # compiled / recorded in the first steps
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode(0 if warm else "error")
+        try:
+            losses = model._semantic_losses(features, semantics, lattice)
+            sum(losses.values()).backward()
+        finally:
+            torch.cuda.set_sync_debug_mode(0)
+    assert set(losses) == {"language_loss", "instance_loss", "dino_loss"}
+    assert all(f.compiled == (mode is not None) for f in model._semantic_functions)
+    assert torch.isfinite(features.grad).all() and features.grad.abs().sum() > 0

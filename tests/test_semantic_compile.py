@@ -132,3 +132,47 @@ def test_a_failing_compiler_falls_back_to_eager_with_one_warning():
     assert sum("the test function" in str(w.message) for w in caught) == 1
     with pytest.raises(ValueError):
         CompiledFunction(fn, "fastest")
+
+
+def test_cuda_graph_mode_returns_clones_that_carry_gradients():
+    """With "reduce-overhead" (CUDA graphs, whose outputs the next replay overwrites) the outputs are copies: an
+    output that is an input of the graph comes back as a new tensor, equal in value, with the gradient unchanged."""
+
+    def fn(x, y):
+        return x, (x * y).sum(), None
+
+    compiled = CompiledFunction(fn, "reduce-overhead", backend="aot_eager")
+    x = torch.arange(4.0, requires_grad=True)
+    y = torch.full((4,), 3.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # aot_eager ignores the mode (a warning): only the wrapper is tested here
+        same, total, none = compiled(x, y)
+    assert compiled.compiled and none is None
+    assert same.data_ptr() != x.data_ptr()
+    torch.testing.assert_close(same, x.detach())
+    (same.sum() + total).backward()
+    torch.testing.assert_close(x.grad, torch.full((4,), 4.0))  # 1 from the clone, 3 from the product
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_graph_semantic_losses_equal_eager_and_outlive_the_next_step():
+    """The semantic losses replayed as CUDA graphs (Inductor, "reduce-overhead") equal eager at every step, and the
+    losses kept from one step (as nerfstudio keeps them for logging) still hold their values after the next."""
+    semantics = _view_semantics("cuda")
+    eager = make_model("cuda", clip_dim=24)
+    graphed = make_model("cuda", clip_dim=24)
+    graphed._semantic_functions = (
+        CountingFunction(_semantic_terms, "reduce-overhead"),
+        CountingFunction(_sampled_semantic_terms, "reduce-overhead"),
+    )
+    kept = []
+    for steps in (1, 2, 3, 4):  # recorded in the first steps, replayed after
+        expected = step(eager, semantics, steps)
+        got = step(graphed, semantics, steps)
+        _assert_same(got, expected, 1e-4, 1e-5)
+        kept.append((got[0], {k: v.clone() for k, v in got[0].items()}))
+    assert all(f.compiled for f in graphed._semantic_functions)
+    for losses, values in kept:
+        for name, value in values.items():
+            assert torch.equal(losses[name], value), name

@@ -28,6 +28,11 @@ class CompiledFunction:
     Shapes are static (`dynamic=False`): callers pad what varies to a few sizes. A failure can only be caught where
     it is raised, in the call (tracing, and compiling the forward); a failure compiling the backward surfaces in
     `backward()`.
+
+    With "reduce-overhead" the forward and backward replay as CUDA graphs, whose outputs live in the graphs' memory
+    and are overwritten by the next replay: each call starts a new step (`cudagraph_mark_step_begin`) and returns
+    clones of the tensor outputs, so that what a caller keeps (nerfstudio keeps the losses for logging until the
+    next step) stays valid. The clones cost one tiny copy per output and pass gradients through unchanged.
     """
 
     def __init__(self, fn: Callable, mode: Optional[str], backend: str = "inductor", name: str = "") -> None:
@@ -50,7 +55,10 @@ class CompiledFunction:
         if self._compiled is None:
             return self.fn(*args, **kwargs)
         try:
-            return self._compiled(*args, **kwargs)
+            if self.mode != "reduce-overhead":
+                return self._compiled(*args, **kwargs)
+            torch.compiler.cudagraph_mark_step_begin()
+            return _cloned(self._compiled(*args, **kwargs))
         except Exception as error:  # noqa: BLE001 - any compiler failure: the eager function is the same function
             result = self.fn(*args, **kwargs)  # an error of the function itself is raised here, as without compile
             warnings.warn(
@@ -60,3 +68,12 @@ class CompiledFunction:
             )
             self._compiled, self.mode = None, None
             return result
+
+
+def _cloned(outputs):
+    """Tensors (also inside tuples and lists) cloned, anything else as it is."""
+    if isinstance(outputs, torch.Tensor):
+        return outputs.clone()
+    if isinstance(outputs, (tuple, list)):
+        return type(outputs)(_cloned(o) for o in outputs)
+    return outputs
