@@ -48,7 +48,7 @@ lego_compare() {  # lego_compare TAG ITERATIONS COMMON_ARGS: splatfacto, the joi
     # ilov3splat:allvis, the language field at every Gaussian: no visible-set sync)
     local methods=${4:-"splatfacto ilov3splat:before ilov3splat:joint"}
     mkdir -p /tmp/speed
-    [ -f /tmp/speed/random_cache.log ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
+    [ -d $lego/ilov3splat_cache ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
     timeout "${5:-${JOINT_TIMEOUT:-420}}" python benchmarks/lego_vs_splatfacto.py --data $lego --iterations "$iters" \
         --methods $methods --output-dir /tmp/bench_$tag \
         --extra-args splatfacto="$common" ilov3splat:before="$common $before" ilov3splat:joint="$common $joint" \
@@ -105,7 +105,7 @@ if [ -n "${SPEED:-}" ]; then
     profile)
         echo "== host time per function in training (cProfile), splatfacto vs the joint model, ${PROFILE_ITERS:-1000} it"
         mkdir -p /tmp/speed/profile
-        [ -f /tmp/speed/random_cache.log ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
+        [ -d $lego/ilov3splat_cache ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
         joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0"
         timeout ${PROFILE_TIMEOUT:-300} python benchmarks/lego_vs_splatfacto.py --data $lego --profile \
             --iterations ${PROFILE_ITERS:-1000} --methods splatfacto ilov3splat:joint --output-dir /tmp/bench_profile \
@@ -116,7 +116,7 @@ if [ -n "${SPEED:-}" ]; then
     trace)
         echo "== torch.profiler over ${TRACE_STEPS:-20} iterations at full resolution (TRACE_ARGS), splatfacto vs the joint model"
         mkdir -p /tmp/speed
-        [ -f /tmp/speed/random_cache.log ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
+        [ -d $lego/ilov3splat_cache ] || python benchmarks/random_cache.py --data $lego > /tmp/speed/random_cache.log 2>&1
         joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0"
         for m in ${TRACE_METHODS:-splatfacto ilov3splat}; do
             extra="--pipeline.model.num-downscales 0 ${TRACE_ARGS:-}"; [ "$m" = ilov3splat ] && extra="$extra $joint"
