@@ -525,6 +525,8 @@ class Ilov3SplatModel(SplatfactoModel):
             colors = torch.sigmoid(colors).squeeze(1)  # [N, 1, 3] -> [N, 3]
             sh_degree = None
         backend = resolve_backend(self.config.rasterizer_backend, self.device)  # the model moves after setup
+        # activated once for every projection of the step (RGB render, visible set, lattice render): fewer launches
+        scales, opacities = torch.exp(params["scales"]), torch.sigmoid(params["opacities"]).squeeze(-1)
 
         render_semantics = self.semantics_active()
         lattice = None
@@ -538,14 +540,14 @@ class Ilov3SplatModel(SplatfactoModel):
                 colors = spherical_harmonics(sh_degree, params["means"] - camera_center, colors, backend=backend)
                 colors = torch.clamp_min(colors + 0.5, 0.0)
                 sh_degree = None
-            features = self._gaussian_features(params, viewmat, K, W, H, backend)
+            features = self._gaussian_features(params, scales, viewmat, K, W, H, backend)
             colors = torch.cat([colors, features], dim=-1)
 
         render, alpha, self.info = rasterize(
             means=params["means"],
             quats=params["quats"],
-            scales=torch.exp(params["scales"]),
-            opacities=torch.sigmoid(params["opacities"]).squeeze(-1),
+            scales=scales,
+            opacities=opacities,
             colors=colors,
             viewmats=viewmat,  # [1, 4, 4]
             Ks=K,  # [1, 3, 3]
@@ -589,7 +591,9 @@ class Ilov3SplatModel(SplatfactoModel):
         if render_semantics and lattice is None:
             outputs["semantic_features"] = render[0, ..., 3 : 3 + self.semantic_heads.feature_dim]  # [H, W, C]
         elif render_semantics:
-            outputs["semantic_features"] = self._render_semantic_lattice(params, viewmat, K, lattice, backend)
+            outputs["semantic_features"] = self._render_semantic_lattice(
+                params, scales, opacities, viewmat, K, lattice, backend
+            )
             outputs["semantic_lattice"] = lattice  # type: ignore[assignment]
         return outputs
 
@@ -601,34 +605,34 @@ class Ilov3SplatModel(SplatfactoModel):
         stride = min(stride, H, W)
         return random_lattice(H, W, stride) if stride > 1 else None
 
-    def _gaussian_features(self, params, viewmat, K, W: int, H: int, backend, eps2d: float = 0.3) -> torch.Tensor:
+    def _gaussian_features(self, params, scales, viewmat, K, W: int, H: int, backend, eps2d: float = 0.3):
         """[N, feature_dim] per-Gaussian semantic features for a render of this camera (language code only where the
-        render's projection keeps the Gaussian, when `visible_only_language`)."""
+        render's projection keeps the Gaussian, when `visible_only_language`); `scales` [N, 3]: exp of the
+        parameters."""
         assert self.semantic_heads is not None
         visible = None
         if self.config.visible_only_language:
             # the render's own projection (same arguments), without tiles or pixels
             visible = visible_gaussians(
-                params["means"], params["quats"], torch.exp(params["scales"]), viewmat, K, W, H, eps2d=eps2d,
+                params["means"], params["quats"], scales, viewmat, K, W, H, eps2d=eps2d,
                 near_plane=0.01, far_plane=1e10, rasterize_mode=self.config.rasterize_mode, backend=backend,
             )  # fmt: skip
         return self.semantic_heads.gaussian_features(
             params["means"], params["instance_features"], params["dino_features"], self.scene_box.aabb, visible
         )
 
-    def _render_semantic_lattice(self, params, viewmat, K, lattice: PixelLattice, backend) -> torch.Tensor:
+    def _render_semantic_lattice(self, params, scales, opacities, viewmat, K, lattice: PixelLattice, backend):
         """[h_l, w_l, feature_dim] semantic features rendered at the lattice's pixels only (`kernels/lattice.py`):
         the same values as the full render there, from a rasterisation of 1/s² of the pixels. Its projection is not
         handed to the densification strategy, which sees the RGB render's, as in splatfacto."""
         K_lattice, eps2d = lattice.intrinsics(K), lattice.eps2d(0.3)
         w_l, h_l = lattice.lattice_width, lattice.lattice_height
-        features = self._gaussian_features(params, viewmat, K_lattice, w_l, h_l, backend, eps2d=eps2d)
+        features = self._gaussian_features(params, scales, viewmat, K_lattice, w_l, h_l, backend, eps2d=eps2d)
         render, _, _ = rasterize(
-            means=params["means"], quats=params["quats"], scales=torch.exp(params["scales"]),
-            opacities=torch.sigmoid(params["opacities"]).squeeze(-1), colors=features, viewmats=viewmat,
-            Ks=K_lattice, width=w_l, height=h_l, packed=False, near_plane=0.01, far_plane=1e10, eps2d=eps2d,
-            render_mode="RGB", sparse_grad=False, absgrad=False, rasterize_mode=self.config.rasterize_mode,
-            tile_size=LATTICE_TILE_SIZE, backend=backend,
+            means=params["means"], quats=params["quats"], scales=scales, opacities=opacities, colors=features,
+            viewmats=viewmat, Ks=K_lattice, width=w_l, height=h_l, packed=False, near_plane=0.01, far_plane=1e10,
+            eps2d=eps2d, render_mode="RGB", sparse_grad=False, absgrad=False,
+            rasterize_mode=self.config.rasterize_mode, tile_size=LATTICE_TILE_SIZE, backend=backend,
         )  # fmt: skip
         return render[0]
 
