@@ -14,6 +14,7 @@ from typing import Dict, Literal, Optional, Tuple, Type, Union
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
 from nerfstudio.utils.rich_utils import CONSOLE
 
@@ -219,6 +220,22 @@ def semantic_losses_at_pixels(
     return weighted_losses(language, instance, dino, weights, instance_factor)
 
 
+def gradient_freeing_callbacks(attributes) -> list:
+    """A callback that sets every optimiser group's gradients to None right after the optimiser step, where the
+    next step's `zero_grad` would (groups without gradient accumulation only; their gradients are read by nothing
+    in between). Until then they stay allocated through densification, evaluation and the viewer's renders: for the
+    joint model the hash tables' 134 MB gradient and the per-Gaussian ones. Runs first after the iteration."""
+    optimizers = getattr(attributes, "optimizers", None)
+    if optimizers is None:
+        return []
+    accumulation = getattr(getattr(attributes, "trainer", None), "gradient_accumulation_steps", None) or {}
+
+    def free_gradients(step: int) -> None:
+        optimizers.zero_grad_some([name for name in optimizers.optimizers if accumulation.get(name, 1) == 1])
+
+    return [TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], free_gradients)]
+
+
 class Ilov3SplatModel(SplatfactoModel):
     """Ilov3Splat model: splatfacto's Gaussians plus language, instance and DINO heads, on gsplat or the reference.
 
@@ -384,8 +401,9 @@ class Ilov3SplatModel(SplatfactoModel):
                 f"{self.semantics_record.clip_dim}, text encoder {self.semantics_record.text_encoder.describe()}"
             )
         callbacks = super().get_training_callbacks(training_callback_attributes)
+        freeing = gradient_freeing_callbacks(training_callback_attributes)
         # RUN/progress.jsonl: loss and times per logged step, for live progress (the demo follows it).
-        return callbacks + progress_callbacks(getattr(training_callback_attributes, "trainer", None))
+        return freeing + callbacks + progress_callbacks(getattr(training_callback_attributes, "trainer", None))
 
     # ---------------------------------------------------------------------------------------------------------
     # The semantics record in every checkpoint

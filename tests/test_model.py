@@ -200,3 +200,42 @@ def test_checkpoint_keeps_the_semantics_record() -> None:
         match="trained on cache alt_cache \\(clip_dim 24, dino_dim 7\\) but the scene's cache now has clip_dim 32",
     ):
         other.set_extra_state(state["_extra_state"])
+
+
+def test_gradients_are_freed_right_after_the_optimiser_step():
+    """The model's first callback after an iteration sets every group's gradients to None (what the next step's
+    zero_grad does), except groups that accumulate gradients over steps."""
+    from collections import defaultdict
+    from types import SimpleNamespace
+
+    from joint_models import small_joint_model
+    from nerfstudio.engine.callbacks import TrainingCallbackAttributes, TrainingCallbackLocation
+    from nerfstudio.engine.optimizers import Optimizers
+
+    from ilov3splat_ns.ilov3splat_config import gaussian_optimizers
+    from ilov3splat_ns.ilov3splat_model import gradient_freeing_callbacks
+
+    model = small_joint_model("cpu", 1)
+    groups = model.get_param_groups()
+    config = {name: value for name, value in gaussian_optimizers().items() if name in groups}
+    optimizers = Optimizers(config, groups)
+    params = {name: [p for p in group if p.requires_grad] for name, group in groups.items()}
+    assert {"language_grid", "semantic_mlps", "instance_features", "means"} <= set(params)
+    after = TrainingCallbackLocation.AFTER_TRAIN_ITERATION
+
+    def grads_kept(callback) -> dict:
+        for group in params.values():
+            for p in group:
+                p.grad = torch.ones_like(p)
+        callback.run_callback_at_location(7, after)
+        return {name: [p.grad is not None for p in group] for name, group in params.items()}
+
+    # the model's callbacks (no trainer: no accumulation): the first one after the iteration frees them all
+    attributes = TrainingCallbackAttributes(optimizers=optimizers, grad_scaler=None, pipeline=None, trainer=None)
+    first = next(c for c in model.get_training_callbacks(attributes) if after in c.where_to_run)
+    assert not any(any(kept) for kept in grads_kept(first).values())
+    # a group that accumulates over 2 steps keeps its gradients
+    trainer = SimpleNamespace(gradient_accumulation_steps=defaultdict(lambda: 1, {"semantic_mlps": 2}))
+    (callback,) = gradient_freeing_callbacks(TrainingCallbackAttributes(optimizers, None, None, trainer))
+    for name, kept in grads_kept(callback).items():
+        assert all(kept) if name == "semantic_mlps" else not any(kept), name
