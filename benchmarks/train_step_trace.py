@@ -121,7 +121,8 @@ def main() -> None:
             torch.cuda.reset_peak_memory_stats()
             result = original(self, step)
             torch.cuda.synchronize()
-            state["memory"] = (steady, torch.cuda.max_memory_allocated(), self)
+            # by group now, while the step's gradients exist (the model frees them right after the iteration)
+            state["memory"] = (steady, torch.cuda.max_memory_allocated(), memory_by_group(self))
             state["calls"] += 1
             return result
         state["calls"] += 1
@@ -165,10 +166,10 @@ def main() -> None:
     print("CUDA runtime calls / iteration: " + ", ".join(f"{k} {v / n:.1f}" for k, v in runtime_calls(trace).items()),
           file=report)  # fmt: skip
     if "memory" in state:
-        steady, peak, trainer = state["memory"]
+        steady, peak, groups = state["memory"]
         print(f"\nmemory: steady {steady / 2**20:.0f} MB between steps, one step's peak {peak / 2**20:.0f} MB "
               f"(+{(peak - steady) / 2**20:.0f} MB in the step)", file=report)  # fmt: skip
-        print("\n".join(memory_by_group(trainer)), file=report)
+        print("\n".join(groups), file=report)
     text = report.getvalue()
     args.out.write_text(text)
     print(text)
