@@ -72,6 +72,7 @@ if [ -n "${SPEED:-}" ]; then
     #   cluster  clustering and query at CLUSTER_SIZES
     #   profile  host ms per Python function of a training run (cProfile), splatfacto and the joint model,
     #            PROFILE_ITERS (default 1000), PROFILE_ARGS extra ns-train flags for both
+    #   preprocess  preprocessing stages per 1000x750 view (random weights; .whl carried)
     #   trace    torch.profiler over TRACE_STEPS (20) iterations of splatfacto and the joint model on lego at full
     #            resolution (benchmarks/train_step_trace.py): host ms per op, GPU busy/idle, syncs, one step's peak
     #            memory and the memory per optimiser group; TRACE_ARGS extra ns-train flags for both
@@ -125,6 +126,11 @@ if [ -n "${SPEED:-}" ]; then
                 || { echo "trace $m: stopped or failed (rc $?)"; tail -20 /tmp/speed/trace_$m.log >> "$OUT/trace_$m.txt"; }
             grep -E "^wall|^GPU over|^memory|^CUDA runtime" "$OUT/trace_$m.txt"
         done ;;
+    preprocess)  # needs open_clip_torch and segment-anything carried as .whl (benchmarks/gpu_wheels.sh)
+        echo "== preprocessing stages per 1000x750 image (random weights)"
+        timeout ${PREPROCESS_TIMEOUT:-100} python benchmarks/preprocess_speed.py --device cuda \
+            --repeats ${PREPROCESS_REPEATS:-3} --json "$OUT/preprocess.json" > "$OUT/preprocess.log" 2>&1
+        tail -8 "$OUT/preprocess.log" ;;
     *) echo "unknown SPEED_PARTS entry: $part" ;;
     esac; done
     exit 0

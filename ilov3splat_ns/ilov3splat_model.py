@@ -125,8 +125,9 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     rasterisation (before this option)."""
     semantic_compile: Literal["auto", "off", "default", "reduce-overhead"] = "auto"
     """torch.compile the per-pixel decoders and semantic losses (forward and backward) into a few fused kernels:
-    "default" or "reduce-overhead" (CUDA graphs) as torch.compile's mode; auto = "default" on CUDA, off
-    elsewhere. Falls back to eager, with one warning, where compiling fails."""
+    "default" or "reduce-overhead" (replayed as CUDA graphs, their outputs cloned so that the logged losses outlive
+    the next step) as torch.compile's mode; auto = "default" on CUDA, off elsewhere. Falls back to eager, with one
+    warning, where compiling fails."""
     opacity_reg_weight: float = 0.0
     """Weight of a penalty on the mean opacity of the Gaussians (0: off): Gaussians that no view needs fade and are
     culled, which empties weakly observed space in short runs."""
