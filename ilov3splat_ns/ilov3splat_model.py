@@ -555,7 +555,8 @@ class Ilov3SplatModel(SplatfactoModel):
             # One rasterisation for colour and features: evaluate the view's SH colours first (as gsplat does
             # inside `rasterization`), then render them as plain channels next to the semantic features.
             if sh_degree is not None:
-                camera_center = torch.linalg.inv(viewmat)[:, :3, 3]  # [1, 3]
+                # inv_ex: the same inverse without inv's singularity check, which on CUDA waits for the GPU
+                camera_center = torch.linalg.inv_ex(viewmat).inverse[:, :3, 3]  # [1, 3]
                 colors = spherical_harmonics(sh_degree, params["means"] - camera_center, colors, backend=backend)
                 colors = torch.clamp_min(colors + 0.5, 0.0)
                 sh_degree = None
