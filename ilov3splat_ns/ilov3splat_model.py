@@ -14,6 +14,7 @@ from typing import Callable, Dict, Literal, Optional, Tuple, Type, Union
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
 from nerfstudio.utils.rich_utils import CONSOLE
 
@@ -123,8 +124,9 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     rasterisation (before this option)."""
     semantic_compile: Literal["auto", "off", "default", "reduce-overhead"] = "auto"
     """torch.compile the per-pixel decoders and semantic losses (forward and backward) into a few fused kernels:
-    "default" or "reduce-overhead" (CUDA graphs) as torch.compile's mode; auto = "default" on CUDA, off
-    elsewhere. Falls back to eager, with one warning, where compiling fails."""
+    "default" or "reduce-overhead" (replayed as CUDA graphs, their outputs cloned so that the logged losses outlive
+    the next step) as torch.compile's mode; auto = "default" on CUDA, off elsewhere. Falls back to eager, with one
+    warning, where compiling fails."""
     opacity_reg_weight: float = 0.0
     """Weight of a penalty on the mean opacity of the Gaussians (0: off): Gaussians that no view needs fade and are
     culled, which empties weakly observed space in short runs."""
@@ -216,6 +218,22 @@ def semantic_losses_at_pixels(
             dino_target, num_masks, instance_factor > 0,
         )  # fmt: skip
     return weighted_losses(language, instance, dino, weights, instance_factor)
+
+
+def gradient_freeing_callbacks(attributes) -> list:
+    """A callback that sets every optimiser group's gradients to None right after the optimiser step, where the
+    next step's `zero_grad` would (groups without gradient accumulation only; their gradients are read by nothing
+    in between). Until then they stay allocated through densification, evaluation and the viewer's renders: for the
+    joint model the hash tables' 134 MB gradient and the per-Gaussian ones. Runs first after the iteration."""
+    optimizers = getattr(attributes, "optimizers", None)
+    if optimizers is None:
+        return []
+    accumulation = getattr(getattr(attributes, "trainer", None), "gradient_accumulation_steps", None) or {}
+
+    def free_gradients(step: int) -> None:
+        optimizers.zero_grad_some([name for name in optimizers.optimizers if accumulation.get(name, 1) == 1])
+
+    return [TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], free_gradients)]
 
 
 class Ilov3SplatModel(SplatfactoModel):
@@ -384,8 +402,9 @@ class Ilov3SplatModel(SplatfactoModel):
                 f"{self.semantics_record.clip_dim}, text encoder {self.semantics_record.text_encoder.describe()}"
             )
         callbacks = super().get_training_callbacks(training_callback_attributes)
+        freeing = gradient_freeing_callbacks(training_callback_attributes)
         # RUN/progress.jsonl: loss and times per logged step, for live progress (the demo follows it).
-        return callbacks + progress_callbacks(getattr(training_callback_attributes, "trainer", None))
+        return freeing + callbacks + progress_callbacks(getattr(training_callback_attributes, "trainer", None))
 
     # ---------------------------------------------------------------------------------------------------------
     # The semantics record in every checkpoint
@@ -525,6 +544,8 @@ class Ilov3SplatModel(SplatfactoModel):
             colors = torch.sigmoid(colors).squeeze(1)  # [N, 1, 3] -> [N, 3]
             sh_degree = None
         backend = resolve_backend(self.config.rasterizer_backend, self.device)  # the model moves after setup
+        # activated once for every projection of the step (RGB render, visible set, lattice render): fewer launches
+        scales, opacities = torch.exp(params["scales"]), torch.sigmoid(params["opacities"]).squeeze(-1)
 
         render_semantics = self.semantics_active()
         lattice = None
@@ -534,18 +555,19 @@ class Ilov3SplatModel(SplatfactoModel):
             # One rasterisation for colour and features: evaluate the view's SH colours first (as gsplat does
             # inside `rasterization`), then render them as plain channels next to the semantic features.
             if sh_degree is not None:
-                camera_center = torch.linalg.inv(viewmat)[:, :3, 3]  # [1, 3]
+                # inv_ex: the same inverse without inv's singularity check, which on CUDA waits for the GPU
+                camera_center = torch.linalg.inv_ex(viewmat).inverse[:, :3, 3]  # [1, 3]
                 colors = spherical_harmonics(sh_degree, params["means"] - camera_center, colors, backend=backend)
                 colors = torch.clamp_min(colors + 0.5, 0.0)
                 sh_degree = None
-            features = self._gaussian_features(params, viewmat, K, W, H, backend)
+            features = self._gaussian_features(params, scales, viewmat, K, W, H, backend)
             colors = torch.cat([colors, features], dim=-1)
 
         render, alpha, self.info = rasterize(
             means=params["means"],
             quats=params["quats"],
-            scales=torch.exp(params["scales"]),
-            opacities=torch.sigmoid(params["opacities"]).squeeze(-1),
+            scales=scales,
+            opacities=opacities,
             colors=colors,
             viewmats=viewmat,  # [1, 4, 4]
             Ks=K,  # [1, 3, 3]
@@ -589,7 +611,9 @@ class Ilov3SplatModel(SplatfactoModel):
         if render_semantics and lattice is None:
             outputs["semantic_features"] = render[0, ..., 3 : 3 + self.semantic_heads.feature_dim]  # [H, W, C]
         elif render_semantics:
-            outputs["semantic_features"] = self._render_semantic_lattice(params, viewmat, K, lattice, backend)
+            outputs["semantic_features"] = self._render_semantic_lattice(
+                params, scales, opacities, viewmat, K, lattice, backend
+            )
             outputs["semantic_lattice"] = lattice  # type: ignore[assignment]
         return outputs
 
@@ -601,34 +625,34 @@ class Ilov3SplatModel(SplatfactoModel):
         stride = min(stride, H, W)
         return random_lattice(H, W, stride) if stride > 1 else None
 
-    def _gaussian_features(self, params, viewmat, K, W: int, H: int, backend, eps2d: float = 0.3) -> torch.Tensor:
+    def _gaussian_features(self, params, scales, viewmat, K, W: int, H: int, backend, eps2d: float = 0.3):
         """[N, feature_dim] per-Gaussian semantic features for a render of this camera (language code only where the
-        render's projection keeps the Gaussian, when `visible_only_language`)."""
+        render's projection keeps the Gaussian, when `visible_only_language`); `scales` [N, 3]: exp of the
+        parameters."""
         assert self.semantic_heads is not None
         visible = None
         if self.config.visible_only_language:
             # the render's own projection (same arguments), without tiles or pixels
             visible = visible_gaussians(
-                params["means"], params["quats"], torch.exp(params["scales"]), viewmat, K, W, H, eps2d=eps2d,
+                params["means"], params["quats"], scales, viewmat, K, W, H, eps2d=eps2d,
                 near_plane=0.01, far_plane=1e10, rasterize_mode=self.config.rasterize_mode, backend=backend,
             )  # fmt: skip
         return self.semantic_heads.gaussian_features(
             params["means"], params["instance_features"], params["dino_features"], self.scene_box.aabb, visible
         )
 
-    def _render_semantic_lattice(self, params, viewmat, K, lattice: PixelLattice, backend) -> torch.Tensor:
+    def _render_semantic_lattice(self, params, scales, opacities, viewmat, K, lattice: PixelLattice, backend):
         """[h_l, w_l, feature_dim] semantic features rendered at the lattice's pixels only (`kernels/lattice.py`):
         the same values as the full render there, from a rasterisation of 1/s² of the pixels. Its projection is not
         handed to the densification strategy, which sees the RGB render's, as in splatfacto."""
         K_lattice, eps2d = lattice.intrinsics(K), lattice.eps2d(0.3)
         w_l, h_l = lattice.lattice_width, lattice.lattice_height
-        features = self._gaussian_features(params, viewmat, K_lattice, w_l, h_l, backend, eps2d=eps2d)
+        features = self._gaussian_features(params, scales, viewmat, K_lattice, w_l, h_l, backend, eps2d=eps2d)
         render, _, _ = rasterize(
-            means=params["means"], quats=params["quats"], scales=torch.exp(params["scales"]),
-            opacities=torch.sigmoid(params["opacities"]).squeeze(-1), colors=features, viewmats=viewmat,
-            Ks=K_lattice, width=w_l, height=h_l, packed=False, near_plane=0.01, far_plane=1e10, eps2d=eps2d,
-            render_mode="RGB", sparse_grad=False, absgrad=False, rasterize_mode=self.config.rasterize_mode,
-            tile_size=LATTICE_TILE_SIZE, backend=backend,
+            means=params["means"], quats=params["quats"], scales=scales, opacities=opacities, colors=features,
+            viewmats=viewmat, Ks=K_lattice, width=w_l, height=h_l, packed=False, near_plane=0.01, far_plane=1e10,
+            eps2d=eps2d, render_mode="RGB", sparse_grad=False, absgrad=False,
+            rasterize_mode=self.config.rasterize_mode, tile_size=LATTICE_TILE_SIZE, backend=backend,
         )  # fmt: skip
         return render[0]
 
