@@ -836,7 +836,7 @@ def test_query_refuses_an_output_folder_of_other_files(run, tmp_path, monkeypatc
 def test_eval_selection_masks_dir_of_other_files(run, tmp_path, monkeypatch, capsys):
     folder = _user_folder(tmp_path)
     before = tree_hashes(folder, run.dir)
-    code, _, err = call(query_cli.eval_selection_entrypoint, ["--load-config", run.config, "--output-path",
+    code, _, err = call(evaluation_cli.eval_selection_entrypoint, ["--load-config", run.config, "--output-path",
                         tmp_path / "sel.json", "--masks-dir", folder], monkeypatch, capsys)  # fmt: skip
     assert_one_line_error(code, err, f"--masks-dir {folder}", "did not write")
     assert run.loads == [] and tree_hashes(folder, run.dir) == before
