@@ -29,7 +29,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ilov3splat_ns.demo import DemoConfig, train_command  # noqa: E402
-from ilov3splat_ns.formats.cache import CacheError, SemanticCache  # noqa: E402
+from ilov3splat_ns.formats.cache_layout import CacheError  # noqa: E402
+from ilov3splat_ns.formats.cache_reader import SemanticCache  # noqa: E402
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache  # noqa: E402
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene  # noqa: E402
 from ilov3splat_ns.utils.progress import PROGRESS_FILE, read_new_records  # noqa: E402

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from ilov3splat_ns.encoders.clip import build_clip
-from ilov3splat_ns.formats.cache import grid_shape
+from ilov3splat_ns.formats.cache_layout import grid_shape
 from ilov3splat_ns.preprocess.clip_embeddings import embed_masks, embed_pyramid, pyramid_scales
 from ilov3splat_ns.preprocess.dino_features import CovarianceAccumulator, dino_grid
 from ilov3splat_ns.preprocess.models import DINO_PATCH_SIZE, build_dino, build_sam

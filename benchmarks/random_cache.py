@@ -20,7 +20,7 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ilov3splat_ns.encoders.base import TextEncoderSpec  # noqa: E402
-from ilov3splat_ns.formats.cache import CacheWriter  # noqa: E402
+from ilov3splat_ns.formats.cache_writer import CacheWriter  # noqa: E402
 
 
 def image_paths(scene: Path) -> list:

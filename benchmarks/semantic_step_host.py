@@ -26,7 +26,8 @@ from ilov3splat_ns.data.datamanager import ViewSemantics
 from ilov3splat_ns.data.view_tensors import ViewTensorCache
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights
-from ilov3splat_ns.formats.cache import ViewCache, atomic_save_npy, memmap_npy
+from ilov3splat_ns.formats.cache_record import ViewCache
+from ilov3splat_ns.formats.npy import atomic_save_npy, memmap_npy
 from ilov3splat_ns.ilov3splat_model import _sampled_semantic_terms, _semantic_terms, semantic_losses_at_pixels
 from ilov3splat_ns.kernels.compiled import CompiledFunction
 

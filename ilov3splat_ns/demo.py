@@ -31,7 +31,8 @@ from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.formats.cache import CacheError, SemanticCache
+from ilov3splat_ns.formats.cache_layout import CacheError
+from ilov3splat_ns.formats.cache_reader import SemanticCache
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 from ilov3splat_ns.query.metrics import format_score
 from ilov3splat_ns.synthetic.scene import SCENE_MARKER, SyntheticSceneConfig, generate_scene

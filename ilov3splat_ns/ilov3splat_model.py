@@ -23,7 +23,7 @@ from ilov3splat_ns.data.view_tensors import same_device, sample_view_tensors
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights, weighted_losses
-from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
+from ilov3splat_ns.formats.cache_record import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics, visible_gaussians
 from ilov3splat_ns.kernels.compiled import CompiledFunction
 from ilov3splat_ns.kernels.lattice import LATTICE_TILE_SIZE, PixelLattice, auto_stride, random_lattice

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from ilov3splat_ns.encoders.base import TextEncoder, build_text_encoder
 from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.formats.cache import SemanticsRecord
+from ilov3splat_ns.formats.cache_record import SemanticsRecord
 from ilov3splat_ns.formats.instances import (
     ClusteringFileError,
     CorruptClusteringError,

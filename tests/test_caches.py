@@ -1,4 +1,4 @@
-"""Semantic cache layout v1: writer/reader round trip, laziness, invalidation, bad caches, LangSplat reader,
+"""Semantic cache layout v2: writer/reader round trip, laziness, invalidation, bad caches, LangSplat reader,
 oracle cache from ground truth, and per-pixel targets against hand-computed values."""
 
 from __future__ import annotations
@@ -16,13 +16,10 @@ from PIL import Image
 from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
 from ilov3splat_ns.encoders.base import TextEncoder, TextEncoderSpec, build_text_encoder
 from ilov3splat_ns.encoders.oracle import category_embedding
-from ilov3splat_ns.formats.cache import (
-    CacheError,
-    CacheNotFoundError,
-    CacheWriter,
-    SemanticCache,
-    ViewCache,
-)
+from ilov3splat_ns.formats.cache_layout import CacheError, CacheNotFoundError
+from ilov3splat_ns.formats.cache_reader import SemanticCache
+from ilov3splat_ns.formats.cache_record import ViewCache
+from ilov3splat_ns.formats.cache_writer import CacheWriter
 from ilov3splat_ns.formats.langsplat import LangSplatCache
 from ilov3splat_ns.preprocess.oracle import (
     OracleCacheConfig,

@@ -15,7 +15,9 @@ from PIL import Image
 
 from ilov3splat_ns.data.datamanager import Ilov3SplatDataManager, Ilov3SplatDataManagerConfig, sizes_compatible
 from ilov3splat_ns.encoders.base import TextEncoderSpec, build_text_encoder
-from ilov3splat_ns.formats.cache import CacheError, CacheNotFoundError, CacheWriter, SemanticCache
+from ilov3splat_ns.formats.cache_layout import CacheError, CacheNotFoundError
+from ilov3splat_ns.formats.cache_reader import SemanticCache
+from ilov3splat_ns.formats.cache_writer import CacheWriter
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 
 H, W, NUM_VIEWS = 24, 32, 12

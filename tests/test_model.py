@@ -12,7 +12,7 @@ from nerfstudio.data.scene_box import SceneBox
 from ilov3splat_ns.encoders.base import TextEncoderSpec
 from ilov3splat_ns.fields.encoding import MultiGridConfig
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
-from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
+from ilov3splat_ns.formats.cache_record import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModel, Ilov3SplatModelConfig, SemanticConfigError
 from ilov3splat_ns.kernels.hash_grid import HashGridConfig
 

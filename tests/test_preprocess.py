@@ -23,8 +23,9 @@ from ilov3splat_ns.encoders.base import build_text_encoder
 from ilov3splat_ns.encoders.clip import ClipError, build_clip, clip_text_encoder_spec, resolve_clip_weights
 from ilov3splat_ns.encoders.weights import MissingWeightsError, WeightsError
 from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.formats.cache import CacheNotFoundError, SemanticCache, grid_shape
-from ilov3splat_ns.preprocess.cli import PreprocessConfig, PreprocessWarning, entrypoint, preprocess_scene, scene_views
+from ilov3splat_ns.formats.cache_layout import CacheNotFoundError, grid_shape
+from ilov3splat_ns.formats.cache_reader import SemanticCache
+from ilov3splat_ns.preprocess.cli import PreprocessConfig, entrypoint, preprocess_scene, scene_views
 from ilov3splat_ns.preprocess.clip_embeddings import (
     iter_tile_crops,
     mask_boxes,
@@ -41,6 +42,7 @@ from ilov3splat_ns.preprocess.models import (
     resolve_sam_checkpoint,
 )
 from ilov3splat_ns.preprocess.sam_masks import _whole_level_predictor_class, mask_nms, paint_masks
+from ilov3splat_ns.preprocess.stages import PreprocessWarning
 
 STAGES = ("masks", "clip", "pyramid", "dino")
 
@@ -378,7 +380,7 @@ def test_max_height_downscales(tmp_path, base_scene):
 
 def test_empty_mask_set_writes_all_minus_one(scene):
     with pytest.warns(PreprocessWarning, match="no SAM mask survived"):
-        report = preprocess_scene(tiny_config(scene, sam_pred_iou_thresh=10.0, dino=False))
+        report = preprocess_scene(tiny_config(scene, sam_pred_iou_thresh=1.0, dino=False))
     assert len(report.warnings) == 10
     view = report.cache.view("frame_00000")
     assert view.clip.shape == (0, 64) and report.cache.views["frame_00000"]["num_masks"] == 0

@@ -27,7 +27,7 @@ import pytest
 from PIL import Image
 
 import ilov3splat_ns.utils.io as io_module
-from ilov3splat_ns.formats.cache import SemanticCache
+from ilov3splat_ns.formats.cache_reader import SemanticCache
 from ilov3splat_ns.formats.ground_truth import load_ground_truth, save_gt_points
 from ilov3splat_ns.formats.instances import load_clustering
 from ilov3splat_ns.preprocess import oracle as oracle_module
@@ -767,3 +767,102 @@ def test_relative_data_that_exists_nowhere(trained, tmp_path, monkeypatch, capsy
     monkeypatch.chdir(tmp_path)
     code, err = call_guarded(lambda: _resolve_run_paths(config, config_path), capsys)
     assert_one_line_error(code, err, config_path, "'scene'", "relative")
+
+
+# --- cache and view shards (issue 27) ---
+
+
+@pytest.fixture(scope="module")
+def one_shard(base_scene, tmp_path_factory) -> Path:
+    """The scene with only `--shard 0/2` of an ilov3splat-preprocess cache done (tiny random-weight models)."""
+    from test_preprocess import tiny_config
+
+    from ilov3splat_ns.preprocess.cli import preprocess_scene
+
+    scene = Path(shutil.copytree(base_scene, tmp_path_factory.mktemp("shard") / "scene"))
+    shutil.rmtree(scene / "ilov3splat_cache")
+    report = preprocess_scene(tiny_config(scene, shard="0/2", pyramid_num_scales=2, dino_pca_views=3))
+    # Only this shard's views count: the other shard's are neither computed nor "kept".
+    assert report.computed == {s: 6 for s in report.computed} and report.reused == {s: 0 for s in report.reused}
+    return scene
+
+
+@pytest.fixture
+def shard_scene(one_shard, tmp_path) -> Path:
+    return Path(shutil.copytree(one_shard, tmp_path / "scene"))
+
+
+def test_shard_with_other_settings_keeps_the_other_shards_files(shard_scene, capsys):
+    from test_preprocess import tiny_config
+
+    from ilov3splat_ns.preprocess import cli as preprocess_cli
+
+    before = tree_hashes(shard_scene)
+    config = tiny_config(shard_scene, shard="1/2", pyramid_num_scales=2, dino_pca_views=3, sam_points_per_side=5)
+    code, err = call_guarded(lambda: preprocess_cli.preprocess_scene(config), capsys)
+    line = assert_one_line_error(code, err, "--shard 1/2", "shard 0/2", "--sam-points-per-side 6 there, 5 here")
+    assert "nothing was changed" in line
+    assert tree_hashes(shard_scene) == before
+
+
+def test_finalize_only_names_the_shards_of_other_settings(shard_scene, capsys):
+    from test_preprocess import tiny_config
+
+    from ilov3splat_ns.preprocess import cli as preprocess_cli
+
+    before = tree_hashes(shard_scene)
+    config = tiny_config(shard_scene, finalize_only=True, pyramid_num_scales=3, dino_pca_views=3)
+    code, err = call_guarded(lambda: preprocess_cli.preprocess_scene(config), capsys)
+    assert_one_line_error(code, err, "--finalize-only", "shard 0/2", "--pyramid-num-scales 2 there, 3 here")
+    assert tree_hashes(shard_scene) == before
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "valid"),
+    [
+        ("--sam-pred-iou-thresh", "1.5", "[0, 1]"),
+        ("--sam-stability-score-thresh", "-0.1", "[0, 1]"),
+        ("--mask-nms-score-thresh", "2", "below 1"),
+    ],
+)
+def test_out_of_range_sam_thresholds_are_refused(scene, flag, value, valid, monkeypatch, capsys):
+    from ilov3splat_ns.preprocess import cli as preprocess_cli
+
+    before = tree_hashes(scene)
+    code, _, err = call(preprocess_cli.entrypoint, ["--data", scene, flag, value], monkeypatch, capsys)
+    assert_one_line_error(code, err, f"{flag} {float(value)!r}", valid)
+    assert tree_hashes(scene) == before
+
+
+@pytest.mark.parametrize(("error", "meaning"), [(errno.EROFS, "read-only"), (errno.ENOSPC, "disk is full")])
+def test_cache_writer_os_errors_name_flags_the_command_has(scene, error, meaning, monkeypatch, capsys):
+    failing_writes(monkeypatch, scene, error)
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys, "--cache-dir-name", "new_cache")
+    line = assert_one_line_error(code, err, str(scene), meaning, "--data")
+    assert "--output-dir" not in line
+    assert tree_hashes(scene) == before
+
+
+def test_disk_full_in_the_middle_of_a_cache_names_the_file_and_data(scene, monkeypatch, capsys):
+    failing_writes(monkeypatch, scene / "new_cache" / "clip", errno.ENOSPC)  # the up-front check passes
+    before = tree_hashes(scene)
+    code, _, err = oracle(scene, monkeypatch, capsys, "--cache-dir-name", "new_cache")
+    line = assert_one_line_error(code, err, scene / "new_cache" / "clip", "disk is full", "--data")
+    assert "--output-dir" not in line
+    assert {path: digest for path, digest in tree_hashes(scene).items() if path in before} == before
+    assert not (scene / "new_cache" / "manifest.json").exists()
+
+
+def test_preprocess_read_only_scene_names_data(preprocessed, monkeypatch, capsys):
+    from test_preprocess import tiny_config
+
+    from ilov3splat_ns.preprocess import cli as preprocess_cli
+
+    failing_writes(monkeypatch, preprocessed, errno.EROFS)
+    before = tree_hashes(preprocessed)
+    config = tiny_config(preprocessed, cache_dir_name="other_cache")
+    code, err = call_guarded(lambda: preprocess_cli.preprocess_scene(config), capsys)
+    line = assert_one_line_error(code, err, str(preprocessed), "read-only", "--data")
+    assert "--output-dir" not in line
+    assert tree_hashes(preprocessed) == before

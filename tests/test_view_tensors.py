@@ -9,7 +9,8 @@ import torch
 from ilov3splat_ns.data.datamanager import ViewSemantics
 from ilov3splat_ns.data.targets import sample_view_targets
 from ilov3splat_ns.data.view_tensors import ViewTensorCache, load_view_tensors, sample_view_tensors
-from ilov3splat_ns.formats.cache import CacheError, ViewCache
+from ilov3splat_ns.formats.cache_layout import CacheError
+from ilov3splat_ns.formats.cache_record import ViewCache
 
 
 def _unit(rng, *shape):

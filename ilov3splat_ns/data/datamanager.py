@@ -32,17 +32,9 @@ from ilov3splat_ns.data.targets import (
     sample_view_targets,
 )
 from ilov3splat_ns.data.view_tensors import ViewTensorCache, ViewTensors, same_device, sample_view_tensors
-from ilov3splat_ns.formats.cache import (
-    DEFAULT_CACHE_DIR_NAME,
-    SEMANTICS_METADATA_KEY,
-    CacheError,
-    CacheNotFoundError,
-    SemanticCache,
-    SemanticSource,
-    SemanticsRecord,
-    ViewCache,
-    build_command,
-)
+from ilov3splat_ns.formats.cache_layout import DEFAULT_CACHE_DIR_NAME, CacheError, CacheNotFoundError, build_command
+from ilov3splat_ns.formats.cache_reader import SemanticCache
+from ilov3splat_ns.formats.cache_record import SEMANTICS_METADATA_KEY, SemanticSource, SemanticsRecord, ViewCache
 from ilov3splat_ns.formats.langsplat import LANGSPLAT_DIR_NAME, LangSplatCache
 from ilov3splat_ns.utils.cli import nerfstudio_boundary
 

@@ -27,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ilov3splat_ns.formats.cache import CacheError, ViewCache
+from ilov3splat_ns.formats.cache_layout import CacheError
+from ilov3splat_ns.formats.cache_record import ViewCache
 
 DEFAULT_MASK_WEIGHT = 0.5
 _EPS = 1e-6

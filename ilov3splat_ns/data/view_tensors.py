@@ -22,7 +22,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ilov3splat_ns.data.targets import _EPS, DEFAULT_MASK_WEIGHT, SampledTargets, hybrid_clip_target
-from ilov3splat_ns.formats.cache import CacheError, ViewCache
+from ilov3splat_ns.formats.cache_layout import CacheError
+from ilov3splat_ns.formats.cache_record import ViewCache
 
 
 class ViewTensors(NamedTuple):

@@ -111,7 +111,8 @@ def _run_logged(command: List[str], log: Path) -> None:
 
 
 def _preprocess(scene: SceneConfig, scene_dir: Path, logs: Path) -> None:
-    from ilov3splat_ns.formats.cache import CacheError, SemanticCache
+    from ilov3splat_ns.formats.cache_layout import CacheError
+    from ilov3splat_ns.formats.cache_reader import SemanticCache
 
     if scene.preprocess == "oracle" and not (scene_dir / "transforms.json").is_file():
         from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene

@@ -20,14 +20,9 @@ from typing import Dict, List, Optional, Tuple, Union
 import numpy as np
 
 from ilov3splat_ns.encoders.base import TextEncoderSpec
-from ilov3splat_ns.formats.cache import (
-    CacheError,
-    CacheNotFoundError,
-    NpyHeader,
-    ViewCache,
-    memmap_npy,
-    read_npy_header,
-)
+from ilov3splat_ns.formats.cache_layout import CacheError, CacheNotFoundError
+from ilov3splat_ns.formats.cache_record import ViewCache
+from ilov3splat_ns.formats.npy import NpyHeader, memmap_npy, read_npy_header
 
 LANGSPLAT_DIR_NAME = "language_features"
 LANGSPLAT_LEVELS = ("default", "s", "m", "l")

@@ -2,7 +2,7 @@
 
     ilov3splat-preprocess --data SCENE [--device auto|cuda|cpu] [--sam-model-type vit_h ...]
 
-Per view and stage (docs/cache_layout.md): SAM "whole" masks painted into an id map (`sam_masks.py`), CLIP of
+Per view and stage (docs/cache_layout.md; the stage table: `stages.py`): SAM "whole" masks painted into an id map (`sam_masks.py`), CLIP of
 each mask's crop and of a multi-scale tile pyramid (`clip_embeddings.py`), DINOv2 patch features reduced by a
 per-scene PCA (`dino_features.py`). Each (view, stage) file is written atomically as soon as it is computed, so
 an interrupted run resumes where it stopped; a changed setting invalidates only the stages it enters (per-stage
@@ -12,6 +12,7 @@ images / masks / features are in memory (the scene PCA holds a C×C covariance).
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 import warnings
@@ -19,48 +20,42 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Literal, Optional, Sequence, Tuple
 
-import numpy as np
 import torch
 
-from ilov3splat_ns.encoders.clip import build_clip, clip_text_encoder_spec, clip_weights_name, resolve_clip_weights
-from ilov3splat_ns.formats.cache import (
+from ilov3splat_ns.encoders.clip import build_clip, clip_text_encoder_spec, resolve_clip_weights
+from ilov3splat_ns.formats.cache_layout import (
     DEFAULT_CACHE_DIR_NAME,
+    PREPROCESS_COMMAND,
     CacheError,
-    CacheWriter,
-    SemanticCache,
     check_stem,
-    expected_cache_bytes,
-    grid_shape,
     image_fingerprint,
     transforms_frame_paths,
 )
+from ilov3splat_ns.formats.cache_reader import SemanticCache
+from ilov3splat_ns.formats.cache_writer import CacheWriter, ShardJob, open_cache_writer
 from ilov3splat_ns.preprocess.clip_embeddings import (
-    BACKGROUNDS,
-    embed_masks,
-    embed_pyramid,
     pyramid_scales,
-)
-from ilov3splat_ns.preprocess.dino_features import (
-    PCA_FILE_NAME,
-    CovarianceAccumulator,
-    DinoPca,
-    dino_grid,
-    pca_fit_indices,
 )
 from ilov3splat_ns.preprocess.models import (
     DINO_PATCH_SIZE,
     PreprocessError,
     build_dino,
     build_sam,
-    dino_weights_name,
     resolve_device,
     resolve_dino_weights,
     resolve_sam_checkpoint,
-    sam_weights_name,
 )
-from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, generate_id_map, make_mask_generator
+from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, make_mask_generator
+from ilov3splat_ns.preprocess.stages import (
+    PREPROCESS_STAGES,
+    StageRun,
+    StageView,
+    active_stages,
+    image_tensor,
+    load_image,
+    stage_configs,
+)
 from ilov3splat_ns.utils.cli import check_finite_options, one_line_errors
-from ilov3splat_ns.utils.io import check_output_dir
 
 PRODUCER = "preprocess"
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -68,10 +63,6 @@ RANDOM_WEIGHTS_NOTE = (
     "RANDOM WEIGHTS (--random-weights): models randomly initialised, for tests/timing only; "
     "these semantics are meaningless"
 )
-
-
-class PreprocessWarning(UserWarning):
-    """A view was processed but something about it deserves attention (e.g. SAM found no mask)."""
 
 
 @dataclass
@@ -177,6 +168,51 @@ class PreprocessConfig:
     dino_pca_views: int = 32
     """Views (evenly spaced) whose features fit the scene PCA."""
 
+    def validate(self) -> None:
+        """The options' ranges, checked here where they are declared (by `preprocess_scene`, before any work);
+        raise PreprocessError naming the flag and its valid range."""
+
+        def need(condition: bool, flag: str, rule: str) -> None:
+            if not condition:
+                raise PreprocessError(f"{flag} {getattr(self, flag[2:].replace('-', '_'))!r}: {rule}")
+
+        check_finite_options(self)
+        # IoU thresholds of the duplicate removals, and SAM's score filters: SAM's predicted IoU and stability
+        # scores lie in [0, 1], so a threshold above 1 keeps no mask in any view (and one below 0 means nothing).
+        for flag in ("--sam-box-nms-thresh", "--sam-crop-nms-thresh", "--mask-nms-iou-thresh",
+                     "--mask-nms-inner-thresh", "--sam-pred-iou-thresh", "--sam-stability-score-thresh"):  # fmt: skip
+            need(0.0 <= getattr(self, flag[2:].replace("-", "_")) <= 1.0, flag, "must be in [0, 1]")
+        # Scores (stability x predicted IoU) are at most 1; a negative threshold keeps every mask.
+        need(self.mask_nms_score_thresh < 1.0, "--mask-nms-score-thresh", "must be below 1 (scores are in [0, 1])")
+        need(self.sam_min_mask_region_area >= 0, "--sam-min-mask-region-area", "must be >= 0")
+        need(self.mask_min_visible_pixels >= 0, "--mask-min-visible-pixels", "must be >= 0")
+
+        need(self.max_height >= 8, "--max-height", "must be at least 8")
+        need(self.jobs >= 1, "--jobs", "must be at least 1")
+        if self.shard is not None:
+            shard_of(self.shard)
+            need(self.jobs == 1, "--jobs", "runs the shards itself; drop --shard")
+            need(not self.finalize_only, "--finalize-only", "finalizes after the shards; drop --shard")
+        need(self.sam_points_per_side >= 1, "--sam-points-per-side", "must be at least 1")
+        need(self.sam_points_per_batch >= 1, "--sam-points-per-batch", "must be at least 1")
+        need(self.sam_crop_n_layers >= 0, "--sam-crop-n-layers", "must be >= 0")
+        need(self.sam_crop_n_points_downscale_factor >= 1, "--sam-crop-n-points-downscale-factor", "must be >= 1")
+        need(self.clip_batch_size >= 1, "--clip-batch-size", "must be at least 1")
+        if self.pyramid:
+            need(self.pyramid_num_scales >= 1, "--pyramid-num-scales", "must be at least 1")
+            need(0 < self.pyramid_min_scale <= 1, "--pyramid-min-scale", "must be in (0, 1]")
+            need(0 < self.pyramid_max_scale <= 1, "--pyramid-max-scale", "must be in (0, 1]")
+            need(
+                self.pyramid_num_scales == 1 or self.pyramid_min_scale < self.pyramid_max_scale,
+                "--pyramid-max-scale",
+                "must exceed --pyramid-min-scale when there are several scales",
+            )
+            need(self.pyramid_grid_long_side >= 1, "--pyramid-grid-long-side", "must be at least 1")
+        if self.dino:
+            need(self.dino_dim >= 1, "--dino-dim", "must be at least 1")
+            need(self.dino_short_side >= DINO_PATCH_SIZE, "--dino-short-side", f"must be at least {DINO_PATCH_SIZE}")
+            need(self.dino_pca_views >= 1, "--dino-pca-views", "must be at least 1")
+
     def mask_settings(self) -> MaskGeneratorSettings:
         return MaskGeneratorSettings(
             points_per_side=self.sam_points_per_side,
@@ -243,7 +279,6 @@ def run_shards(config: PreprocessConfig, count: int, initializer: Optional[Calla
     Args:
         initializer: run first in every shard process (e.g. to register extra architectures).
     """
-    import dataclasses
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -256,47 +291,6 @@ def run_shards(config: PreprocessConfig, count: int, initializer: Optional[Calla
             if error is not None:
                 raise PreprocessError(f"--jobs {count}: shard {shard.shard} failed ({error}); finished views are "
                                       f"kept, rerun the same command to resume") from None  # fmt: skip
-
-
-def validate_config(config: PreprocessConfig) -> None:
-    """Range checks; raise PreprocessError naming the flag."""
-
-    def need(condition: bool, flag: str, rule: str) -> None:
-        if not condition:
-            raise PreprocessError(f"{flag} {getattr(config, flag[2:].replace('-', '_'))!r}: {rule}")
-
-    check_finite_options(config)
-    # IoU thresholds of the duplicate removals (score filters may lie outside [0, 1]: they then keep all or none)
-    for flag in ("--sam-box-nms-thresh", "--sam-crop-nms-thresh", "--mask-nms-iou-thresh", "--mask-nms-inner-thresh"):
-        need(0.0 <= getattr(config, flag[2:].replace("-", "_")) <= 1.0, flag, "must be in [0, 1]")
-    need(config.sam_min_mask_region_area >= 0, "--sam-min-mask-region-area", "must be >= 0")
-    need(config.mask_min_visible_pixels >= 0, "--mask-min-visible-pixels", "must be >= 0")
-
-    need(config.max_height >= 8, "--max-height", "must be at least 8")
-    need(config.jobs >= 1, "--jobs", "must be at least 1")
-    if config.shard is not None:
-        shard_of(config.shard)
-        need(config.jobs == 1, "--jobs", "runs the shards itself; drop --shard")
-        need(not config.finalize_only, "--finalize-only", "finalizes after the shards; drop --shard")
-    need(config.sam_points_per_side >= 1, "--sam-points-per-side", "must be at least 1")
-    need(config.sam_points_per_batch >= 1, "--sam-points-per-batch", "must be at least 1")
-    need(config.sam_crop_n_layers >= 0, "--sam-crop-n-layers", "must be >= 0")
-    need(config.sam_crop_n_points_downscale_factor >= 1, "--sam-crop-n-points-downscale-factor", "must be >= 1")
-    need(config.clip_batch_size >= 1, "--clip-batch-size", "must be at least 1")
-    if config.pyramid:
-        need(config.pyramid_num_scales >= 1, "--pyramid-num-scales", "must be at least 1")
-        need(0 < config.pyramid_min_scale <= 1, "--pyramid-min-scale", "must be in (0, 1]")
-        need(0 < config.pyramid_max_scale <= 1, "--pyramid-max-scale", "must be in (0, 1]")
-        need(
-            config.pyramid_num_scales == 1 or config.pyramid_min_scale < config.pyramid_max_scale,
-            "--pyramid-max-scale",
-            "must exceed --pyramid-min-scale when there are several scales",
-        )
-        need(config.pyramid_grid_long_side >= 1, "--pyramid-grid-long-side", "must be at least 1")
-    if config.dino:
-        need(config.dino_dim >= 1, "--dino-dim", "must be at least 1")
-        need(config.dino_short_side >= DINO_PATCH_SIZE, "--dino-short-side", f"must be at least {DINO_PATCH_SIZE}")
-        need(config.dino_pca_views >= 1, "--dino-pca-views", "must be at least 1")
 
 
 def scene_views(scene_dir: Path) -> List[Tuple[str, Path]]:
@@ -347,76 +341,6 @@ def _with_extension(path: Path) -> Path:
     return path
 
 
-def load_image(path: Path, max_height: int) -> np.ndarray:
-    """[H, W, 3] uint8 RGB; taller than max_height: downscaled (Lanczos, aspect kept, width truncated as LangSplat)."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as img:
-            img.load()
-            if img.mode in ("I;16", "I;16B", "I;16L", "I"):
-                array = np.asarray(img, dtype=np.float64)
-                gray = np.clip(array / (257.0 if array.max() > 255 else 1.0), 0, 255).astype(np.uint8)
-                img = Image.fromarray(np.stack([gray] * 3, axis=-1))
-            else:
-                img = img.convert("RGB")
-            height, width = img.height, img.width
-            if height > max_height:
-                scale = height / max_height
-                img = img.resize((max(1, int(width / scale)), max_height), Image.Resampling.LANCZOS)
-            return np.array(img, dtype=np.uint8)  # a writable copy (torch.from_numpy warns on read-only)
-    except FileNotFoundError:
-        raise PreprocessError(f"{path}: image not found (listed by the scene); add it or remove the frame") from None
-    except (UnidentifiedImageError, OSError, ValueError) as err:
-        raise PreprocessError(
-            f"{path}: cannot read image ({type(err).__name__}: {err}); fix or replace the file"
-        ) from None
-
-
-def stage_configs(config: PreprocessConfig) -> Dict[str, Dict[str, Any]]:
-    """What each stage's files depend on (hashed by CacheWriter); device and batch sizes are left out."""
-    seed = config.seed
-    common = {"max_height": config.max_height, "random_weights": config.random_weights}
-    masks = {
-        "model": "sam",
-        "model_type": config.sam_model_type,
-        "weights": sam_weights_name(config.sam_model_type, config.sam_checkpoint, config.random_weights, seed),
-        "level": "whole (multimask output 2, LangSplat 'l')",
-        "painting": "larger masks first; ids by decreasing area",
-        **{k: v for k, v in vars(config.mask_settings()).items() if k != "points_per_batch"},
-        **common,
-    }
-    clip_identity = {
-        "model": config.clip_model,
-        "weights": clip_weights_name(config.clip_model, config.clip_pretrained, config.random_weights, seed),
-        "background": config.clip_background,
-        **common,
-    }
-    configs: Dict[str, Dict[str, Any]] = {
-        "masks": masks,
-        "clip": {**clip_identity, "crop": "visible id-map pixels, tight box, square pad, bilinear antialias"},
-    }
-    if config.pyramid:
-        configs["pyramid"] = {
-            **clip_identity,
-            "scales": list(config.scales()),
-            "grid_long_side": config.pyramid_grid_long_side,
-            "tile": "square, side scale x image height, centred on grid cells",
-        }
-    if config.dino:
-        configs["dino"] = {
-            "model": config.dino_model,
-            "backend": "hub" if config.dino_hub_dir is not None else "timm",
-            "weights": dino_weights_name(config.dino_model, config.dino_weights, config.random_weights, seed),
-            "short_side": config.dino_short_side,
-            "pca": config.dino_pca,
-            "pca_views": config.dino_pca_views if config.dino_pca == "scene" else None,
-            "normalisation": "unit mean squared norm of the fit features",
-            **common,
-        }
-    return configs
-
-
 # --------------------------------------------------------------------------------------------------------------
 # Models, loaded only for stages with work left
 
@@ -437,22 +361,24 @@ class _Models:
         if config.random_weights:
             return
         # all weights are resolved before any model is built: every missing file is reported before heavy work
-        if "masks" in stages:
+        needed = _models_of(stages)
+        if "sam" in needed:
             self._paths["sam"] = resolve_sam_checkpoint(config.sam_model_type, config.sam_checkpoint, config.download)
-        if "clip" in stages or "pyramid" in stages:
+        if "clip" in needed:
             self._paths["clip"] = resolve_clip_weights(
                 config.clip_model, config.clip_pretrained, config.clip_cache_dir, config.download
             )
-        if "dino" in stages:
+        if "dino" in needed:
             self._paths["dino"] = resolve_dino_weights(config.dino_model, config.dino_weights, config.download)
 
     def build(self, stages: Sequence[str]) -> None:
         """Build now the models `stages` need."""
-        if "masks" in stages:
+        needed = _models_of(stages)
+        if "sam" in needed:
             _ = self.mask_generator
-        if "clip" in stages or "pyramid" in stages:
+        if "clip" in needed:
             _ = self.clip
-        if "dino" in stages:
+        if "dino" in needed:
             _ = self.dino
 
     def _timed(self, name: str, build: Callable[[], Any]) -> Any:
@@ -510,15 +436,9 @@ class _Models:
         return self._dino
 
 
-def _image_tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:
-    """[H, W, 3] uint8 -> [3, H, W] float32 in [0, 1] on device."""
-    return torch.from_numpy(image).to(device).permute(2, 0, 1).float().div_(255.0)
-
-
-def _dino_features(models: _Models, image: torch.Tensor, config: PreprocessConfig) -> torch.Tensor:
-    """[h, w, C] DINO features of image [3, H, W] in [0, 1]."""
-    grid = dino_grid(image.shape[1], image.shape[2], config.dino_short_side, DINO_PATCH_SIZE)
-    return models.dino.features(image, grid)
+def _models_of(stages: Sequence[str]) -> set:
+    """The models ("sam", "clip", "dino") the named stages need (the stage table says which)."""
+    return {model for stage in PREPROCESS_STAGES if stage.name in stages for model in stage.models}
 
 
 def _progress(enabled: bool):
@@ -544,6 +464,22 @@ def _progress(enabled: bool):
     )
 
 
+def shard_settings(config: PreprocessConfig) -> Dict[str, Any]:
+    """Flag -> value of every option that can enter a stage's files: what a --shard job records and names when
+    another shard's differ (run-only options such as the device, batch sizes and progress are left out)."""
+    return {
+        "--" + f.name.replace("_", "-"): getattr(config, f.name)
+        for f in dataclasses.fields(config)
+        if f.name not in _RUN_ONLY_OPTIONS
+    }
+
+
+_RUN_ONLY_OPTIONS = frozenset(
+    {"data", "cache_dir_name", "device", "download", "progress", "overwrite", "shard", "finalize_only", "jobs",
+     "sam_points_per_batch", "clip_batch_size", "clip_half", "clip_cache_dir"}
+)  # fmt: skip
+
+
 # --------------------------------------------------------------------------------------------------------------
 # The run
 
@@ -556,7 +492,7 @@ def preprocess_scene(
     """Build (or resume) the semantic cache of `config.data`.
 
     Args:
-        config: the settings.
+        config: the settings (range-checked first: `PreprocessConfig.validate`).
         after_view: called as after_view(index, stem) once every stage of a view is on disk (tests use it to
             simulate an interruption).
         shard_initializer: with --jobs > 1, run first in every shard process (e.g. to register architectures).
@@ -567,15 +503,67 @@ def preprocess_scene(
     Raises:
         PreprocessError / CacheError (ValueErrors): bad input or settings, missing weights; one line each.
     """
-    validate_config(config)
-    scene_dir = Path(config.data)
-    views = scene_views(scene_dir)
+    config.validate()
+    views = scene_views(Path(config.data))
     stems = [stem for stem, _ in views]
     shard = shard_of(config.shard) if config.shard is not None else None
     if config.jobs > 1:
         run_shards(config, min(config.jobs, len(views)), shard_initializer)  # then finalize: every view is on disk
     device = resolve_device(config.device)
-    configs = stage_configs(config)
+    stages = active_stages(config)
+    run = StageRun(config, _open_writer(config, views, device, shard), shard, views, device, {}, [])
+    for stage in stages:
+        if stage.open is not None:
+            stage.open(run)
+
+    mine = set(stems[shard[0] :: shard[1]]) if shard is not None else set(stems)
+    pending = {s.name: {v for v in stems if v in mine and not run.writer.has_view(s.name, v)} for s in stages}
+    if config.finalize_only:
+        missing = {stage: len(todo) for stage, todo in pending.items() if todo}
+        if missing:
+            raise PreprocessError(f"--finalize-only: {sum(missing.values())} (view, stage) files are missing "
+                                  f"({', '.join(f'{s} {n}' for s, n in missing.items())}); run the --shard jobs "
+                                  f"that own them (or rerun without --finalize-only to compute them here)")  # fmt: skip
+    reused = {stage: len(mine) - len(todo) for stage, todo in pending.items()}  # this job's views only
+    computed = {stage: 0 for stage in pending}
+    stages_with_work = [stage for stage, todo in pending.items() if todo]
+    run.models = _Models(config, device, stages_with_work, run.seconds)
+    run.models.build(stages_with_work)
+
+    with _progress(config.progress) as progress:
+        for stage in stages:
+            if stage.prepare is not None:
+                stage.prepare(run, progress)
+        tasks = {stage.name: progress.add_task(stage.name, total=len(pending[stage.name])) for stage in stages}
+        for index, (stem, path) in enumerate(views):
+            todo = [stage for stage in stages if stem in pending[stage.name]]
+            if todo:
+                image = load_image(path, config.max_height)
+                view = StageView(stem, path, image, image_tensor(image, device))
+                for stage in todo:
+                    start = time.perf_counter()
+                    run.writer.write_view(stage.name, stem, stage.compute(run, view))
+                    run.seconds[stage.name] = run.seconds.get(stage.name, 0.0) + time.perf_counter() - start
+                    computed[stage.name] += 1
+                    progress.advance(tasks[stage.name])
+            if after_view is not None:
+                after_view(index, stem)
+
+    cache = run.writer.finalize(expected_stems=stems) if shard is None else None
+    return PreprocessReport(
+        cache=cache,
+        computed=computed,
+        reused=reused,
+        seconds=run.seconds,
+        models_loaded=list(run.models.loaded),
+        warnings=run.warned,
+    )
+
+
+def _open_writer(
+    config: PreprocessConfig, views: List[Tuple[str, Path]], device: torch.device, shard: Optional[Tuple[int, int]]
+) -> CacheWriter:
+    """The cache writer of this run, after the up-front checks (room, permissions, the other shards' settings)."""
     extra: Dict[str, Any] = {
         "random_weights": config.random_weights,
         "device": str(device),
@@ -589,158 +577,28 @@ def preprocess_scene(
         extra["note"] = RANDOM_WEIGHTS_NOTE
     # The text tower that matches these image embeddings, recorded for the model, queries and evaluation.
     text_encoder = clip_text_encoder_spec(config.clip_model, config.clip_pretrained, config.random_weights, config.seed)
-    # Before any model loads: the cache folder must be writable with room for the whole cache.
     sizes = [(f["height"], f["width"]) for f in map(image_fingerprint, (p for _, p in views)) if f is not None]
     sizes = [(min(h, config.max_height), w if h <= config.max_height else int(w * config.max_height / h))
              for h, w in sizes]  # fmt: skip
-    expected = expected_cache_bytes(sizes, text_encoder.dim, config.dino_dim, config.pyramid_num_scales * config.pyramid,
-                                    config.pyramid_grid_long_side, 64 if config.dino else 0)  # fmt: skip
-    check_output_dir(scene_dir / config.cache_dir_name, expected, create=False)
-    writer = CacheWriter(
-        scene_dir,
+    if shard is not None:
+        label = f"--shard {config.shard}"
+    else:
+        label = "--finalize-only" if config.finalize_only else PREPROCESS_COMMAND
+    return open_cache_writer(
+        Path(config.data),
         PRODUCER,
-        configs,
+        stage_configs(config),
         text_encoder,
+        view_sizes=sizes,
         synthetic=False,
         dino_dim=config.dino_dim,
+        dino_long_side=64,
         cache_dir_name=config.cache_dir_name,
         extra=extra,
         overwrite=config.overwrite,
         scene_images=dict(views),
+        job=ShardJob(label, *(shard or (None, None)), settings=shard_settings(config)),
     )
-    seconds: Dict[str, float] = {}
-    warned: List[str] = []
-
-    scene_pca: Optional[DinoPca] = None
-    if "dino" in configs and config.dino_pca == "scene":
-        scene_pca = DinoPca.load(writer.root / "dino" / PCA_FILE_NAME, writer.stage_hashes["dino"])
-        # Files projected with a basis that is gone cannot be mixed with a new fit. Shards fit the same basis from
-        # the same views (deterministic), and one shard's files may already be on disk while another starts.
-        if scene_pca is None and shard is None:
-            for path in (writer.root / "dino").glob("*.npy"):
-                path.unlink()
-    mine = set(stems[shard[0] :: shard[1]]) if shard is not None else set(stems)
-    pending = {stage: {s for s in stems if s in mine and not writer.has_view(stage, s)} for stage in configs}
-    if config.finalize_only:
-        missing = {stage: len(todo) for stage, todo in pending.items() if todo}
-        if missing:
-            raise PreprocessError(f"--finalize-only: {sum(missing.values())} (view, stage) files are missing "
-                                  f"({', '.join(f'{s} {n}' for s, n in missing.items())}); run the --shard jobs "
-                                  f"that own them (or rerun without --finalize-only to compute them here)")  # fmt: skip
-    reused = {stage: len(stems) - len(todo) for stage, todo in pending.items()}
-    computed = {stage: 0 for stage in configs}
-    stages_with_work = [s for s, todo in pending.items() if todo]
-    models = _Models(config, device, stages_with_work, seconds)
-    models.build(stages_with_work)
-
-    with _progress(config.progress) as progress:
-        if "dino" in configs and config.dino_pca == "scene" and scene_pca is None:
-            start = time.perf_counter()
-            indices = pca_fit_indices(len(views), config.dino_pca_views)
-            task = progress.add_task("dino PCA fit", total=len(indices))
-            accumulator = None
-            for index in indices:
-                image_t = _image_tensor(load_image(views[index][1], config.max_height), device)
-                features = _dino_features(models, image_t, config)
-                accumulator = accumulator or CovarianceAccumulator(features.shape[-1])
-                accumulator.add(features)
-                progress.advance(task)
-            try:
-                scene_pca = accumulator.fit(config.dino_dim)
-            except ValueError as err:
-                raise PreprocessError(
-                    f"--dino-pca scene: {err}; use more views or a larger --dino-short-side"
-                ) from None
-            scene_pca.save(
-                writer.root / "dino" / PCA_FILE_NAME, writer.stage_hashes["dino"], [views[i][0] for i in indices]
-            )
-            seconds["pca_fit"] = time.perf_counter() - start
-
-        tasks = {stage: progress.add_task(f"{stage}", total=len(pending[stage])) for stage in configs}
-        for index, (stem, path) in enumerate(views):
-            todo = [stage for stage in configs if stem in pending[stage]]
-            if todo:
-                image = load_image(path, config.max_height)
-                image_t = _image_tensor(image, device)
-                id_map = None
-                for stage in todo:
-                    start = time.perf_counter()
-                    if stage == "masks":
-                        id_map, counts = generate_id_map(models.mask_generator, image, config.mask_settings())
-                        if counts["painted"] == 0:
-                            message = (
-                                f"{path}: no SAM mask survived in view '{stem}' ({counts['proposals']} "
-                                f"proposals); writing an all -1 id map with no embeddings (K = 0)"
-                            )
-                            warnings.warn(message, PreprocessWarning, stacklevel=2)
-                            warned.append(message)
-                        writer.write_view("masks", stem, id_map)
-                    elif stage == "clip":
-                        if id_map is None:
-                            id_map = _kept_masks(writer, stem, image.shape[:2])
-                        num_masks = int(id_map.max()) + 1
-                        embeddings = embed_masks(
-                            models.clip,
-                            image_t,
-                            torch.from_numpy(id_map.astype(np.int64)),
-                            num_masks,
-                            config.clip_batch_size,
-                            BACKGROUNDS[config.clip_background],
-                        )
-                        writer.write_view("clip", stem, embeddings.numpy())
-                    elif stage == "pyramid":
-                        grid = grid_shape(image.shape[0], image.shape[1], config.pyramid_grid_long_side)
-                        tiles = embed_pyramid(
-                            models.clip,
-                            image_t,
-                            config.scales(),
-                            grid,
-                            config.clip_batch_size,
-                            BACKGROUNDS[config.clip_background],
-                        )
-                        writer.write_view("pyramid", stem, tiles.numpy())
-                    elif stage == "dino":
-                        features = _dino_features(models, image_t, config)
-                        if scene_pca is not None:
-                            projected = scene_pca.project(features)
-                        else:
-                            accumulator = CovarianceAccumulator(features.shape[-1])
-                            accumulator.add(features)
-                            try:
-                                projected = accumulator.fit(config.dino_dim).project(features)
-                            except ValueError as err:
-                                raise PreprocessError(
-                                    f"{path}: --dino-pca view: {err}; use a larger "
-                                    f"--dino-short-side or --dino-pca scene"
-                                ) from None
-                        writer.write_view("dino", stem, projected)
-                    seconds[stage] = seconds.get(stage, 0.0) + time.perf_counter() - start
-                    computed[stage] += 1
-                    progress.advance(tasks[stage])
-            if after_view is not None:
-                after_view(index, stem)
-
-    cache = writer.finalize(expected_stems=stems) if shard is None else None
-    return PreprocessReport(
-        cache=cache,
-        computed=computed,
-        reused=reused,
-        seconds=seconds,
-        models_loaded=list(models.loaded),
-        warnings=warned,
-    )
-
-
-def _kept_masks(writer: CacheWriter, stem: str, image_hw: Tuple[int, int]) -> np.ndarray:
-    """The id map written by an earlier run (its masks stage is current), checked against the image size."""
-    path = writer.root / "masks" / f"{stem}.npy"
-    id_map = np.load(path, allow_pickle=False).astype(np.int32)
-    if id_map.shape != tuple(image_hw):
-        raise PreprocessError(
-            f"{path}: masks are {id_map.shape[1]}x{id_map.shape[0]} but the image is now "
-            f"{image_hw[1]}x{image_hw[0]} (image replaced?); delete {writer.root} and rerun"
-        )
-    return id_map
 
 
 def _format_warning(message, category, filename, lineno, line=None) -> str:

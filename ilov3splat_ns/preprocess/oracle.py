@@ -22,18 +22,11 @@ import numpy as np
 
 from ilov3splat_ns.encoders.base import TextEncoderSpec
 from ilov3splat_ns.encoders.oracle import ORACLE_SCHEME, category_embedding, hashed_gaussian, normalize_category
-from ilov3splat_ns.formats.cache import (
-    DEFAULT_CACHE_DIR_NAME,
-    CacheError,
-    CacheWriter,
-    SemanticCache,
-    expected_cache_bytes,
-    grid_shape,
-    transforms_frame_paths,
-)
+from ilov3splat_ns.formats.cache_layout import DEFAULT_CACHE_DIR_NAME, CacheError, grid_shape, transforms_frame_paths
+from ilov3splat_ns.formats.cache_reader import SemanticCache
+from ilov3splat_ns.formats.cache_writer import open_cache_writer
 from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.utils.cli import run_cli
-from ilov3splat_ns.utils.io import check_output_dir
 
 ORACLE_PRODUCER = "oracle"
 BACKGROUND_CATEGORY = "background"
@@ -249,18 +242,16 @@ def build_oracle_cache(config: OracleCacheConfig) -> SemanticCache:
     frame_paths = transforms_frame_paths(scene_dir)
     scene_images = {p.stem: p for p in frame_paths} if frame_paths is not None else None
     # Before any view is computed: the cache folder must be writable with room for the whole cache.
-    sizes = [gt.instance_map(stem).shape for stem in stems[:1]] * len(stems)
-    expected = expected_cache_bytes(sizes, config.clip_dim, config.dino_dim, len(config.pyramid_scales) * config.pyramid,
-                                    config.pyramid_grid_long_side, config.dino_long_side if config.dino else 0,
-                                    masks_per_view=len(instance_categories))  # fmt: skip
-    check_output_dir(scene_dir / config.cache_dir_name, expected, create=False)
-    writer = CacheWriter(
+    writer = open_cache_writer(
         scene_dir,
         ORACLE_PRODUCER,
         stage_configs,
         text_encoder,
+        view_sizes=[gt.instance_map(stem).shape for stem in stems[:1]] * len(stems),
         synthetic=True,
         dino_dim=config.dino_dim,
+        dino_long_side=config.dino_long_side,
+        masks_per_view=len(instance_categories),
         cache_dir_name=config.cache_dir_name,
         extra={
             "note": SYNTHETIC_NOTE,

@@ -23,21 +23,25 @@ EXIT_BAD_INPUT = 2
 ConfigT = TypeVar("ConfigT")
 
 _OS_HINTS = {
-    errno.ENOSPC: "the disk is full; free space or write elsewhere (--output-dir)",
-    errno.EDQUOT: "the disk quota is exceeded; free space or write elsewhere (--output-dir)",
-    errno.EACCES: "permission denied; fix the permissions or write elsewhere (--output-dir)",
-    errno.EPERM: "operation not permitted; fix the permissions or write elsewhere (--output-dir)",
-    errno.EROFS: "the file system is read-only; write elsewhere (--output-dir)",
+    errno.ENOSPC: "the disk is full; free space or write elsewhere ({elsewhere})",
+    errno.EDQUOT: "the disk quota is exceeded; free space or write elsewhere ({elsewhere})",
+    errno.EACCES: "permission denied; fix the permissions or write elsewhere ({elsewhere})",
+    errno.EPERM: "operation not permitted; fix the permissions or write elsewhere ({elsewhere})",
+    errno.EROFS: "the file system is read-only; write elsewhere ({elsewhere})",
     errno.ENOTDIR: "a part of the path is a file, not a folder; choose another path",
     errno.EISDIR: "the path is a folder, not a file; choose another path",
     errno.EEXIST: "the path exists and is in the way; remove it or choose another path",
 }
 
 
-def os_error_message(err: OSError) -> str:
-    """One line for an OSError: the path, the errno's meaning and the fix."""
+def os_error_message(err: OSError, elsewhere: str = "--output-dir") -> str:
+    """One line for an OSError: the path, the errno's meaning and the fix.
+
+    Args:
+        elsewhere: how the command that failed writes elsewhere (its flag), for a full or read-only disk.
+    """
     path = err.filename if err.filename is not None else "(no path)"
-    hint = _OS_HINTS.get(err.errno or -1, "check the path")
+    hint = _OS_HINTS.get(err.errno or -1, "check the path").format(elsewhere=elsewhere)
     reason = (err.strerror or type(err).__name__).replace("\n", " ")
     return f"{path}: {reason}: {hint}"
 
