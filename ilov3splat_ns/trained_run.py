@@ -34,7 +34,7 @@ from ilov3splat_ns.clustering.two_stage import ClusteringConfig, cluster_instanc
 from ilov3splat_ns.encoders.base import TextEncoder
 from ilov3splat_ns.encoders.registry import build_text_encoder
 from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.formats.cache import SemanticsRecord
+from ilov3splat_ns.formats.cache_record import SemanticsRecord
 from ilov3splat_ns.utils.checkpoints import check_checkpoint_file, register_safe_globals
 from ilov3splat_ns.utils.progress import status
 

@@ -11,7 +11,9 @@ import torch.nn.functional as F
 from ilov3splat_ns.data.datamanager import ViewSemantics
 from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
 from ilov3splat_ns.data.view_tensors import ViewTensorCache, load_view_tensors, mapped_view_tensors
-from ilov3splat_ns.formats.cache import CacheError, ViewCache, memmap_npy
+from ilov3splat_ns.formats.cache_layout import CacheError
+from ilov3splat_ns.formats.cache_record import ViewCache
+from ilov3splat_ns.formats.npy import memmap_npy
 
 
 def _unit(rng, *shape):

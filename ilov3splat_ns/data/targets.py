@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ilov3splat_ns.data.view_tensors import ViewTensors, check_mask_ids, mapped_view_tensors
-from ilov3splat_ns.formats.cache import ViewCache
+from ilov3splat_ns.formats.cache_record import ViewCache
 
 DEFAULT_MASK_WEIGHT = 0.5
 _EPS = 1e-6

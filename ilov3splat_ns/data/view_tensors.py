@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ilov3splat_ns.formats.cache import CacheError, ViewCache
+from ilov3splat_ns.formats.cache_layout import CacheError
+from ilov3splat_ns.formats.cache_record import ViewCache
 
 
 class ViewTensors(NamedTuple):
