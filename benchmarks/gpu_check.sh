@@ -10,7 +10,7 @@
 #     (torch reference / Triton at 300k and 1M points), one joint step's time and peak memory at the authors'
 #     capacity, garden, then splatfacto / ilov3splat RGB / ilov3splat joint at ITERS in one lego run
 #     (for a short device budget)
-#   SPEED=1: issue 13's joint-step speed: CUDA tests (lattice render, compiled losses, device targets), the
+#   SPEED=1: the joint step's speed: CUDA tests (lattice render, compiled losses, device targets), the
 #     semantic part of a step eager vs compiled, one joint step at the authors' capacity, splatfacto vs the joint
 #     model before / now on lego at ITERS and at full resolution (FULL_ITERS), then clustering and query at
 #     100k / 1M / 3M Gaussians (CLUSTER_SIZES; each size bounded by CLUSTER_TIMEOUT, default 100 s);

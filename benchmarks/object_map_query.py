@@ -1,4 +1,4 @@
-"""Object-map query time after loading, for K objects (issue 14's target: <= 10 ms for 1,000 objects on the CPU).
+"""Object-map query time after loading, for K objects (target: <= 10 ms for 1,000 objects on the CPU).
 
 A map of K objects with random unit 512-d embeddings is written to a temporary folder (the format of
 docs/object_map.md), loaded once, then queried:

@@ -134,7 +134,7 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     """Extent of each seed Gaussian along the seed cloud's local normal (PCA of its 16 nearest seeds), as a fraction
     of splatfacto's isotropic extent (the mean distance to 3 neighbours), which it keeps in the tangent plane;
     1: splatfacto's round seeds. Flat seeds keep a sparse surface thin: round ones make a slab whose splits leave a
-    layer under it, which only views from below the surface's edge show (a skirt; docs/performance.md, issue 16)."""
+    layer under it, which only views from below the surface's edge show (a skirt; docs/performance.md, "Scenes unlike the demo")."""
     background: Literal["auto", "learned", "splatfacto"] = "auto"
     """Colour behind the Gaussians: learned (one RGB parameter, initialised to the training images' border colour,
     used in training and evaluation: an open backdrop no geometry covers), splatfacto (background_color, random in

@@ -5,7 +5,7 @@ known, including two instances of one category, and optionally small uncategoris
 Views on a ring/hemisphere look at the table centre; images are ray cast analytically (Lambertian shading, ambient
 term, hard shadows, optional supersampling), so depth and instance maps are exact at each pixel-centre ray. The
 backdrop is transparent (RGBA, the demo) or an opaque light colour that no geometry covers
-(`open_backdrop_scene`, the held-out variant of issue 16).
+(`open_backdrop_scene`, the held-out variant: scenes unlike the demo).
 
 Output folder (see docs/ground_truth.md for the ground-truth part):
 
@@ -167,7 +167,7 @@ CLUTTER_CATEGORY = "clutter"
 
 
 def open_backdrop_scene(seed: int = 0, **overrides) -> SyntheticSceneConfig:
-    """The held-out variant of issue 16: six objects (two categories twice), three clutter objects, an opaque light
+    """The held-out variant (scenes unlike the demo): six objects (two categories twice), three clutter objects, an opaque light
     backdrop that no geometry covers (RGB images, no alpha), cameras from 15 to 70 degrees of elevation, 24 views
     160x160 and 17k seed points. Keyword arguments override fields (e.g. a smaller size for tests)."""
     fields_ = dict(
@@ -702,7 +702,7 @@ class SyntheticSceneCLI:
     overwrite: bool = False
     """Replace an existing scene written by this generator."""
     preset: Literal["demo", "open-backdrop"] = "demo"
-    """Starting point: the demo's scene, or issue 16's held-out variant (open_backdrop_scene); flags you pass with a
+    """Starting point: the demo's scene, or the held-out open-backdrop variant (open_backdrop_scene); flags you pass with a
     value other than the demo default override it."""
     scene: SyntheticSceneConfig = field(default_factory=SyntheticSceneConfig)
     """Scene parameters."""
