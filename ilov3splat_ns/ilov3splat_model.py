@@ -41,6 +41,10 @@ def lpips_weights_available() -> bool:
     return os.path.exists(os.path.join(torch.hub.get_dir(), "checkpoints", _LPIPS_ALEXNET_CHECKPOINT))
 
 
+_EAGER_VIEWMAT = getattr(get_viewmat, "_torchdynamo_orig_callable", get_viewmat)
+"""splatfacto's get_viewmat without its torch.compile wrapper (same function)."""
+
+
 class SemanticConfigError(Ilov3SplatError):
     """The model's semantic settings do not fit the scene's semantic cache."""
 
@@ -460,7 +464,10 @@ class Ilov3SplatModel(SplatfactoModel):
         """gsplat's world-to-camera [1, 4, 4] and intrinsics [1, 3, 3] at the current training resolution, W, H."""
         scale_factor = self._get_downscale_factor()
         camera.rescale_output_resolution(1 / scale_factor)
-        viewmat = get_viewmat(camera_to_world)
+        # splatfacto's get_viewmat is torch.compile'd; outside training (viewer, eval, queries) its first call would
+        # compile, and the viewer interrupts a render when the camera moves: an interrupt inside dynamo's compile
+        # escapes the viewer's render loop as InternalTorchDynamoError and stops its render thread for good.
+        viewmat = (get_viewmat if self.training else _EAGER_VIEWMAT)(camera_to_world)
         K = camera.get_intrinsics_matrices().to(self.device)
         W, H = int(camera.width.item()), int(camera.height.item())
         camera.rescale_output_resolution(scale_factor)  # type: ignore

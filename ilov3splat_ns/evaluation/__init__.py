@@ -1,1 +1,1 @@
-"""Semantic evaluation (METHOD.md §7) shared by `ns-eval`, the standalone evaluators and the benchmark runner."""
+"""Semantic evaluation (docs/method.md §7) shared by `ns-eval`, the standalone evaluators and the benchmark runner."""

@@ -1,4 +1,4 @@
-"""The two semantic protocols of METHOD.md §7 on a trained run, shared by `ns-eval` (the Ilov3Splat pipeline), the
+"""The two semantic protocols of docs/method.md §7 on a trained run, shared by `ns-eval` (the Ilov3Splat pipeline), the
 standalone evaluators (`ilov3splat-eval-selection`, `ilov3splat-eval-instances`) and `ilov3splat-benchmark`.
 
 3D object selection: one text query per category; the selected Gaussians' rendered silhouette (selected share of

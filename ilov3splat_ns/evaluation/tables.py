@@ -1,4 +1,4 @@
-"""The paper's result tables (METHOD.md §7) with our rows beside the published ones, as Markdown and JSON.
+"""The paper's result tables (docs/method.md §7) with our rows beside the published ones, as Markdown and JSON.
 
 Table 1 (LERF-OVS 3D object selection): per-scene mIoU and mAcc@0.25 for figurines, teatime, ramen, waldo_kitchen
 and their mean. Table 2 (ScanNet class-agnostic instance segmentation): mIoU and mAcc@0.25 over the ten scenes.

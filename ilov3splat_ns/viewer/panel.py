@@ -1,4 +1,4 @@
-"""The "Ilov3Splat" panel of the Nerfstudio viewer: text queries, click to select, export (METHOD.md §6).
+"""The "Ilov3Splat" panel of the Nerfstudio viewer: text queries, click to select, export (docs/method.md §6).
 
 The Ilov3Splat pipeline owns one `QueryPanel` (an attribute, so nerfstudio's viewer finds its elements and installs
 them in the Control tab, in `ns-train ilov3splat --vis viewer` and in `ns-viewer --load-config RUN/config.yml`);
