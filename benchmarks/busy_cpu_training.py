@@ -1,6 +1,6 @@
 """The demo's training on a busy CPU: seconds per step with and without a competing CPU-bound process.
 
-Runs the demo's own `ns-train ilov3splat` command (`ilov3splat_ns.demo.train_command`: the demo scene, 20 views
+Runs the demo's own `ns-train ilov3splat-short` command (`ilov3splat_ns.demo.train_command`: the demo scene, 20 views
 128x96, joint model from --semantic-start-step) for a few iterations per case and reads the per-step times from the
 run's progress log (RUN/progress.jsonl: nerfstudio's iteration time, a running average), then prints the median over
 the steps after --skip. Cases (each with and without one `python -c "while True: pass"` beside it):
@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ilov3splat_ns.demo import DemoConfig, train_command  # noqa: E402
+from ilov3splat_ns.demo import DEMO_METHOD, DemoConfig, train_command  # noqa: E402
 from ilov3splat_ns.formats.cache import CacheError, SemanticCache  # noqa: E402
 from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache  # noqa: E402
 from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene  # noqa: E402
@@ -48,7 +48,7 @@ def case_env(case: str) -> dict:
 def run_case(case: str, competitor: bool, scene: Path, out: Path, iterations: int, skip: int) -> dict:
     folder = out / f"{case}-{'busy' if competitor else 'quiet'}"
     shutil.rmtree(folder, ignore_errors=True)  # a fresh run, not a resumed one
-    run_dir = folder / "runs" / "synthetic" / "ilov3splat" / "run"
+    run_dir = folder / "runs" / "synthetic" / DEMO_METHOD / "run"
     config = DemoConfig(output_dir=folder, max_num_iterations=iterations, semantic_start_step=min(10, iterations))
     env = case_env(case)
     load_before = busy_cores()

@@ -1,11 +1,11 @@
 """`ilov3splat-demo`: the README's main job, end to end on the embedded synthetic table-top scene.
 
-Generates the scene and its oracle semantic cache (once), trains `ns-train ilov3splat` on it, evaluates the
-checkpoint with `ns-eval`, decodes instances, answers a text query and scores instance segmentation and text
-selection against the ground truth, leaving under the output folder:
+Generates the scene and its oracle semantic cache (once), trains `ns-train ilov3splat-short` (the method's short CPU
+variant) on it, evaluates the checkpoint with `ns-eval`, decodes instances, answers a text query and scores instance
+segmentation and text selection against the ground truth, leaving under the output folder:
 
     OUTPUT/scene/                      the generated scene (nerfstudio format + ground truth)
-    OUTPUT/runs/synthetic/ilov3splat/run/config.yml   the run (checkpoints in nerfstudio_models/)
+    OUTPUT/runs/synthetic/ilov3splat-short/run/config.yml  the run (checkpoints in nerfstudio_models/)
     OUTPUT/renders/                    ns-eval's rendered eval views (ground truth | render)
     OUTPUT/eval.json                   ns-eval metrics
     OUTPUT/query/                      the queries' summary.json, <query>.ply and per-view masks <query>/<view>.png
@@ -39,6 +39,9 @@ from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import atomic_write_text, check_output_dir
 from ilov3splat_ns.utils.progress import PROGRESS_FILE, follow_progress, format_progress
 from ilov3splat_ns.utils.threads import apply_thread_policy, thread_env
+
+DEMO_METHOD = "ilov3splat-short"
+"""The demo trains nerfstudio's registered short CPU variant (`ilov3splat_config.ilov3splat_short_trainer_config`)."""
 
 
 @dataclass
@@ -108,25 +111,9 @@ def _show_progress(path: Path, process: subprocess.Popen) -> None:
         print(flush=True)
 
 
-def short_run_flags(iterations: int, semantic_start_step: int) -> List[str]:
-    """The model flags of a short CPU run (the demo's recipe; splatfacto's schedule is tuned for 30k iterations)."""
-    flags = ["--pipeline.model.semantic-start-step", str(semantic_start_step)]
-    flags += ["--pipeline.model.instance-ramp-steps", "100"]
-    # A small scene: smaller hash tables (2^15) and pixel sample keep a CPU iteration short.
-    for grid in (0, 1):
-        flags += [f"--pipeline.model.language-field.grids.grids.{grid}.log2-hashmap-size", "15"]
-    flags += ["--pipeline.model.semantic-pixels", "2048"]
-    # Few iterations: full resolution from the start and densification from step 100.
-    flags += ["--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "100"]
-    flags += ["--pipeline.model.refine-every", "50"]
-    # Sparse seeds, few steps: flat seeds and a mean-opacity penalty keep surfaces thin (issue 16's skirt).
-    flags += ["--pipeline.model.seed-normal-scale", "0.1", "--pipeline.model.opacity-reg-weight", "0.05"]
-    return flags
-
-
 def train_command(config: DemoConfig, out: Path, scene_dir: Path, checkpoints: Path) -> List[str]:
-    """The demo's `ns-train ilov3splat` command line (continuing from the last checkpoint in `checkpoints`)."""
-    train = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat"]
+    """The demo's `ns-train ilov3splat-short` command line (continuing from the last checkpoint in `checkpoints`)."""
+    train = [sys.executable, "-m", "nerfstudio.scripts.train", DEMO_METHOD]
     train += ["--output-dir", str(out / "runs"), "--experiment-name", "synthetic", "--timestamp", "run"]
     saved = sorted(checkpoints.glob("step-*.ckpt")) if not config.overwrite else []
     # nerfstudio resumes at the saved step + 1 and then runs --max-num-iterations more steps.
@@ -134,7 +121,7 @@ def train_command(config: DemoConfig, out: Path, scene_dir: Path, checkpoints: P
     train += ["--max-num-iterations", str(config.max_num_iterations - done), "--steps-per-save", "200"]
     train += ["--vis", "tensorboard", "--viewer.quit-on-train-completion", "True"]
     train += ["--logging.steps-per-log", "1"]  # a progress line (RUN/progress.jsonl) every step
-    train += short_run_flags(config.max_num_iterations, config.semantic_start_step)
+    train += ["--pipeline.model.semantic-start-step", str(config.semantic_start_step)]
     if saved:
         train += ["--load-dir", str(checkpoints)]  # an interrupted run continues from its last checkpoint
     train += ["nerfstudio-data", "--data", str(scene_dir)]
@@ -181,7 +168,7 @@ def run_demo(config: DemoConfig) -> Dict:
         build_oracle_cache(OracleCacheConfig(data=scene_dir, overwrite=config.overwrite))
         timings["oracle_cache_s"] = time.perf_counter() - start
 
-    run_dir = out / "runs" / "synthetic" / "ilov3splat" / "run"
+    run_dir = out / "runs" / "synthetic" / DEMO_METHOD / "run"
     progress = run_dir / PROGRESS_FILE
     checkpoints = run_dir / "nerfstudio_models"
     last_checkpoint = checkpoints / f"step-{config.max_num_iterations - 1:09d}.ckpt"

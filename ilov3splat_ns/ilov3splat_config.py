@@ -1,4 +1,5 @@
-"""The `ilov3splat` method for `ns-train`, registered through the `nerfstudio.method_configs` entry point.
+"""The `ilov3splat` method for `ns-train` and its short CPU variant `ilov3splat-short`, registered through the
+`nerfstudio.method_configs` entry point (as nerfstudio registers `splatfacto-big` beside `splatfacto`).
 
 Built from nerfstudio's components directly (not from `nerfstudio.configs.method_configs`, whose import during
 method discovery is circular). Importing it registers the checkpoints' safe globals (`utils.checkpoints`).
@@ -113,7 +114,41 @@ def ilov3splat_trainer_config() -> TrainerConfig:
     )
 
 
+SHORT_RUN_ITERATIONS = 600
+"""`ilov3splat-short`'s default --max-num-iterations (the demo's: a few minutes on 2 CPU cores)."""
+
+
+def ilov3splat_short_trainer_config() -> TrainerConfig:
+    """`ns-train ilov3splat-short`: the short CPU recipe of the demo, `configs/synthetic` and the tests, on a small
+    scene (splatfacto's schedule is tuned for 30k iterations). Everything that depends on the iteration count stays a
+    flag: `--max-num-iterations`, `--pipeline.model.semantic-start-step` (default a third of the run)."""
+    config = ilov3splat_trainer_config()
+    config.method_name = "ilov3splat-short"
+    config.max_num_iterations = SHORT_RUN_ITERATIONS
+    model = config.pipeline.model
+    model.semantic_start_step = SHORT_RUN_ITERATIONS // 3
+    model.instance_ramp_steps = 100
+    # A small scene: smaller hash tables (2^15) and pixel sample keep a CPU iteration short.
+    grids = model.language_field.grids
+    grids.grids = tuple(replace(grid, log2_hashmap_size=15) for grid in grids.grids)
+    model.semantic_pixels = 2048
+    # Few iterations: full resolution from the start and densification from step 100.
+    model.num_downscales = 0
+    model.warmup_length = 100
+    model.refine_every = 50
+    # Sparse seeds, few steps: flat seeds and a mean-opacity penalty keep surfaces thin (the open backdrop's skirt,
+    # docs/performance.md).
+    model.seed_normal_scale = 0.1
+    model.opacity_reg_weight = 0.05
+    return config
+
+
 ilov3splat_method = MethodSpecification(
     config=ilov3splat_trainer_config(),
     description="Ilov3Splat: instance-level, open-vocabulary scene understanding on Gaussian Splatting.",
+)
+
+ilov3splat_short_method = MethodSpecification(
+    config=ilov3splat_short_trainer_config(),
+    description="Ilov3Splat's short CPU recipe (600 iterations, small hash tables; the demo's).",
 )

@@ -37,6 +37,8 @@ from ilov3splat_ns.utils.checkpoints import register_safe_globals
 from ilov3splat_ns.utils.progress import status
 
 METHOD_NAME = "ilov3splat"
+METHOD_NAMES = (METHOD_NAME, "ilov3splat-short")
+"""The methods whose runs carry the semantic heads (`ilov3splat_config`: the method and its short variant)."""
 
 
 class RunError(Ilov3SplatError):
@@ -83,7 +85,7 @@ class TrainedRun:
         if not sorted(checkpoint_dir.glob("step-*.ckpt")):
             raise RunError(f"{checkpoint_dir}: no checkpoint (step-*.ckpt); train the run (or let it save) first")
         method = _method_name(config_path)
-        if method != METHOD_NAME:
+        if method not in METHOD_NAMES:
             raise RunError(f"--load-config {config_path}: a {method!r} run has no instance or language features; "
                            f"train with `ns-train {METHOD_NAME}`")  # fmt: skip
         from nerfstudio.utils.eval_utils import eval_setup

@@ -1,6 +1,6 @@
 """Take the README's viewer screenshot: the browser test (tests/test_viewer.py) on a trained run, e.g. the demo's.
 
-    python scripts/viewer_screenshot.py --load-config outputs/demo/runs/synthetic/ilov3splat/run/config.yml \
+    python scripts/viewer_screenshot.py --load-config outputs/demo/runs/synthetic/ilov3splat-short/run/config.yml \
         --output docs/viewer_query.png
 
 Starts ns-viewer on the run, types "red ball" into the Ilov3Splat panel in headless Chromium, shows the `selection`

@@ -8,15 +8,10 @@ scene: open_backdrop
 data: synthetic/open_backdrop
 dataparser: nerfstudio-data
 preprocess: oracle
+method: ilov3splat-short  # the demo's short CPU recipe (its 600 iterations, semantic losses from 200)
 iterations: 600
 min_cluster_size: 50
 selection_threshold: 0.85
-train_args: [--pipeline.model.semantic-start-step, "200", --pipeline.model.instance-ramp-steps, "100",
-             --pipeline.model.language-field.grids.grids.0.log2-hashmap-size, "15",
-             --pipeline.model.language-field.grids.grids.1.log2-hashmap-size, "15",
-             --pipeline.model.semantic-pixels, "2048", --pipeline.model.num-downscales, "0",
-             --pipeline.model.warmup-length, "100", --pipeline.model.refine-every, "50",
-             --pipeline.model.seed-normal-scale, "0.1", --pipeline.model.opacity-reg-weight, "0.05"]
 synthetic: {seed: 0, num_views: 24, width: 128, height: 128, transparent_backdrop: false, clutter: 3,
             categories: [red ball, blue box, green cylinder, red ball, yellow cone, blue box],
             placement_radius: 0.5, elevation_range_deg: [15.0, 70.0], num_sparse_points: 8000}

@@ -132,8 +132,8 @@ def _preprocess(scene: SceneConfig, scene_dir: Path, logs: Path) -> None:
 
 
 def train_command(scene: SceneConfig, scene_dir: Path, runs_dir: Path, iterations: int, labels: Optional[Path]):
-    """The `ns-train ilov3splat` command of a scene."""
-    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--output-dir", str(runs_dir),
+    """The `ns-train ilov3splat` (or `ilov3splat-short`) command of a scene."""
+    command = [sys.executable, "-m", "nerfstudio.scripts.train", scene.method, "--output-dir", str(runs_dir),
                "--experiment-name", scene.scene, "--timestamp", "run", "--max-num-iterations", str(iterations),
                "--steps-per-save", str(iterations), "--vis", "tensorboard",
                "--pipeline.semantic-eval.clustering.min-cluster-size", str(scene.min_cluster_size),
@@ -163,7 +163,7 @@ def run_scene(scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Op
     timings["preprocess"] = time.perf_counter() - start
 
     _status(folder, "train")
-    run_dir = folder / "runs" / scene.scene / "ilov3splat" / "run"
+    run_dir = folder / "runs" / scene.scene / scene.method / "run"
     start = time.perf_counter()
     train_window = [time.time()]
     if not (run_dir / "nerfstudio_models" / f"step-{iterations - 1:09d}.ckpt").is_file():

@@ -7,6 +7,7 @@
     dataparser_args: [--colmap-path, sparse/0, --images-path, images]
     labels: lerf_ovs/label/figurines # LERF-OVS label folder (relative to --data-root); null: found by the scene
     preprocess: foundation           # foundation (ilov3splat-preprocess: SAM, CLIP, DINO) | oracle (synthetic)
+    method: ilov3splat               # ns-train method: ilov3splat | ilov3splat-short (the short CPU recipe)
     iterations: 30000
     min_cluster_size: 50
     selection_threshold: 0.85
@@ -29,6 +30,8 @@ from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
 
 SUITES = ("lerf-ovs", "scannet", "synthetic")
 DATAPARSERS = ("nerfstudio-data", "colmap", "scannet-data")
+METHODS = ("ilov3splat", "ilov3splat-short")
+"""The ns-train methods a scene trains with (ilov3splat_config: the method and its short CPU variant)."""
 REPO_CONFIGS_DIR = Path(__file__).resolve().parents[2] / "configs"
 """configs/ of a source checkout (the benchmark's default --configs-dir)."""
 
@@ -55,6 +58,8 @@ class SceneConfig:
     """LERF-OVS label folder relative to --data-root (None: SCENE/label/ or SCENE/../label/<scene>/)."""
     preprocess: str = "foundation"
     """How the semantic cache is built: foundation (ilov3splat-preprocess) or oracle (synthetic ground truth)."""
+    method: str = "ilov3splat"
+    """ns-train method: ilov3splat (splatfacto's 30k schedule) or ilov3splat-short (the demo's short CPU recipe)."""
     iterations: int = 30000
     """Training iterations (authors' settings: 30k)."""
     min_cluster_size: int = 50
@@ -82,7 +87,7 @@ class SceneConfig:
 
 _TYPES: Dict[str, Tuple[type, ...]] = {
     "suite": (str,), "scene": (str,), "data": (str,), "dataparser": (str,), "dataparser_args": (list,),
-    "labels": (str, type(None)), "preprocess": (str,), "iterations": (int,), "min_cluster_size": (int,),
+    "labels": (str, type(None)), "preprocess": (str,), "method": (str,), "iterations": (int,), "min_cluster_size": (int,),
     "selection_threshold": (float, int), "exclude_classes": (list,), "train_args": (list,), "synthetic": (dict,),
 }  # fmt: skip
 
@@ -120,6 +125,7 @@ def load_scene_config(path: Path) -> SceneConfig:
                                                  f"{', '.join(DATAPARSERS)}"),
               (config.preprocess in ("foundation", "oracle"), f"preprocess {config.preprocess!r} is not foundation "
                                                               f"or oracle"),
+              (config.method in METHODS, f"method {config.method!r} is not one of {', '.join(METHODS)}"),
               (config.iterations > 0, f"iterations must be positive, got {config.iterations}"),
               (config.min_cluster_size >= 2, f"min_cluster_size must be >= 2, got {config.min_cluster_size}"),
               (0.0 <= config.selection_threshold <= 1.0, "selection_threshold must lie in [0, 1]"),
