@@ -6,22 +6,12 @@ import math
 
 import pytest
 import torch
-from nerfstudio.cameras.cameras import Cameras, CameraType
+from joint_models import camera, small_language_field
 from nerfstudio.data.scene_box import SceneBox
 
 from ilov3splat_ns.encoders.base import TextEncoderSpec
-from ilov3splat_ns.fields.encoding import MultiGridConfig
-from ilov3splat_ns.fields.language_field import LanguageFieldConfig
 from ilov3splat_ns.formats.cache import SEMANTICS_METADATA_KEY, SemanticsRecord
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModel, Ilov3SplatModelConfig, SemanticConfigError
-from ilov3splat_ns.kernels.hash_grid import HashGridConfig
-
-
-def small_language_field() -> LanguageFieldConfig:
-    grid = HashGridConfig(
-        num_levels=4, features_per_level=2, log2_hashmap_size=12, base_resolution=4, max_resolution=32
-    )
-    return LanguageFieldConfig(grids=MultiGridConfig(grids=(grid,)), code_dim=6, hidden_dim=16)
 
 
 def make_model(num_points: int = 200, seed: int = 0, **overrides) -> Ilov3SplatModel:
@@ -44,13 +34,6 @@ def make_model(num_points: int = 200, seed: int = 0, **overrides) -> Ilov3SplatM
                          seed_points=(points, colors))  # fmt: skip
     model.semantic_supervision = True
     return model
-
-
-def camera(width: int = 40, height: int = 30) -> Cameras:
-    # Looks down -z from z = 2 (nerfstudio / OpenGL convention), at the origin.
-    c2w = torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2.0]])[None]
-    return Cameras(camera_to_worlds=c2w, fx=40.0, fy=40.0, cx=width / 2, cy=height / 2, width=width, height=height,
-                   camera_type=CameraType.PERSPECTIVE)  # fmt: skip
 
 
 def test_seed_colours_initialise_sh_on_cpu() -> None:

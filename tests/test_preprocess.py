@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from tiny_models import tiny_test_dino
+from tiny_models import tiny_config, tiny_test_dino
 
 from ilov3splat_ns.encoders.base import build_text_encoder
 from ilov3splat_ns.encoders.clip import ClipError, build_clip, clip_text_encoder_spec, resolve_clip_weights
 from ilov3splat_ns.encoders.weights import MissingWeightsError, WeightsError
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.cache import CacheNotFoundError, SemanticCache, grid_shape
-from ilov3splat_ns.preprocess.cli import PreprocessConfig, PreprocessWarning, entrypoint, preprocess_scene, scene_views
+from ilov3splat_ns.preprocess.cli import PreprocessWarning, entrypoint, preprocess_scene, scene_views
 from ilov3splat_ns.preprocess.clip_embeddings import (
     iter_tile_crops,
     mask_boxes,
@@ -43,35 +43,6 @@ from ilov3splat_ns.preprocess.models import (
 from ilov3splat_ns.preprocess.sam_masks import _whole_level_predictor_class, mask_nms, paint_masks
 
 STAGES = ("masks", "clip", "pyramid", "dino")
-
-
-def tiny_config(scene: Path, **overrides) -> PreprocessConfig:
-    """Test-only tiny random models; SAM filters off so random weights still give masks."""
-    settings = dict(
-        data=scene,
-        device="cpu",
-        random_weights=True,
-        progress=False,
-        sam_model_type="tiny-test",
-        clip_model="tiny-test",
-        dino_model="tiny-test",
-        sam_points_per_side=6,
-        sam_pred_iou_thresh=0.0,
-        sam_stability_score_thresh=0.0,
-        sam_box_nms_thresh=1.0,
-        sam_crop_n_layers=0,
-        sam_min_mask_region_area=0,
-        mask_nms_iou_thresh=1.0,
-        mask_nms_inner_thresh=1.0,
-        mask_nms_score_thresh=-1.0,
-        mask_min_visible_pixels=4,
-        pyramid_num_scales=3,
-        pyramid_grid_long_side=8,
-        dino_short_side=56,
-        dino_pca_views=4,
-    )
-    settings.update(overrides)
-    return PreprocessConfig(**settings)
 
 
 @pytest.fixture(scope="module")

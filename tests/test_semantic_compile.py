@@ -8,10 +8,8 @@ import warnings
 
 import pytest
 import torch
-from joint_models import small_joint_model
+from joint_models import FixedTargets, make_view, small_joint_model
 from nerfstudio.cameras.cameras import Cameras, CameraType
-from test_view_tensors import make_view
-from test_visible_language import FixedTargets
 
 from ilov3splat_ns.data.datamanager import ViewSemantics
 from ilov3splat_ns.data.view_tensors import ViewTensorCache

@@ -7,24 +7,12 @@ import dataclasses
 
 import pytest
 import torch
-from nerfstudio.cameras.cameras import Cameras, CameraType
+from joint_models import CLIP_DIM, DINO_DIM, FixedTargets, camera, small_language_field
 from nerfstudio.data.scene_box import SceneBox
 
-from ilov3splat_ns.data.targets import SampledTargets
-from ilov3splat_ns.fields.encoding import MultiGridConfig
-from ilov3splat_ns.fields.language_field import LanguageField, LanguageFieldConfig
+from ilov3splat_ns.fields.language_field import LanguageField
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
 from ilov3splat_ns.kernels.backend import visible_gaussians
-from ilov3splat_ns.kernels.hash_grid import HashGridConfig
-
-CLIP_DIM, DINO_DIM = 12, 5
-
-
-def small_language_field(recompute: bool = False) -> LanguageFieldConfig:
-    grid = HashGridConfig(
-        num_levels=4, features_per_level=2, log2_hashmap_size=12, base_resolution=4, max_resolution=32
-    )
-    return LanguageFieldConfig(grids=MultiGridConfig(grids=(grid,)), code_dim=6, hidden_dim=16, recompute=recompute)
 
 
 def make_model(visible_only: bool, recompute: bool = True, device: str = "cpu"):
@@ -50,29 +38,6 @@ def make_model(visible_only: bool, recompute: bool = True, device: str = "cpu"):
     model.optimizers = {}
     model.strategy.step_pre_backward = lambda *args, **kwargs: None
     return model
-
-
-def camera(width: int = 40, height: int = 30) -> Cameras:
-    # Looks down -z from z = 2 at the origin (nerfstudio / OpenGL convention).
-    c2w = torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2.0]])[None]
-    return Cameras(camera_to_worlds=c2w, fx=40.0, fy=40.0, cx=width / 2, cy=height / 2, width=width, height=height,
-                   camera_type=CameraType.PERSPECTIVE)  # fmt: skip
-
-
-@dataclasses.dataclass
-class FixedTargets:
-    """Stands in for the data manager's ViewSemantics: random targets drawn from a fixed seed at every call."""
-
-    seed: int = 3
-    device: str = "cpu"
-
-    def sample(self, pixel_uv, scale=None):
-        generator = torch.Generator().manual_seed(self.seed)
-        p = pixel_uv.shape[0]
-        clip = torch.nn.functional.normalize(torch.randn(p, CLIP_DIM, generator=generator), dim=-1)
-        masks = torch.randint(-1, 4, (p,), generator=generator)
-        targets = (clip, torch.rand(p, generator=generator) > 0.2, masks, torch.randn(p, DINO_DIM, generator=generator))
-        return SampledTargets(*(t.to(self.device) for t in targets))
 
 
 def step(model):

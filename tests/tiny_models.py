@@ -9,6 +9,7 @@ to the package's registries of random-weights-only architectures.
 from __future__ import annotations
 
 from functools import partial
+from pathlib import Path
 
 from torch import nn
 
@@ -80,6 +81,38 @@ def tiny_test_dino() -> nn.Module:
     return VisionTransformer(
         img_size=56, patch_size=14, embed_dim=32, depth=2, num_heads=2, num_classes=0, init_values=1e-5
     ).eval()
+
+
+def tiny_config(scene: Path, **overrides):
+    """ilov3splat-preprocess's PreprocessConfig for `scene` with the tiny random models; SAM filters off so random
+    weights still give masks."""
+    from ilov3splat_ns.preprocess.cli import PreprocessConfig
+
+    settings = dict(
+        data=scene,
+        device="cpu",
+        random_weights=True,
+        progress=False,
+        sam_model_type="tiny-test",
+        clip_model="tiny-test",
+        dino_model="tiny-test",
+        sam_points_per_side=6,
+        sam_pred_iou_thresh=0.0,
+        sam_stability_score_thresh=0.0,
+        sam_box_nms_thresh=1.0,
+        sam_crop_n_layers=0,
+        sam_min_mask_region_area=0,
+        mask_nms_iou_thresh=1.0,
+        mask_nms_inner_thresh=1.0,
+        mask_nms_score_thresh=-1.0,
+        mask_min_visible_pixels=4,
+        pyramid_num_scales=3,
+        pyramid_grid_long_side=8,
+        dino_short_side=56,
+        dino_pca_views=4,
+    )
+    settings.update(overrides)
+    return PreprocessConfig(**settings)
 
 
 def register() -> None:
