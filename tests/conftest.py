@@ -1,9 +1,11 @@
-"""Shared fixtures: a small synthetic scene generated once per test session."""
+"""Shared fixtures: a small synthetic scene and the trained runs (recipes in tests/runs.py), each made once per test
+session."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -21,6 +23,18 @@ from tiny_models import register as register_tiny_models  # noqa: E402
 register_tiny_models()
 
 
+TRAINED_RUN_FIXTURES = {"semantic_run", "open_backdrop_run", "tiny_run", "tiny_rgb_run", "tiny_scannet_run"}
+"""The session fixtures below that train: a test that uses one, directly or through another fixture, is `slow`."""
+
+
+def pytest_collection_modifyitems(items) -> None:
+    """Mark every test that needs a trained run `slow`, so `pytest -m "not slow"` (the development subset,
+    docs/install.md) trains nothing in-process."""
+    for item in items:
+        if TRAINED_RUN_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def small_scene(tmp_path_factory) -> Path:
     """A 12-view 64×48 synthetic table-top scene (the smallest that nerfstudio splits into train/eval), with its
@@ -32,3 +46,74 @@ def small_scene(tmp_path_factory) -> Path:
     generate_scene(SyntheticSceneConfig(seed=3, num_views=12, width=64, height=48), out)
     build_oracle_cache(OracleCacheConfig(data=out))
     return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Trained runs (tests/runs.py: the recipes), each trained once per session, in-process
+
+
+@pytest.fixture(scope="session")
+def semantic_run(tmp_path_factory) -> Path:
+    """config.yml of the demo-size joint run (runs.SEMANTIC on the demo scene at 112x84, oracle cache)."""
+    import runs
+
+    from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+    from ilov3splat_ns.synthetic.scene import generate_scene
+
+    root = tmp_path_factory.mktemp("semantic_run")
+    scene = generate_scene(runs.SEMANTIC_SCENE, root / "scene")
+    build_oracle_cache(OracleCacheConfig(data=scene))
+    return runs.train(runs.trainer_config(runs.SEMANTIC, scene, root, experiment="s"))
+
+
+@pytest.fixture(scope="session")
+def open_backdrop_run(tmp_path_factory) -> dict:
+    """runs.OPEN_BACKDROP trained, then ns-eval: {"eval": ns-eval's results, "config": config.yml}."""
+    import runs
+
+    from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+    from ilov3splat_ns.synthetic.scene import generate_scene
+
+    root = tmp_path_factory.mktemp("open_run")
+    scene = generate_scene(runs.OPEN_BACKDROP_SCENE, root / "scene")
+    build_oracle_cache(OracleCacheConfig(data=scene))
+    config = runs.train(runs.trainer_config(runs.OPEN_BACKDROP, scene, root, experiment="o"))
+    return {"eval": runs.ns_eval(config, root / "eval.json"), "config": config}
+
+
+@pytest.fixture(scope="session")
+def tiny_run(small_scene: Path, tmp_path_factory) -> SimpleNamespace:
+    """runs.TINY on `small_scene` exported in the LERF-OVS layout (every frame labelled): config (config.yml),
+    scene (its folder), labels (its label folder), stems (the labelled frames)."""
+    import runs
+    from scene_layouts import export_lerf_layout
+
+    root = tmp_path_factory.mktemp("tiny_run")
+    stems = [f"frame_{i:05d}" for i in range(runs.SMALL_SCENE.num_views)]  # train and eval views alike
+    scene, labels = export_lerf_layout(small_scene, root, runs.TINY_LERF_NAME, stems)
+    config = runs.train(runs.trainer_config(runs.TINY, scene, root / "out", experiment="tiny"))
+    return SimpleNamespace(config=config, scene=scene, labels=labels, stems=stems)
+
+
+@pytest.fixture(scope="session")
+def tiny_rgb_run(small_scene: Path, tmp_path_factory) -> Path:
+    """config.yml of runs.TINY_RGB (no semantic heads) on `small_scene`."""
+    import runs
+
+    root = tmp_path_factory.mktemp("tiny_rgb_run")
+    return runs.train(runs.trainer_config(runs.TINY_RGB, small_scene, root, experiment="rgb"))
+
+
+@pytest.fixture(scope="session")
+def tiny_scannet_run(small_scene: Path, tmp_path_factory) -> SimpleNamespace:
+    """runs.TINY_SCANNET on `small_scene` exported in the ScanNet layout: config (config.yml), scene (its folder),
+    expected (the GT instance id of each mesh vertex; scene_layouts.export_scannet_layout)."""
+    import runs
+    from nerfstudio.data.dataparsers.scannet_dataparser import ScanNetDataParserConfig
+    from scene_layouts import export_scannet_layout
+
+    root = tmp_path_factory.mktemp("tiny_scannet_run")
+    scene, expected = export_scannet_layout(small_scene, root)
+    dataparser = ScanNetDataParserConfig(ply_file_path=scene / f"{scene.name}_vh_clean_2.ply")
+    config = runs.train(runs.trainer_config(runs.TINY_SCANNET, scene, root / "out", dataparser, experiment="e"))
+    return SimpleNamespace(config=config, scene=scene, expected=expected)

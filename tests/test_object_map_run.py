@@ -1,59 +1,39 @@
-"""The object map of a trained run (the demo's scene, seed 0, at a small resolution): exported with
-`ilov3splat-export-map`, then queried alone. Its answers must be the full query's instances on the same run.
-
-One short `ns-train ilov3splat` run per module (CPU); the values reached are printed (pytest -s).
+"""The object map of the session's demo-size run (conftest's `semantic_run`: the demo's scene, seed 0, at 112x84):
+exported with `ilov3splat-export-map`, then queried alone. Its answers must be the full query's instances on the same
+run. The values reached are printed (pytest -s).
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+import runs
 
 from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.object_map import ObjectMap
-from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+from ilov3splat_ns.object_map.export import ExportMapConfig, run_export
 from ilov3splat_ns.query.export import read_gaussians_ply
 from ilov3splat_ns.query.scene_query import answer_queries
-from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.trained_run import TrainedRun
 
 pytestmark = pytest.mark.slow
 
-ITERATIONS = 250
-
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    """(run, map folder) of a short joint run on the demo scene."""
-    root = tmp_path_factory.mktemp("object_map_run")
-    scene = root / "scene"
-    generate_scene(SyntheticSceneConfig(seed=0, num_views=14, width=80, height=60), scene)
-    build_oracle_cache(OracleCacheConfig(data=scene))
-    command = [
-        sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat",
-        "--output-dir", str(root), "--experiment-name", "m", "--timestamp", "run",
-        "--max-num-iterations", str(ITERATIONS), "--steps-per-save", str(ITERATIONS), "--vis", "tensorboard",
-        "--pipeline.model.semantic-start-step", "80", "--pipeline.model.instance-ramp-steps", "80",
-        "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size", "14",
-        "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "14",
-        "--pipeline.model.semantic-pixels", "2048", "--pipeline.model.num-downscales", "0",
-        "--pipeline.model.warmup-length", "50", "--pipeline.model.refine-every", "50",
-        "nerfstudio-data", "--data", str(scene),
-    ]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    config = root / "m" / "ilov3splat" / "run" / "config.yml"
-    folder = root / "map"
-    export = [sys.executable, "-m", "ilov3splat_ns.object_map.export", "--load-config", str(config),
-              "--output-dir", str(folder)]  # fmt: skip
-    result = subprocess.run(export, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert "objects" in result.stdout
-    return TrainedRun.load(config), folder
+def exported(semantic_run, tmp_path_factory):
+    """(run, map folder): the semantic run's object map, exported by the console script's code."""
+    folder = tmp_path_factory.mktemp("object_map") / "map"
+    with contextlib.redirect_stdout(io.StringIO()) as stdout:
+        code = runs.console(run_export, ExportMapConfig, "--load-config", semantic_run, "--output-dir", folder)
+    assert code == 0
+    assert "objects" in stdout.getvalue() and (folder / "manifest.json").is_file()
+    return TrainedRun.load(semantic_run), folder
 
 
 def test_map_answers_equal_the_full_query(exported) -> None:

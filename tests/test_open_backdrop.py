@@ -13,6 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import runs
 import torch
 from PIL import Image
 
@@ -111,8 +112,8 @@ def test_backdrop_estimate_from_borders(open_scene: Path, small_scene: Path) -> 
 
 def _model(backdrop, points=None, **overrides):
     """test_model's small model, set up with the data manager's backdrop record in its metadata."""
+    from joint_models import small_language_field
     from nerfstudio.data.scene_box import SceneBox
-    from test_model import small_language_field
 
     from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
 
@@ -127,7 +128,7 @@ def _model(backdrop, points=None, **overrides):
 
 
 def test_learned_background_for_opaque_images_splatfacto_for_rgba() -> None:
-    from test_model import camera
+    from joint_models import camera
 
     colour = (0.8, 0.85, 0.92)
     learned = _model(Backdrop(alpha=False, border_rgb=colour))
@@ -160,7 +161,7 @@ def test_learned_background_for_opaque_images_splatfacto_for_rgba() -> None:
 
 
 def test_opacity_penalty_is_the_weighted_mean_opacity_and_lowers_every_opacity() -> None:
-    from test_model import camera
+    from joint_models import camera
 
     model = _model(Backdrop(alpha=False, border_rgb=(0.5, 0.5, 0.5)), opacity_reg_weight=0.01)
     model.train()
@@ -200,15 +201,46 @@ def test_flat_seeds_lie_in_the_local_plane_of_the_seed_cloud() -> None:
     torch.testing.assert_close(flat_z, 0.1 * round_max, atol=1e-6, rtol=1e-4)  # ... a tenth of it along the normal
 
 
-def test_synthetic_configs_train_with_the_demo_recipe() -> None:
-    from ilov3splat_ns.demo import short_run_flags
-    from ilov3splat_ns.evaluation.scenes import load_scene_config
+SHORT_RUN_FLAGS = [
+    "--pipeline.model.semantic-start-step", "200", "--pipeline.model.instance-ramp-steps", "100",
+    "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size", "15",
+    "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "15",
+    "--pipeline.model.semantic-pixels", "2048", "--pipeline.model.num-downscales", "0",
+    "--pipeline.model.warmup-length", "100", "--pipeline.model.refine-every", "50",
+    "--pipeline.model.seed-normal-scale", "0.1", "--pipeline.model.opacity-reg-weight", "0.05",
+]  # fmt: skip
+"""The short-run recipe as the flag list the demo and configs/synthetic passed to `ns-train ilov3splat` before
+`ilov3splat-short` held it (docs/performance.md measured the open backdrop with it)."""
 
+
+def test_short_variant_holds_the_short_run_recipe_and_the_synthetic_configs_train_with_it() -> None:
+    import tyro
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    from ilov3splat_ns.evaluation.scenes import load_scene_config
+    from ilov3splat_ns.ilov3splat_config import (
+        ilov3splat_method,
+        ilov3splat_short_method,
+        ilov3splat_short_trainer_config,
+        ilov3splat_trainer_config,
+    )
+
+    # ilov3splat + the recipe's flags == ilov3splat-short, everything but its name and iteration count
+    flagged = tyro.cli(TrainerConfig, default=ilov3splat_trainer_config(), args=SHORT_RUN_FLAGS)
+    short = ilov3splat_short_trainer_config()
+    assert short.method_name == "ilov3splat-short" and short.max_num_iterations == 600
+    assert short.pipeline.model == flagged.pipeline.model and short.optimizers == flagged.optimizers
+    short.method_name, short.max_num_iterations = flagged.method_name, flagged.max_num_iterations
+    assert short == flagged
+    # the method itself is left as it was: splatfacto's 30k schedule and the model's defaults
+    assert ilov3splat_method.config.max_num_iterations == 30000
+    assert ilov3splat_method.config.pipeline.model.semantic_start_step == 10000
+    assert ilov3splat_method.config.pipeline.model.seed_normal_scale == 1.0
+    assert ilov3splat_short_method.config == ilov3splat_short_trainer_config()
     configs = Path(__file__).resolve().parents[1] / "configs" / "synthetic"
     for name in ("demo.yaml", "open_backdrop.yaml"):
-        assert load_scene_config(configs / name).train_args == short_run_flags(600, 200), name
-    assert short_run_flags(600, 200)[-4:] == ["--pipeline.model.seed-normal-scale", "0.1",
-                                              "--pipeline.model.opacity-reg-weight", "0.05"]  # fmt: skip
+        scene = load_scene_config(configs / name)
+        assert (scene.method, scene.iterations, scene.train_args) == ("ilov3splat-short", 600, []), name
 
 
 # ---------------------------------------------------------------------------------------------- per-view numbers
@@ -233,36 +265,14 @@ def test_per_view_selection_and_photometric_numbers() -> None:
 
 # ---------------------------------------------------------------------------------------------- trained (slow)
 
-TRAINED_SCENE = open_backdrop_scene(seed=0, num_views=20, width=80, height=80, num_sparse_points=3000)
-"""CI size of the held-out variant: 18 train and 2 eval views (nerfstudio's 0.9 split) at 80x80, 3k seed points."""
-ITERATIONS = 400
-SEMANTIC_START = 130
+TRAINED_SCENE = runs.OPEN_BACKDROP_SCENE
+"""CI size of the held-out variant (runs.OPEN_BACKDROP: 400 steps of ilov3splat-short, semantic losses from 130)."""
 
 
 @pytest.fixture(scope="module")
-def trained_open(tmp_path_factory) -> dict:
-    """ns-train with the demo's short-run recipe, then ns-eval: {"eval": ns-eval's results, "config": config.yml}."""
-    import subprocess
-    import sys
-
-    from ilov3splat_ns.demo import short_run_flags
-    from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
-
-    root = tmp_path_factory.mktemp("open_run")
-    scene = generate_scene(TRAINED_SCENE, root / "scene")
-    build_oracle_cache(OracleCacheConfig(data=scene))
-    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--output-dir", str(root),
-               "--experiment-name", "o", "--timestamp", "run", "--max-num-iterations", str(ITERATIONS),
-               "--steps-per-save", str(ITERATIONS), "--vis", "tensorboard",
-               *short_run_flags(ITERATIONS, SEMANTIC_START), "nerfstudio-data", "--data", str(scene)]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    config = root / "o" / "ilov3splat" / "run" / "config.yml"
-    command = [sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(config), "--output-path",
-               str(root / "eval.json")]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return {"eval": json.loads((root / "eval.json").read_text())["results"], "config": config}
+def trained_open(open_backdrop_run: dict) -> dict:
+    """The session's open-backdrop run, then ns-eval: {"eval": ns-eval's results, "config": config.yml}."""
+    return open_backdrop_run
 
 
 def _backdrop_pixels(scene: Path, stem: str) -> np.ndarray:

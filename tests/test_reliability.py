@@ -1,9 +1,9 @@
 """Reliability suite (issue 12): bad data and faults, as a hostile but realistic user meets them.
 
-Every case runs a console script's entry point in-process (two ns-train subprocesses in all: the trained run and
-one scene check) and asserts the exit code, that a failure is ONE line `error: ...` naming the file or flag with
-no traceback, and that no good file changed (SHA-256 of every file before and after). Scenes are 12 views of
-32x24 with a 16-d oracle cache; operating-system faults (read-only mount, full disk, permission denied) are
+Every case runs a console script's entry point in-process (one ns-train subprocess in all: a scene check) and
+asserts the exit code, that a failure is ONE line `error: ...` naming the file or flag with no traceback, and that
+no good file changed (SHA-256 of every file before and after). Scenes are 12 views of 32x24 with a 16-d oracle
+cache; the trained run is a copy of the session's tiny run (tests/runs.py); operating-system faults (read-only mount, full disk, permission denied) are
 injected where the tests run as root, which no permission bit stops.
 """
 
@@ -134,7 +134,7 @@ def scene(base_scene, tmp_path) -> Path:
 @pytest.fixture(scope="module")
 def preprocessed(base_scene, tmp_path_factory) -> Path:
     """The scene with an ilov3splat-preprocess cache (tiny random-weight models) instead of the oracle's."""
-    from test_preprocess import tiny_config
+    from tiny_models import tiny_config
 
     from ilov3splat_ns.preprocess.cli import preprocess_scene
 
@@ -181,7 +181,7 @@ def test_oracle_overwrite_replaces_every_preprocess_file(preprocessed, tmp_path,
 
 
 def test_preprocess_refuses_an_oracle_cache(scene, monkeypatch, capsys):
-    from test_preprocess import tiny_config
+    from tiny_models import tiny_config
 
     from ilov3splat_ns.preprocess.cli import preprocess_scene
 
@@ -304,7 +304,7 @@ def test_oracle_numeric_options(scene, flags, flag, monkeypatch, capsys):
     ],
 )
 def test_preprocess_numeric_options(preprocessed, overrides, flag, capsys):
-    from test_preprocess import tiny_config
+    from tiny_models import tiny_config
 
     from ilov3splat_ns.preprocess.cli import preprocess_scene
 
@@ -412,7 +412,7 @@ def test_unwritable_scene_folder_before_the_work(scene, error, meaning, monkeypa
 
 
 def test_preprocess_read_only_scene_before_any_model(preprocessed, monkeypatch, capsys):
-    from test_preprocess import tiny_config
+    from tiny_models import tiny_config
 
     from ilov3splat_ns.preprocess import cli as preprocess_cli
 
@@ -544,19 +544,11 @@ def test_written_files_get_the_umask_permissions(tmp_path, umask):
 
 
 @pytest.fixture(scope="module")
-def trained(base_scene, tmp_path_factory):
-    """A 10-iteration run on the scene (one ns-train subprocess), opened once in-process."""
-    out = tmp_path_factory.mktemp("run")
-    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--output-dir", str(out),
-               "--experiment-name", "rel", "--timestamp", "run", "--max-num-iterations", "10",
-               "--steps-per-save", "10", "--vis", "tensorboard", "--pipeline.model.warmup-length", "5",
-               "--pipeline.model.refine-every", "5", "--pipeline.model.semantic-start-step", "2",
-               "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size", "10",
-               "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "10",
-               "nerfstudio-data", "--data", str(base_scene)]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stderr[-3000:]
-    config = out / "rel" / "ilov3splat" / "run" / "config.yml"
+def trained(tiny_run, tmp_path_factory):
+    """A copy of the session's tiny run (conftest; these tests damage and write into it), opened once in-process."""
+    from runs import copy_run
+
+    config = copy_run(tiny_run.config, tmp_path_factory.mktemp("run"))
     return config, TrainedRun.load(config)
 
 

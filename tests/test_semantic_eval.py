@@ -1,67 +1,40 @@
 """`ns-eval` on small trained synthetic runs in the LERF-OVS and ScanNet layouts reports the semantic metrics, equal
-to the standalone evaluators'."""
+to the standalone evaluators'. The runs are the session's (conftest: `tiny_run` in the LERF-OVS layout, 40 steps;
+`tiny_scannet_run`, 30 steps); ns-eval runs in-process."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Tuple
 
 import numpy as np
 import pytest
-from scene_layouts import export_lerf_layout, export_scannet_layout
+import runs
 
 pytestmark = pytest.mark.slow
 
-ITERATIONS = 30
+
+def _ns_eval(config: Path, out: Path, capsys) -> Tuple[dict, str]:
+    results = runs.ns_eval(config, out / "eval.json", out / "renders")
+    return results, capsys.readouterr().out
 
 
-def _run(*command: str) -> subprocess.CompletedProcess:
-    result = subprocess.run([sys.executable, "-m", *command], capture_output=True, text=True, check=False)
-    assert result.returncode == 0, f"{' '.join(command)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
-    return result
-
-
-def _train(output_dir: Path, *dataparser: str) -> Path:
-    _run(
-        "nerfstudio.scripts.train", "ilov3splat",
-        "--output-dir", str(output_dir), "--experiment-name", "e", "--timestamp", "run",
-        "--max-num-iterations", str(ITERATIONS), "--steps-per-save", str(ITERATIONS), "--vis", "tensorboard",
-        "--pipeline.model.warmup-length", "5", "--pipeline.model.refine-every", "5",
-        "--pipeline.model.semantic-start-step", "5",
-        "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size", "12",
-        "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "12",
-        # A short run has few Gaussians: small clusters, so that there are instances to score.
-        "--pipeline.semantic-eval.clustering.min-cluster-size", "10",
-        "--pipeline.semantic-eval.clustering.min-instance-size", "5",
-        *dataparser,
-    )  # fmt: skip
-    return output_dir / "e" / "ilov3splat" / "run" / "config.yml"
-
-
-def _ns_eval(config: Path, out: Path) -> Tuple[dict, str]:
-    result = _run("nerfstudio.scripts.eval", "--load-config", str(config), "--output-path", str(out / "eval.json"),
-                  "--render-output-path", str(out / "renders"))  # fmt: skip
-    return json.loads((out / "eval.json").read_text())["results"], result.stdout
-
-
-def test_ns_eval_in_lerf_layout(small_scene: Path, tmp_path: Path) -> None:
+def test_ns_eval_in_lerf_layout(tiny_run, small_scene: Path, tmp_path: Path, capsys) -> None:
     from ilov3splat_ns.evaluation.labels import instance_map_selection_labels
     from ilov3splat_ns.evaluation.protocols import SemanticEvalConfig, evaluate_selection
     from ilov3splat_ns.query.cli import EvalSelectionConfig, eval_selection
     from ilov3splat_ns.query.clustering import ClusteringConfig
     from ilov3splat_ns.trained_run import TrainedRun
 
-    stems = [f"frame_{i:05d}" for i in range(12)]  # every frame: train and eval views alike
-    scene, label_dir = export_lerf_layout(small_scene, tmp_path, "tabletop", stems)
-    config = _train(tmp_path / "out", "nerfstudio-data", "--data", str(scene))
-    results, stdout = _ns_eval(config, tmp_path)
+    # the session's tiny run, trained on small_scene in the LERF-OVS layout with every frame labelled
+    config, stems = tiny_run.config, tiny_run.stems
+    assert len(stems) == 12  # train and eval views alike
+    results, stdout = _ns_eval(config, tmp_path, capsys)
     assert results["psnr"] > 10.0  # nerfstudio's metrics are still there
     assert "3D object selection (lerf-ovs" in stdout
     clustering = ClusteringConfig(min_cluster_size=10, min_instance_size=5)
-    standalone = eval_selection(EvalSelectionConfig(load_config=config, clustering=clustering))
+    standalone = eval_selection(EvalSelectionConfig(load_config=config, clustering=clustering,
+                                                    output_path=tmp_path / "eval_selection.json"))  # fmt: skip
     assert standalone["source"] == "lerf-ovs" and standalone["count"] == results["selection_pairs"] > 12
     assert results["selection_miou"] == standalone["miou"] and results["selection_macc"] == standalone["macc"]
     for pair in standalone["pairs"]:
@@ -82,18 +55,17 @@ def test_ns_eval_in_lerf_layout(small_scene: Path, tmp_path: Path) -> None:
     assert abs(pixel["miou"] - standalone["miou"]) < 0.02
 
 
-def test_ns_eval_in_scannet_layout(small_scene: Path, tmp_path: Path) -> None:
+def test_ns_eval_in_scannet_layout(tiny_scannet_run, tmp_path: Path, capsys) -> None:
     from ilov3splat_ns.query.cli import EvalInstancesConfig, eval_instances
     from ilov3splat_ns.query.clustering import ClusteringConfig
 
-    scene, expected = export_scannet_layout(small_scene, tmp_path)
-    config = _train(tmp_path / "out", "scannet-data", "--data", str(scene), "--ply-file-path",
-                    str(scene / "scene0000_00_vh_clean_2.ply"))  # fmt: skip
-    results, stdout = _ns_eval(config, tmp_path)
+    config, expected = tiny_scannet_run.config, tiny_scannet_run.expected
+    results, stdout = _ns_eval(config, tmp_path, capsys)
     assert "psnr" in results and "selection_miou" not in results  # no 2D labels in a ScanNet folder
     assert "class-agnostic instances (scannet" in stdout
     clustering = ClusteringConfig(min_cluster_size=10, min_instance_size=5)
-    standalone = eval_instances(EvalInstancesConfig(load_config=config, clustering=clustering, write_renders=False))
+    standalone = eval_instances(EvalInstancesConfig(load_config=config, clustering=clustering, write_renders=False,
+                                                    output_path=tmp_path / "eval_instances.json"))  # fmt: skip
     assert standalone["source"] == "scannet" and standalone["excluded_classes"] == ["wall", "floor", "ceiling"]
     assert results["instance_count"] == standalone["count"] == len(np.unique(expected[expected > 0]))
     assert results["instance_miou"] == standalone["miou"] and results["instance_macc"] == standalone["macc"]

@@ -1,52 +1,37 @@
 """The joint model trained on a synthetic scene with oracle supervision (CPU), then decoded and queried.
 
-One `ns-train ilov3splat` run per test session (a few minutes on 2 cores); every test reads it. Thresholds are the
-issues' acceptance bars; the values reached are printed (run pytest with -s to see them).
+The session's demo-size run (conftest's `semantic_run`, recipe runs.SEMANTIC: a few minutes on 2 cores); every test
+reads it. Thresholds are the issues' acceptance bars; the values reached are printed (run pytest with -s to see them).
 """
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+import runs
 import torch
 
 from ilov3splat_ns.formats.ground_truth import load_ground_truth
-from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
-from ilov3splat_ns.query.cli import EvalInstancesConfig, EvalSelectionConfig, eval_instances, eval_selection
+from ilov3splat_ns.query.cli import (
+    EvalInstancesConfig,
+    EvalSelectionConfig,
+    QueryConfig,
+    eval_instances,
+    eval_selection,
+    run_query,
+)
 from ilov3splat_ns.query.scene_query import QueryError, answer_queries
-from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 from ilov3splat_ns.trained_run import RunError, TrainedRun
 
 pytestmark = pytest.mark.slow
 
-ITERATIONS = 500
-SEMANTIC_START = 150
-
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> TrainedRun:
-    root = tmp_path_factory.mktemp("semantic_run")
-    scene = root / "scene"
-    generate_scene(SyntheticSceneConfig(seed=0, num_views=20, width=112, height=84), scene)
-    build_oracle_cache(OracleCacheConfig(data=scene))
-    command = [
-        sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat",
-        "--output-dir", str(root), "--experiment-name", "s", "--timestamp", "run",
-        "--max-num-iterations", str(ITERATIONS), "--steps-per-save", str(ITERATIONS), "--vis", "tensorboard",
-        "--pipeline.model.semantic-start-step", str(SEMANTIC_START), "--pipeline.model.instance-ramp-steps", "100",
-        "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size", "15",
-        "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "15",
-        "--pipeline.model.semantic-pixels", "2048", "--pipeline.model.num-downscales", "0",
-        "--pipeline.model.warmup-length", "100", "--pipeline.model.refine-every", "50",
-        "nerfstudio-data", "--data", str(scene),
-    ]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return TrainedRun.load(root / "s" / "ilov3splat" / "run" / "config.yml")
+def trained(semantic_run: Path) -> TrainedRun:
+    return TrainedRun.load(semantic_run)
 
 
 def _gt_views(run: TrainedRun):
@@ -135,17 +120,15 @@ def test_query_bad_inputs(trained: TrainedRun, tmp_path: Path) -> None:
         model.semantic_heads = heads
 
 
-def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: Path) -> None:
+def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: Path, capsys) -> None:
     from ilov3splat_ns.query.export import read_gaussians_ply
 
     out = tmp_path / "q"
-    command = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--load-config", str(trained.config_path),
-               "--output-dir", str(out), "blue box", "purple elephant"]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert "'purple elephant': no match" in result.stdout
-    import json
-
+    args = ["--load-config", trained.config_path, "--output-dir", out, "blue box", "purple elephant"]
+    code = runs.console(run_query, QueryConfig, *args)
+    stdout, stderr = capsys.readouterr()
+    assert code == 0, stderr[-2000:]
+    assert "'purple elephant': no match" in stdout
     summary = json.loads((out / "summary.json").read_text())
     box, absent = summary["queries"]
     assert box["matched"] and not absent["matched"]
@@ -153,8 +136,9 @@ def test_query_cli_writes_masks_ply_and_summary(trained: TrainedRun, tmp_path: P
     assert len(ply["means"]) == sum(i["num_gaussians"] for i in box["instances"])
     masks = sorted((out / "blue_box").glob("*.png"))
     assert len(masks) == len(trained.eval_views())
-    empty = subprocess.run(command[:-2] + [""], capture_output=True, text=True, check=False)
-    assert empty.returncode == 2 and "empty query" in empty.stderr and "Traceback" not in empty.stderr
+    code = runs.console(run_query, QueryConfig, *args[:-2], "")
+    stderr = capsys.readouterr().err
+    assert code == 2 and "empty query" in stderr and "Traceback" not in stderr
 
 
 def test_viewer_panel_selection_matches_the_ground_truth(trained: TrainedRun) -> None:

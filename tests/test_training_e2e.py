@@ -1,4 +1,7 @@
-"""`ns-train ilov3splat` → `ns-eval` → resume, as a user runs them, on a small synthetic scene (CPU)."""
+"""`ns-train ilov3splat` → `ns-eval` → resume, as a user runs them, on a small synthetic scene (CPU).
+
+test_train_eval_resume is the suite's one training through the `ns-train` console script (its flags, the progress
+log, resume); every other trained run of the tests is trained in-process (tests/runs.py)."""
 
 from __future__ import annotations
 
@@ -44,9 +47,9 @@ def _train(scene: Path, output_dir: Path, iterations: int, *extra: str) -> Path:
     return output_dir / "e2e" / "ilov3splat" / "run"
 
 
-def test_ns_train_lists_the_method() -> None:
+def test_ns_train_lists_the_method_and_its_short_variant() -> None:
     result = _ns("train", "--help")
-    assert "ilov3splat" in result.stdout
+    assert "ilov3splat" in result.stdout and "ilov3splat-short" in result.stdout
     result = _ns("train", "ilov3splat", "--help")
     assert "rasterizer-backend" in result.stdout
 
@@ -99,13 +102,16 @@ def test_missing_cache_is_one_line_error(tmp_path: Path) -> None:
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").rglob("*.ckpt"))
 
 
-def test_non_default_cache_flows_from_training_to_query(small_scene: Path, tmp_path: Path) -> None:
+def test_non_default_cache_flows_from_training_to_query(small_scene: Path, tmp_path: Path, capsys) -> None:
     """A cache in another folder with another CLIP width: the model sizes its heads from it, and the query and the
     evaluation find its text encoder from the run alone (no flags), although the scene's default folder holds a
     512-d cache of another seed that would give wrong answers."""
     import shutil
 
+    import runs
+
     from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+    from ilov3splat_ns.query.cli import EvalSelectionConfig, QueryConfig, eval_selection, run_query
     from ilov3splat_ns.trained_run import TrainedRun
 
     scene = tmp_path / "scene"
@@ -121,20 +127,20 @@ def test_non_default_cache_flows_from_training_to_query(small_scene: Path, tmp_p
     assert last.startswith("error: --pipeline.model.clip-dim 512 contradicts the semantic cache alt_cache"), last
     assert not list((tmp_path / "bad").rglob("*.ckpt"))
 
-    run_dir = _train(scene, tmp_path / "out", 20, "--pipeline.datamanager.cache-dir-name", "alt_cache")
-    run = TrainedRun.load(run_dir / "config.yml")
+    config = runs.train(runs.trainer_config(runs.TINY_ALT_CACHE, scene, tmp_path / "out", experiment="e2e"))
+    run_dir = config.parent
+    run = TrainedRun.load(config)
     assert run.semantics.cache_dir_name == "alt_cache" and run.semantics.clip_dim == 48
     assert run.semantics.text_encoder.seed == 7 and run.text_encoder().embedding_dim == 48
     assert run.decode_language(run.language_codes()[:3], 0.1).shape == (3, 48)
 
-    query = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--load-config", str(run_dir / "config.yml"),
-             "--masks", "none", "red ball"]  # fmt: skip
-    result = subprocess.run(query, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stderr[-2000:]
+    capsys.readouterr()
+    code = runs.console(run_query, QueryConfig, "--load-config", config, "--masks", "none", "red ball")
+    assert code == 0, capsys.readouterr().err[-2000:]
     summary = json.loads((run_dir / "queries" / "summary.json").read_text())
     assert summary["text_encoder"].startswith("SYNTHETIC oracle encoder") and "48-d" in summary["text_encoder"]
-    evaluation = [sys.executable, "-m", "ilov3splat_ns.query.cli", "eval-selection", "--load-config",
-                  str(run_dir / "config.yml")]  # fmt: skip
-    result = subprocess.run(evaluation, capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert "text selection: mIoU" in result.stdout
+    capsys.readouterr()
+    code = runs.console(eval_selection, EvalSelectionConfig, "--load-config", config)
+    out, err = capsys.readouterr()
+    assert code == 0, err[-2000:]
+    assert "text selection: mIoU" in out

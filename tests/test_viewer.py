@@ -76,21 +76,23 @@ def test_click_ray_picks_the_front_instance() -> None:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# A small trained run (ns-train, CPU)
+# The session's small trained runs (tests/runs.py: TINY, 40 steps, and TINY_RGB, 5 steps without semantic heads)
 
 
 @pytest.fixture(scope="module")
-def runs(small_scene: Path, tmp_path_factory) -> SimpleNamespace:
-    from test_training_e2e import _train
+def runs(tiny_run, tiny_rgb_run, tmp_path_factory) -> SimpleNamespace:
+    """semantic: a copy of the tiny run (the viewer's export writes into it); rgb_only: the RGB-only run."""
+    from runs import copy_run
 
-    root = tmp_path_factory.mktemp("viewer_runs")
-    semantic = _train(small_scene, root / "semantic", 40)
-    rgb_only = _train(small_scene, root / "rgb", 5, "--pipeline.model.semantics", "False")
-    return SimpleNamespace(semantic=semantic / "config.yml", rgb_only=rgb_only / "config.yml")
+    semantic = copy_run(tiny_run.config, tmp_path_factory.mktemp("viewer_runs"))
+    return SimpleNamespace(semantic=semantic, rgb_only=tiny_rgb_run)
 
 
 @pytest.mark.slow
-def test_panel_selects_what_the_query_cli_selects_and_clear_restores_rgb(runs: SimpleNamespace, tmp_path) -> None:
+def test_panel_selects_what_the_query_cli_selects_and_clear_restores_rgb(runs: SimpleNamespace, tmp_path, capsys):
+    from runs import console
+
+    from ilov3splat_ns.query.cli import QueryConfig, run_query
     from ilov3splat_ns.trained_run import TrainedRun
 
     run = TrainedRun.load(runs.semantic)
@@ -109,10 +111,9 @@ def test_panel_selects_what_the_query_cli_selects_and_clear_restores_rgb(runs: S
     status = panel._get("status")
     assert "'purple elephant': no match" in status and results[2].selection.is_empty
 
-    command = [sys.executable, "-m", "ilov3splat_ns.query.cli", "query", "--load-config", str(runs.semantic),
-               "--output-dir", str(tmp_path / "q"), "--masks", "none", "red ball", "blue box", "purple elephant"]  # fmt: skip
-    cli = subprocess.run(command, capture_output=True, text=True, check=False, timeout=600)
-    assert cli.returncode == 0, cli.stderr[-2000:]
+    code = console(run_query, QueryConfig, "--load-config", runs.semantic, "--output-dir", tmp_path / "q", "--masks",
+                   "none", "red ball", "blue box", "purple elephant")  # fmt: skip
+    assert code == 0, capsys.readouterr().err[-2000:]
     summary = json.loads((tmp_path / "q" / "summary.json").read_text())
     for result, entry in zip(results, summary["queries"]):
         assert sorted(i.id for i in result.selection.instances) == sorted(i["id"] for i in entry["instances"])
