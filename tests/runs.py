@@ -43,7 +43,13 @@ SMALL_SCENE = SyntheticSceneConfig(seed=3, num_views=12, width=64, height=48)
 
 SEMANTIC_SCENE = SyntheticSceneConfig(seed=0, num_views=20, width=112, height=84)
 """The demo's scene (seed 0) at 112x84, 18 train and 2 eval views."""
-SEMANTIC = RunRecipe("ilov3splat-short", 500, {"pipeline.model.semantic_start_step": 150})
+SEMANTIC = RunRecipe("ilov3splat-short", 500, {
+    "pipeline.model.semantic_start_step": 150,
+    # The semantic bars were set before the short recipe gained flat seeds and the opacity penalty (made for the
+    # open backdrop's skirt): this run keeps splatfacto's round seeds and no penalty.
+    "pipeline.model.seed_normal_scale": 1.0,
+    "pipeline.model.opacity_reg_weight": 0.0,
+})  # fmt: skip
 
 OPEN_BACKDROP_SCENE = open_backdrop_scene(seed=0, num_views=20, width=80, height=80, num_sparse_points=3000)
 """CI size of the held-out variant: 18 train and 2 eval views (nerfstudio's 0.9 split) at 80x80, 3k seed points."""

@@ -47,11 +47,18 @@ def _train(scene: Path, output_dir: Path, iterations: int, *extra: str) -> Path:
     return output_dir / "e2e" / "ilov3splat" / "run"
 
 
-def test_ns_train_lists_the_method_and_its_short_variant() -> None:
-    result = _ns("train", "--help")
-    assert "ilov3splat" in result.stdout and "ilov3splat-short" in result.stdout
-    result = _ns("train", "ilov3splat", "--help")
-    assert "rasterizer-backend" in result.stdout
+def test_ns_train_lists_the_method_and_its_short_variant(monkeypatch, capsys) -> None:
+    # ns-train's entry point in this process (its method discovery: the plugin's entry points)
+    from nerfstudio.scripts.train import entrypoint
+
+    monkeypatch.setenv("COLUMNS", "200")  # tyro's help table: no wrapped flag names
+    for argv, expected in ((["--help"], ("ilov3splat", "ilov3splat-short")), (["ilov3splat", "--help"],
+                                                                              ("rasterizer-backend",))):  # fmt: skip
+        monkeypatch.setattr(sys, "argv", ["ns-train", *argv])
+        with pytest.raises(SystemExit) as info:
+            entrypoint()
+        out = capsys.readouterr().out
+        assert info.value.code == 0 and all(text in out for text in expected), out[-2000:]
 
 
 def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
