@@ -110,18 +110,18 @@ def test_instance_loss_equals_the_unique_reference(reduction, case):
 def test_the_semantic_part_of_a_step_never_waits_for_the_gpu(mode):
     """Pixel sampling, target sampling on the device, decoders, losses and their backward, eager, compiled and as
     CUDA graphs: no host-device sync once warm (torch.cuda.set_sync_debug_mode raises on any it sees)."""
-    from test_semantic_compile import _view_semantics, make_model
+    from joint_models import compiled_joint_model, view_semantics
 
     from ilov3splat_ns.ilov3splat_model import _sampled_semantic_terms, _semantic_terms
     from ilov3splat_ns.kernels.compiled import CompiledFunction
     from ilov3splat_ns.kernels.lattice import random_lattice
 
-    model = make_model("cuda", clip_dim=24)
+    model = compiled_joint_model("cuda", clip_dim=24)
     model._semantic_functions = (
         CompiledFunction(_semantic_terms, mode),
         CompiledFunction(_sampled_semantic_terms, mode),
     )
-    semantics = _view_semantics("cuda")
+    semantics = view_semantics("cuda")
     lattice = random_lattice(33, 43, 2)
     features = torch.randn(lattice.lattice_height, lattice.lattice_width, model.semantic_heads.feature_dim,
                            device="cuda", requires_grad=True)  # fmt: skip

@@ -11,50 +11,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from object_maps import CATEGORIES, DIM, write_map
 
-from ilov3splat_ns.encoders.base import TextEncoderSpec
-from ilov3splat_ns.encoders.oracle import ORACLE_SCHEME, category_embedding
-from ilov3splat_ns.object_map import MapObject, MapQueryError, ObjectMap, ObjectMapError
+from ilov3splat_ns.encoders.oracle import category_embedding
+from ilov3splat_ns.object_map import MapQueryError, ObjectMap, ObjectMapError
 from ilov3splat_ns.object_map.format import (
     MANIFEST_NAME,
-    MapManifest,
     default_vocabulary_path,
     read_vocabulary,
-    write_object_map,
 )
 from ilov3splat_ns.object_map.frames import SceneFrame, sh_rotation
 from ilov3splat_ns.object_map.geometry import object_boxes, oriented_box
-from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, lerf_relevancy, select_instances
-
-CATEGORIES = ("red mug", "blue plate", "green chair", "armchair")
-DIM = 64
-
-
-def _object(k: int, semantic: int = 0, count: int = 10) -> MapObject:
-    centre = np.array([k, 0.0, 0.0])
-    return MapObject(id=k, num_gaussians=count, centroid=centre, aabb_min=centre - 0.1, aabb_max=centre + 0.1,
-                     obb_center=centre, obb_axes=np.eye(3), obb_half_extents=np.full(3, 0.1), opacity_mass=1.0,
-                     visible_opacity_mass=0.01, clip_scale=0.05, embedding_agreement=1.0, semantic_cluster=semantic,
-                     labels=[("x", 0.5)], ply="")  # fmt: skip
-
-
-def _write_map(folder: Path, embeddings: np.ndarray, semantic=None, counts=None) -> ObjectMap:
-    k = len(embeddings)
-    semantic = semantic if semantic is not None else list(range(k))
-    counts = counts if counts is not None else [10] * k
-    objects = [_object(i, semantic[i], counts[i]) for i in range(k)]
-    spec = TextEncoderSpec.make("oracle", DIM, ORACLE_SCHEME, seed=0, categories=CATEGORIES)
-    manifest = MapManifest(text_encoder=spec, num_objects=k, num_gaussians=4,
-                           relevancy={"canonical_negatives": list(CANONICAL_NEGATIVES), "temperature": 0.1},
-                           selection={"threshold": 0.85, "threshold_mode": "relative", "min_score": 0.55})  # fmt: skip
-    write_object_map(folder, manifest, objects, embeddings, np.array([0, -1, 1, 1]))
-    return ObjectMap.load(folder)
+from ilov3splat_ns.query.relevancy import lerf_relevancy, select_instances
 
 
 def test_query_on_known_embeddings(tmp_path: Path) -> None:
     # Objects 0..3 carry exactly the oracle's category embeddings (the oracle's unknown words are orthogonal to them, its generic ones not).
     rows = [category_embedding(c, DIM) for c in CATEGORIES]
-    scene = _write_map(tmp_path / "map", np.stack(rows), semantic=[0, 1, 2, 2])
+    scene = write_map(tmp_path / "map", np.stack(rows), semantic=[0, 1, 2, 2])
     mug = scene.query("red mug")
     assert mug.ids == [0]
     # Relevancy of an exact match: sigmoid((1 - max_n n·e) / 0.1) (the oracle's generic negatives).
@@ -93,7 +67,7 @@ def test_map_selection_equals_select_instances_on_constant_instances(tmp_path: P
     embeddings = embeddings.astype(np.float16).astype(np.float32)  # what the map stores
     counts = gen.integers(3, 9, k)
     semantic = gen.integers(0, 5, k)
-    scene = _write_map(tmp_path / "map", embeddings, semantic=semantic.tolist(), counts=counts.tolist())
+    scene = write_map(tmp_path / "map", embeddings, semantic=semantic.tolist(), counts=counts.tolist())
     labels = torch.from_numpy(np.repeat(np.arange(k), counts))
     per_gaussian = torch.from_numpy(embeddings)[labels]
     texts = [f"q{i}" for i in range(6)]
@@ -123,7 +97,7 @@ def test_map_selection_equals_select_instances_on_constant_instances(tmp_path: P
 
 def test_map_files_and_errors(tmp_path: Path) -> None:
     rows = np.stack([category_embedding(c, DIM) for c in CATEGORIES])
-    scene = _write_map(tmp_path / "map", rows)
+    scene = write_map(tmp_path / "map", rows)
     assert scene.gaussian_labels.tolist() == [0, -1, 1, 1]
     assert scene.object(2).centroid.tolist() == [2.0, 0.0, 0.0]
     manifest = json.loads((tmp_path / "map" / MANIFEST_NAME).read_text())
@@ -220,7 +194,7 @@ def test_gaussians_to_world_render_the_same() -> None:
 
 
 def test_map_query_imports_no_model_code(tmp_path: Path) -> None:
-    _write_map(tmp_path / "map", np.stack([category_embedding(c, DIM) for c in CATEGORIES]))
+    write_map(tmp_path / "map", np.stack([category_embedding(c, DIM) for c in CATEGORIES]))
     script = (
         "import sys\n"
         "from ilov3splat_ns.object_map import ObjectMap\n"

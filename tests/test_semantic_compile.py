@@ -8,13 +8,9 @@ import warnings
 
 import pytest
 import torch
-from joint_models import small_joint_model
+from joint_models import CountingFunction, FixedTargets, compiled_joint_model, view_semantics
 from nerfstudio.cameras.cameras import Cameras, CameraType
-from test_view_tensors import make_view
-from test_visible_language import FixedTargets
 
-from ilov3splat_ns.data.datamanager import ViewSemantics
-from ilov3splat_ns.data.view_tensors import ViewTensorCache
 from ilov3splat_ns.ilov3splat_model import (
     _sampled_semantic_terms,
     _semantic_terms,
@@ -23,26 +19,6 @@ from ilov3splat_ns.ilov3splat_model import (
 from ilov3splat_ns.kernels.compiled import CompiledFunction
 
 CUDA_MARKS = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
-
-
-def make_model(device: str, compile_backend=None, stride: int = 2, clip_dim: int = 24):
-    """A small joint model whose heads fit `make_view` (24-d CLIP, 5-d DINO) or `FixedTargets` (clip_dim 12);
-    compiled with `compile_backend`."""
-    model = small_joint_model(device, stride, clip_dim=clip_dim, semantic_pixels=300, semantic_compile="off")
-    if compile_backend is not None:
-        model._semantic_functions = (
-            CountingFunction(_semantic_terms, "default", backend=compile_backend),
-            CountingFunction(_sampled_semantic_terms, "default", backend=compile_backend),
-        )
-    return model
-
-
-class CountingFunction(CompiledFunction):
-    calls = 0
-
-    def __call__(self, *args, **kwargs):
-        self.calls += 1
-        return super().__call__(*args, **kwargs)
 
 
 def camera(width: int = 43, height: int = 33) -> Cameras:
@@ -60,10 +36,6 @@ def step(model, semantics, steps: int = 2):
         params = {name: p for name, p in model.named_parameters() if p.requires_grad}
         grads = torch.autograd.grad(sum(losses.values()), list(params.values()), allow_unused=True)
     return {k: v.detach() for k, v in losses.items()}, dict(zip(params, grads))
-
-
-def _view_semantics(device: str) -> ViewSemantics:
-    return ViewSemantics(make_view(), 33, 43, device, 0.5, ViewTensorCache(1 << 24))
 
 
 def _assert_same(got, expected, rtol, atol):
@@ -84,10 +56,10 @@ def _assert_same(got, expected, rtol, atol):
 @pytest.mark.parametrize("targets", ["sampled on the device", "given"])
 def test_compiled_semantic_losses_equal_eager(device, backend, targets):
     sampled = targets == "sampled on the device"
-    semantics = _view_semantics(device) if sampled else FixedTargets(device=device)
+    semantics = view_semantics(device) if sampled else FixedTargets(device=device)
     clip_dim = 24 if sampled else 12
-    eager = step(make_model(device, clip_dim=clip_dim), semantics)
-    compiled_model = make_model(device, compile_backend=backend, clip_dim=clip_dim)
+    eager = step(compiled_joint_model(device, clip_dim=clip_dim), semantics)
+    compiled_model = compiled_joint_model(device, compile_backend=backend, clip_dim=clip_dim)
     compiled = step(compiled_model, semantics)
     functions = compiled_model._semantic_functions
     assert all(f.compiled for f in functions)  # no fallback happened
@@ -159,9 +131,9 @@ def test_cuda_graph_mode_returns_clones_that_carry_gradients():
 def test_cuda_graph_semantic_losses_equal_eager_and_outlive_the_next_step():
     """The semantic losses replayed as CUDA graphs (Inductor, "reduce-overhead") equal eager at every step, and the
     losses kept from one step (as nerfstudio keeps them for logging) still hold their values after the next."""
-    semantics = _view_semantics("cuda")
-    eager = make_model("cuda", clip_dim=24)
-    graphed = make_model("cuda", clip_dim=24)
+    semantics = view_semantics("cuda")
+    eager = compiled_joint_model("cuda", clip_dim=24)
+    graphed = compiled_joint_model("cuda", clip_dim=24)
     graphed._semantic_functions = (
         CountingFunction(_semantic_terms, "reduce-overhead"),
         CountingFunction(_sampled_semantic_terms, "reduce-overhead"),
