@@ -730,11 +730,11 @@ def _relative_run(trained, tmp_path):
 
     config_path, loaded = trained
     work = tmp_path / "work"
-    run_dir = work / "outputs" / "rel" / "ilov3splat" / "run"
+    config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+    run_dir = work / "outputs" / config.experiment_name / config.method_name / config.timestamp
     run_dir.mkdir(parents=True)
     shutil.copy(config_path, run_dir / "config.yml")
     os.symlink(loaded.scene_dir, work / "scene")
-    config = yaml.load((run_dir / "config.yml").read_text(), Loader=yaml.Loader)
     config.output_dir = Path("outputs")
     config.pipeline.datamanager.data = None
     config.pipeline.datamanager.dataparser.data = Path("scene")
@@ -834,6 +834,11 @@ def test_eval_selection_masks_dir_of_other_files(run, tmp_path, monkeypatch, cap
     assert run.loads == [] and tree_hashes(folder, run.dir) == before
 
 
+def _checkpoint(run_dir: Path) -> Path:
+    """The run's (last) checkpoint file."""
+    return sorted((run_dir / "nerfstudio_models").glob("step-*.ckpt"))[-1]
+
+
 def _copy_run(trained, destination: Path, record_here: bool = False) -> Path:
     """The trained run copied to `destination` (config.yml's record still names the original, unless
     `record_here`: then it is rewritten as if trained at the copy's place); returns the copy's config.yml."""
@@ -851,8 +856,8 @@ def _copy_run(trained, destination: Path, record_here: bool = False) -> Path:
 
 def test_copied_run_under_a_new_name_loads_its_own_checkpoint(trained, tmp_path, monkeypatch, capsys):
     copy = _copy_run(trained, tmp_path / "archive" / "my run").parent
-    # The copy's checkpoint under another step: loading the original's (step 9) would show in the summary.
-    (copy / "nerfstudio_models" / "step-000000009.ckpt").rename(copy / "nerfstudio_models" / "step-000000042.ckpt")
+    # The copy's checkpoint under another step: loading the original's would show in the summary.
+    _checkpoint(copy).rename(copy / "nerfstudio_models" / "step-000000042.ckpt")
     before = tree_hashes(copy, trained[0].parent / "nerfstudio_models")
     code, _, err = call(query_cli.query_entrypoint, ["--load-config", copy / "config.yml", "--masks", "none",
                         "--output-dir", tmp_path / "q", "red ball"], monkeypatch, capsys)  # fmt: skip
@@ -864,11 +869,12 @@ def test_copied_run_under_a_new_name_loads_its_own_checkpoint(trained, tmp_path,
     assert_kept(before, copy, trained[0].parent / "nerfstudio_models")
 
 
-@pytest.mark.parametrize("name", ["rel", "run"])  # the experiment name, the timestamp
-def test_relative_data_named_like_the_runs_own_folders(trained, tmp_path, name, monkeypatch, capsys):
+@pytest.mark.parametrize("field", ["experiment_name", "timestamp"])
+def test_relative_data_named_like_the_runs_own_folders(trained, tmp_path, field, monkeypatch, capsys):
     from ilov3splat_ns.trained_run import _resolve_run_paths
 
     config, config_path, work = _relative_run(trained, tmp_path)
+    name = getattr(config, field)
     config.output_dir = work / "outputs"  # trained with an absolute --output-dir: where training ran is unknown
     os.symlink(trained[1].scene_dir, work / name)
     config.pipeline.datamanager.dataparser.data = Path(name)
@@ -920,7 +926,7 @@ def test_damaged_checkpoint_is_one_line(trained, tmp_path, damage, command, monk
     from ilov3splat_ns.object_map import export
 
     config_path = _copy_run(trained, tmp_path / "out" / "rel" / "ilov3splat" / "run", record_here=True)
-    checkpoint = config_path.parent / "nerfstudio_models" / "step-000000009.ckpt"
+    checkpoint = _checkpoint(config_path.parent)
     damage(checkpoint)
     before = tree_hashes(config_path.parent)
     entry, out = (query_cli.query_entrypoint, "q") if command == "query" else (export.entrypoint, "map")
@@ -932,7 +938,7 @@ def test_damaged_checkpoint_is_one_line(trained, tmp_path, damage, command, monk
 
 def test_ns_eval_on_a_damaged_checkpoint_is_one_line(trained, tmp_path, monkeypatch, capsys):
     config_path = _copy_run(trained, tmp_path / "out" / "rel" / "ilov3splat" / "run", record_here=True)
-    checkpoint = config_path.parent / "nerfstudio_models" / "step-000000009.ckpt"
+    checkpoint = _checkpoint(config_path.parent)
     _zero_middle(checkpoint)
     before = tree_hashes(tmp_path)
     code, err = _ns_eval_pipeline(config_path, monkeypatch, capsys)

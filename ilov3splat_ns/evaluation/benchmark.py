@@ -207,14 +207,25 @@ def _finished(checkpoint: Path) -> bool:
     return True
 
 
+def _default_semantic_start_step(scene: SceneConfig) -> int:
+    """The semantic start step of the scene's ns-train method as registered (`ilov3splat`, `ilov3splat-short`, ...):
+    read from nerfstudio's method registry, the same configs ns-train builds."""
+    from nerfstudio.plugins.registry import discover_methods
+
+    methods, _ = discover_methods()
+    if scene.method not in methods:
+        raise BenchmarkError(f"{scene.path or scene.key}: method {scene.method!r} is not a registered ns-train method "
+                             f"({', '.join(sorted(m for m in methods if 'ilov3splat' in m))}); fix the scene's "
+                             f"'method'")  # fmt: skip
+    return int(methods[scene.method].pipeline.model.semantic_start_step)
+
+
 def check_scene_schedule(scene: SceneConfig, iterations: int) -> None:
     """Refuse, before anything runs, an iteration count that ends before the scene's semantic start step (its
     mIoU would be 0): the same check as the demo's."""
     start = scene.semantic_start_step()
     if start is None:
-        from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
-
-        start = Ilov3SplatModelConfig.__dataclass_fields__["semantic_start_step"].default
+        start = _default_semantic_start_step(scene)
     where = "--iterations" if iterations != scene.iterations else f"{scene.path or scene.key}: iterations"
     check_semantic_schedule(iterations, start, iterations_flag=where,
                             start_flag=f"{scene.key}: --pipeline.model.semantic-start-step")  # fmt: skip
