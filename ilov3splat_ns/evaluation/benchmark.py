@@ -11,7 +11,9 @@ the paper's rows beside ours and the time each stage took. Scenes already done (
 scenes not present are listed, not fatal; a failed scene is reported with its log and the others go on.
 
 Scenes run on a job engine: `--executor local` (default; `--jobs N` scenes at a time, concurrent.futures) or
-`--executor submitit` (SLURM through submitit: one job per scene, `--slurm.*` for partition and resources).
+`--executor submitit` (SLURM through submitit: each scene's preprocess, train and eval as three jobs, each
+starting after the one before succeeded; `--slurm.*` for partition and resources, `--slurm.cluster local` for
+local processes; docs/evaluation.md "Running on a SLURM cluster").
 """
 
 from __future__ import annotations
@@ -35,32 +37,18 @@ from ilov3splat_ns.losses import check_semantic_schedule
 from ilov3splat_ns.utils.checkpoints import CheckpointFileError, check_checkpoint_file
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import atomic_write_text
+from ilov3splat_ns.utils.jobs import JobError, SlurmConfig
 from ilov3splat_ns.utils.processes import children_end_with_this_process, run_child
 from ilov3splat_ns.utils.run_lock import RunFolderLock
 
 STAGES = ("preprocess", "train", "eval")
 RESULT_FILE = "result.json"
 STATUS_FILE = "status.json"
+STAGE_TIMES_FILE = "stage_times.json"
 
 
 class BenchmarkError(Ilov3SplatError):
     """A benchmark run cannot start, or some scenes failed (the message lists them and their logs)."""
-
-
-@dataclass
-class SlurmOptions:
-    """SLURM resources of each scene's job (submitit executor only)."""
-
-    partition: Optional[str] = None
-    """SLURM partition (None: the cluster's default)."""
-    timeout_min: int = 720
-    """Wall-clock limit per scene, minutes."""
-    gpus_per_node: int = 1
-    """GPUs per scene."""
-    cpus_per_task: int = 8
-    """CPU cores per scene."""
-    mem_gb: int = 64
-    """Memory per scene, GiB."""
 
 
 @dataclass
@@ -83,8 +71,8 @@ class BenchmarkConfig:
     """Local executor: scenes run at a time."""
     executor: Literal["local", "submitit"] = "local"
     """Job engine: local processes, or SLURM through submitit (pip install submitit)."""
-    slurm: SlurmOptions = field(default_factory=SlurmOptions)
-    """SLURM resources (submitit executor)."""
+    slurm: SlurmConfig = field(default_factory=SlurmConfig)
+    """Resources of each stage's job and the submitit folder (default OUTPUT/<suite>/submitit; --executor submitit)."""
     rerun: bool = False
     """Redo scenes that already have a result with the same config."""
 
@@ -155,33 +143,45 @@ def train_command(scene: SceneConfig, scene_dir: Path, runs_dir: Path, iteration
 def run_scene(scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Optional[int] = None) -> Dict:
     """Preprocess (if needed), train (unless the final checkpoint exists) and evaluate one scene; returns and
     writes OUT/<scene>/result.json."""
+    for stage in STAGES:
+        result = run_scene_stage(stage, scene, data_root, out_dir, iterations)
+    return result
+
+
+def run_scene_stage(
+    stage: str, scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Optional[int] = None
+) -> Optional[Dict]:
+    """One stage of one scene ("preprocess", "train" or "eval"; with --executor submitit each is a job of its own,
+    started after the one before). A finished stage is not redone (the cache exists, the final checkpoint is whole);
+    eval writes and returns OUT/<scene>/result.json, the others None. Each stage's seconds and wall-clock window go
+    to OUT/<scene>/stage_times.json, which the eval stage reads into the result."""
     iterations = iterations or scene.iterations
     folder = out_dir / scene.scene
     logs = folder / "logs"
     scene_dir = (data_root / scene.data).resolve()
     labels = (data_root / scene.labels).resolve() if scene.labels else None
-    timings: Dict[str, float] = {}
-
-    _status(folder, "preprocess")
-    start = time.perf_counter()
-    _preprocess(scene, scene_dir, logs)
-    timings["preprocess"] = time.perf_counter() - start
-
-    _status(folder, "train")
     run_dir = folder / "runs" / scene.scene / "ilov3splat" / "run"
-    start = time.perf_counter()
-    train_window = [time.time()]
-    if not _finished(run_dir / "nerfstudio_models" / f"step-{iterations - 1:09d}.ckpt"):
-        _run_logged(train_command(scene, scene_dir, folder / "runs", iterations, labels), logs / "train.log")
-    timings["train"] = time.perf_counter() - start
-    train_window.append(time.time())
-
-    _status(folder, "eval")
-    start = time.perf_counter()
     eval_json = folder / "eval.json"
-    _run_logged([sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(run_dir / "config.yml"),
-                 "--output-path", str(eval_json)], logs / "eval.log")  # fmt: skip
-    timings["eval"] = time.perf_counter() - start
+
+    _status(folder, stage)
+    window = [time.time()]
+    start = time.perf_counter()
+    if stage == "preprocess":
+        _preprocess(scene, scene_dir, logs)
+    elif stage == "train":
+        if not _finished(run_dir / "nerfstudio_models" / f"step-{iterations - 1:09d}.ckpt"):
+            _run_logged(train_command(scene, scene_dir, folder / "runs", iterations, labels), logs / "train.log")
+    elif stage == "eval":
+        _run_logged([sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(run_dir / "config.yml"),
+                     "--output-path", str(eval_json)], logs / "eval.log")  # fmt: skip
+    else:
+        raise BenchmarkError(f"stage {stage!r}: not one of {', '.join(STAGES)}")
+    times = _stage_times(folder)
+    times[stage] = {"seconds": round(time.perf_counter() - start, 2), "window": [*window, time.time()]}
+    atomic_write_text(folder / STAGE_TIMES_FILE, json.dumps(times, indent=2) + "\n")
+    if stage != "eval":
+        return None
+
     metrics = json.loads(eval_json.read_text(encoding="utf8"))["results"]
     keys = ("psnr", "ssim", "psnr_min", "psnr_min_view", "per_view", "selection_miou", "selection_macc",
             "selection_pairs", "selection_per_view", "selection_worst_view", "selection_worst_view_miou",
@@ -189,11 +189,18 @@ def run_scene(scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Op
     result = {"scene": scene.scene, "suite": scene.suite, "status": "done", "config": str(run_dir / "config.yml"),
               "fingerprint": scene_fingerprint(scene, iterations), "iterations": iterations,
               **{k: metrics[k] for k in keys if k in metrics}, "eval_json": str(eval_json),
-              "timings_s": {k: round(v, 2) for k, v in timings.items()},
-              "train_window": train_window}  # fmt: skip
+              "timings_s": {k: times[k]["seconds"] for k in STAGES if k in times},
+              "train_window": times.get("train", {}).get("window")}  # fmt: skip
     atomic_write_text(folder / RESULT_FILE, json.dumps(result, indent=2) + "\n")
     _status(folder, "done")
     return result
+
+
+def _stage_times(folder: Path) -> Dict[str, Dict]:
+    try:
+        return json.loads((folder / STAGE_TIMES_FILE).read_text(encoding="utf8"))
+    except (OSError, json.JSONDecodeError):
+        return {}
 
 
 def _finished(checkpoint: Path) -> bool:
@@ -236,20 +243,52 @@ def _previous_result(folder: Path, fingerprint: str) -> Optional[Dict]:
     return result if result.get("fingerprint") == fingerprint and result.get("status") == "done" else None
 
 
-def _executor(config: BenchmarkConfig, log_dir: Path):
+def _scene_jobs(config: BenchmarkConfig, scene: SceneConfig, data_root: Path, out_dir: Path) -> Dict:
+    """--executor submitit: the scene's preprocess, train and eval jobs, each after the one before (SLURM: all three
+    queued at once with `afterok`; submitit's local executor has no dependencies, so there each is submitted once
+    the one before succeeded); waits for the eval job's result.
+
+    Raises:
+        JobError: one line naming the scene's first failed or cancelled job, its error and its log.
+    """
+    from ilov3splat_ns.utils.jobs import failed_jobs, job_failure, make_executor, submit_after
+
+    executor = make_executor(config.slurm, _jobs_folder(config, out_dir), f"benchmark-{scene.scene}")
+    jobs, names = [], []
+    for stage in STAGES:
+        try:
+            job = submit_after(executor, jobs[-1:], names[-1:], run_scene_stage, stage, scene, data_root, out_dir,
+                               config.iterations)  # fmt: skip
+        except JobError as err:
+            raise JobError(f"{err}; rerun the same command to resume") from None
+        jobs.append(job)
+        names.append(f"{stage} job")
+        print(f"{scene.scene}: {stage} job {job.job_id} (log: {job.paths.stdout})")
+    failure = job_failure(jobs[-1], names[-1])
+    if failure is not None:
+        raise JobError("; ".join(failed_jobs(jobs, names)[:1] or [failure]) + "; rerun the same command to resume")
+    return jobs[-1].result()
+
+
+def _jobs_folder(config: BenchmarkConfig, out_dir: Path) -> Path:
+    return Path(config.slurm.folder).resolve() if config.slurm.folder else out_dir / "submitit"
+
+
+def _executor(config: BenchmarkConfig, out_dir: Path, todo: List[SceneConfig]):
+    """Runs one function per scene: `run_scene` in a worker thread (local), or `_scene_jobs` (submitit: its thread
+    only submits and waits; every scene at once on SLURM, --jobs scenes at a time on local processes)."""
     if config.executor == "local":
         # Each scene's heavy steps are subprocesses (ns-train, ns-eval); a thread per scene waits on them.
-        return ThreadPoolExecutor(max_workers=max(1, config.jobs))
-    try:
-        import submitit
-    except ImportError:
-        raise BenchmarkError("--executor submitit: submitit is not installed; pip install submitit") from None
-    executor = submitit.AutoExecutor(folder=str(log_dir / "submitit"))
-    slurm = config.slurm
-    executor.update_parameters(timeout_min=slurm.timeout_min, gpus_per_node=slurm.gpus_per_node,
-                               cpus_per_task=slurm.cpus_per_task, mem_gb=slurm.mem_gb,
-                               **({"slurm_partition": slurm.partition} if slurm.partition else {}))  # fmt: skip
-    return executor
+        return ThreadPoolExecutor(max_workers=max(1, config.jobs)), run_scene
+    from ilov3splat_ns.utils.jobs import make_executor, on_slurm
+
+    slurm = on_slurm(make_executor(config.slurm, _jobs_folder(config, out_dir), "benchmark"))
+    print(f"submitit folder and per-job logs: {_jobs_folder(config, out_dir)}")
+
+    def scene_jobs(scene: SceneConfig, data_root: Path, out_dir: Path, iterations: Optional[int]) -> Dict:
+        return _scene_jobs(config, scene, data_root, out_dir)
+
+    return ThreadPoolExecutor(max_workers=max(1, len(todo) if slurm else config.jobs)), scene_jobs
 
 
 def run_benchmark(config: BenchmarkConfig) -> Dict:
@@ -309,8 +348,8 @@ def _run_scenes(config: BenchmarkConfig, scenes: List[SceneConfig], todo: List[S
                                   completed=len(STAGES) if done else 0)  # fmt: skip
         for scene in todo:
             tasks[scene.scene] = progress.add_task(f"{scene.scene}: queued", total=len(STAGES))
-        executor = _executor(config, out_dir)
-        futures = {scene.scene: executor.submit(run_scene, scene, data_root, out_dir, config.iterations)
+        executor, run = _executor(config, out_dir, todo)
+        futures = {scene.scene: executor.submit(run, scene, data_root, out_dir, config.iterations)
                    for scene in todo}  # fmt: skip
         pending = dict(futures)
         while pending:
@@ -349,13 +388,10 @@ def _read_stage(folder: Path) -> Optional[str]:
 
 
 def _wait_any(futures, timeout: float) -> None:
-    """Block until one future finishes or `timeout` passes (concurrent.futures, or submitit jobs by polling)."""
+    """Block until one future finishes or `timeout` passes (a thread per scene: its result is the scene's)."""
     import concurrent.futures
 
-    if all(isinstance(f, concurrent.futures.Future) for f in futures):
-        concurrent.futures.wait(futures, timeout=timeout, return_when=concurrent.futures.FIRST_COMPLETED)
-    else:
-        time.sleep(timeout * 10)  # submitit jobs: poll the scheduler every few seconds
+    concurrent.futures.wait(futures, timeout=timeout, return_when=concurrent.futures.FIRST_COMPLETED)
 
 
 def entrypoint() -> None:

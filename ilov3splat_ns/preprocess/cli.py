@@ -48,6 +48,7 @@ from ilov3splat_ns.preprocess.models import (
 from ilov3splat_ns.preprocess.sam_masks import MaskGeneratorSettings, make_mask_generator
 from ilov3splat_ns.preprocess.stages import (
     PREPROCESS_STAGES,
+    PreprocessWarning,
     StageRun,
     StageView,
     active_stages,
@@ -56,6 +57,7 @@ from ilov3splat_ns.preprocess.stages import (
     stage_configs,
 )
 from ilov3splat_ns.utils.cli import check_finite_options, one_line_errors
+from ilov3splat_ns.utils.jobs import JobError, SlurmConfig
 
 PRODUCER = "preprocess"
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -95,6 +97,13 @@ class PreprocessConfig:
     """After all --shard jobs: compute nothing, check that every view of every stage is on disk, write the manifest."""
     jobs: int = 1
     """Run this many --shard jobs in parallel on this machine (local executor), then finalize."""
+    executor: Literal["local", "submitit"] = "local"
+    """Job engine: local (this process, or --jobs processes) or submitit (an array job of --shards view shards,
+    then a finalize job after them: SLURM, or local processes with --slurm.cluster local; docs/preprocessing.md)."""
+    shards: int = 1
+    """--executor submitit: view shards of the array job (shard i computes views i, i+N, ...)."""
+    slurm: SlurmConfig = field(default_factory=SlurmConfig)
+    """Resources and submitit folder of the jobs (--executor submitit)."""
 
     sam_model_type: str = "vit_h"
     """SAM image encoder: vit_h, vit_l, vit_b or mobile_sam (needs the mobile_sam package)."""
@@ -189,6 +198,14 @@ class PreprocessConfig:
 
         need(self.max_height >= 8, "--max-height", "must be at least 8")
         need(self.jobs >= 1, "--jobs", "must be at least 1")
+        need(self.shards >= 1, "--shards", "must be at least 1")
+        if self.executor == "local":
+            need(self.shards == 1, "--shards", "is for --executor submitit; use --jobs N for local processes")
+        else:
+            need(self.jobs == 1, "--jobs", "is for --executor local; use --shards N with --executor submitit")
+            need(self.shard is None, "--shard", "--executor submitit submits every shard itself; drop --shard")
+            need(not self.finalize_only, "--finalize-only", "--executor submitit finalizes itself; drop it")
+            self.slurm.validate()
         if self.shard is not None:
             shard_of(self.shard)
             need(self.jobs == 1, "--jobs", "runs the shards itself; drop --shard")
@@ -291,6 +308,87 @@ def run_shards(config: PreprocessConfig, count: int, initializer: Optional[Calla
             if error is not None:
                 raise PreprocessError(f"--jobs {count}: shard {shard.shard} failed ({error}); finished views are "
                                       f"kept, rerun the same command to resume") from None  # fmt: skip
+
+
+def _preprocess_job(config: PreprocessConfig, initializer: Optional[Callable[[], None]]) -> Dict[str, Any]:
+    """One job of --executor submitit (a shard, or the finalize step): what it computed and kept, and its
+    warnings (plain data: the result travels back as a pickle)."""
+    if initializer is not None:
+        initializer()
+    report = preprocess_scene(config)
+    return {"computed": report.computed, "reused": report.reused, "seconds": report.seconds,
+            "models_loaded": report.models_loaded, "warnings": report.warnings}  # fmt: skip
+
+
+def jobs_folder(config: PreprocessConfig) -> Path:
+    """submitit's folder of --executor submitit: --slurm.folder, else SCENE/<cache-dir-name>_jobs/."""
+    scene = Path(config.data).resolve()
+    return Path(config.slurm.folder).resolve() if config.slurm.folder else scene / f"{config.cache_dir_name}_jobs"
+
+
+def submit_shard_jobs(
+    config: PreprocessConfig, count: int, initializer: Optional[Callable[[], None]] = None
+) -> PreprocessReport:
+    """--executor submitit: one array job of `count` --shard jobs, then the --finalize-only job after them
+    (on SLURM queued at once with `afterok` on the array; submitit's local executor has no dependencies, so there
+    the finalize job is submitted once every shard has succeeded). Waits for the jobs; a stopped submitter
+    cancels its local jobs, while SLURM jobs run on (a rerun resumes from what they wrote).
+
+    Raises:
+        PreprocessError: one line naming each failed or cancelled shard, its error and its log; the views that
+            were finished are kept and the same command resumes.
+    """
+    from ilov3splat_ns.utils.jobs import cancel_local, failed_jobs, job_failure, make_executor, submit_after
+
+    scene = Path(config.data).resolve()
+    folder = jobs_folder(config)
+    single = dict(data=scene, executor="local", shards=1, jobs=1, progress=False)
+    shards = [dataclasses.replace(config, shard=f"{i}/{count}", **single) for i in range(count)]
+    finalize = dataclasses.replace(config, finalize_only=True, **single)
+    names = [f"shard {shard.shard}" for shard in shards]
+    executor = make_executor(config.slurm, folder, f"preprocess-{scene.name}")
+    jobs = executor.map_array(_preprocess_job, shards, [initializer] * count)
+    print(f"submitted {count} shard job(s) of {scene} ({', '.join(str(job.job_id) for job in jobs)}); "
+          f"submitit folder and per-job logs: {folder}", file=sys.stderr)  # fmt: skip
+    submitted = list(jobs)
+    try:
+        # the finalize step reads files and writes the manifest: no GPU
+        finalizer = make_executor(config.slurm, folder, f"preprocess-{scene.name}-finalize", gpus_per_node=0)
+        try:
+            final = submit_after(finalizer, jobs, names, _preprocess_job, finalize, initializer)
+        except JobError as err:
+            raise PreprocessError(_failed_line(count, str(err))) from None
+        submitted.append(final)
+        failure = job_failure(final, "finalize")
+        if failure is not None:  # on SLURM a failed shard cancels the finalize job: name the shard
+            raise PreprocessError(_failed_line(count, "; ".join(failed_jobs(jobs, names) or [failure])))
+        results = [job.result() for job in jobs]
+        final.result()
+    except BaseException:
+        cancel_local(submitted)
+        raise
+    for result in results:
+        for message in result["warnings"]:
+            warnings.warn(message, PreprocessWarning)
+    total = {key: {stage: sum(r[key][stage] for r in results) for stage in results[0][key]}
+             for key in ("computed", "reused")}  # fmt: skip
+    seconds: Dict[str, float] = {}
+    for result in results:
+        for stage, value in result["seconds"].items():
+            seconds[stage] = seconds.get(stage, 0.0) + value
+    return PreprocessReport(
+        cache=SemanticCache.open(scene, config.cache_dir_name),
+        computed=total["computed"],
+        reused=total["reused"],
+        seconds=seconds,
+        models_loaded=sorted({model for r in results for model in r["models_loaded"]}),
+        warnings=[message for r in results for message in r["warnings"]],
+    )
+
+
+def _failed_line(count: int, failures: str) -> str:
+    return (f"--executor submitit --shards {count}: {failures}; the finished views are kept, rerun the same command "
+            f"to resume")  # fmt: skip
 
 
 def scene_views(scene_dir: Path) -> List[Tuple[str, Path]]:
@@ -476,7 +574,7 @@ def shard_settings(config: PreprocessConfig) -> Dict[str, Any]:
 
 _RUN_ONLY_OPTIONS = frozenset(
     {"data", "cache_dir_name", "device", "download", "progress", "overwrite", "shard", "finalize_only", "jobs",
-     "sam_points_per_batch", "clip_batch_size", "clip_half", "clip_cache_dir"}
+     "executor", "shards", "slurm", "sam_points_per_batch", "clip_batch_size", "clip_half", "clip_cache_dir"}
 )  # fmt: skip
 
 
@@ -507,6 +605,8 @@ def preprocess_scene(
     views = scene_views(Path(config.data))
     stems = [stem for stem, _ in views]
     shard = shard_of(config.shard) if config.shard is not None else None
+    if config.executor == "submitit":
+        return submit_shard_jobs(config, min(config.shards, len(views)), shard_initializer)
     if config.jobs > 1:
         run_shards(config, min(config.jobs, len(views)), shard_initializer)  # then finalize: every view is on disk
     device = resolve_device(config.device)

@@ -1,0 +1,178 @@
+"""--executor submitit through submitit's local executor (no SLURM here): the same submission code a cluster runs,
+with each job a separate process.
+
+Checked: `ilov3splat-preprocess --executor submitit --shards 2` (an array of two shard jobs, then the finalize job)
+writes bitwise the cache of one sequential run; a shard that fails (a corrupt view) is named in one line with its
+log, the exit status is 2, the other shard's views are kept and the rerun computes only what is missing; the
+`--slurm.*` flags parse into the shared `SlurmConfig`; the failure line of a job's traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+from test_preprocess import STAGES, cache_files, tiny_config
+
+from ilov3splat_ns.preprocess.cli import PreprocessConfig, preprocess_scene
+from ilov3splat_ns.preprocess.models import PreprocessError
+from ilov3splat_ns.utils.cli import one_line_errors
+from ilov3splat_ns.utils.jobs import JobError, SlurmConfig, last_error_line
+
+pytest.importorskip("submitit")
+
+TESTS = Path(__file__).resolve().parent
+NUM_VIEWS = 6
+
+
+@pytest.fixture(autouse=True)
+def jobs_find_tiny_models(monkeypatch):
+    """A job process unpickles its initializer `tiny_models.register` by name: tests/ on its path."""
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(TESTS), os.environ.get("PYTHONPATH")) if p))
+
+
+@pytest.fixture(scope="module")
+def base_scene(tmp_path_factory) -> Path:
+    from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
+
+    out = tmp_path_factory.mktemp("jobs") / "scene"
+    generate_scene(SyntheticSceneConfig(num_views=NUM_VIEWS, width=64, height=48), out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(base_scene, tmp_path_factory) -> Path:
+    """The scene preprocessed by one process."""
+    scene = Path(shutil.copytree(base_scene, tmp_path_factory.mktemp("one") / "scene"))
+    preprocess_scene(tiny_config(scene))
+    return scene
+
+
+def local_jobs(folder: Path) -> SlurmConfig:
+    return SlurmConfig(cluster="local", gpus_per_node=0, cpus_per_task=1, mem_gb=1, timeout_min=30, folder=folder)
+
+
+def test_submitit_shards_equal_one_run(base_scene, reference, tmp_path):
+    from tiny_models import register
+
+    scene = Path(shutil.copytree(base_scene, tmp_path / "scene"))
+    config = tiny_config(scene, executor="submitit", shards=2, slurm=local_jobs(tmp_path / "submitit"))
+    report = preprocess_scene(config, shard_initializer=register)
+    assert report.computed == {s: NUM_VIEWS for s in STAGES} and report.reused == {s: 0 for s in STAGES}
+    assert report.cache is not None and report.cache.stems == [f"frame_{i:05d}" for i in range(NUM_VIEWS)]
+    assert cache_files(scene) == cache_files(reference)
+    # every job wrote its log into the submitit folder: two shards of the array and the finalize job
+    logs = sorted(p.name for p in (tmp_path / "submitit").glob("*_log.err"))
+    assert len(logs) == 3
+    # a rerun resubmits, and the shards find every view on disk
+    again = preprocess_scene(config, shard_initializer=register)
+    assert again.computed == {s: 0 for s in STAGES} and again.reused == {s: NUM_VIEWS for s in STAGES}
+    assert again.models_loaded == []
+
+
+def test_failed_shard_is_named_and_the_rest_kept(base_scene, reference, tmp_path, capsys):
+    from tiny_models import register
+
+    scene = Path(shutil.copytree(base_scene, tmp_path / "scene"))
+    good = (scene / "images" / "frame_00004.png").read_bytes()
+    (scene / "images" / "frame_00004.png").write_bytes(b"not a png")  # view 4: shard 0/2's third view
+    config = tiny_config(scene, executor="submitit", shards=2, slurm=local_jobs(tmp_path / "submitit"))
+    with pytest.raises(SystemExit) as exit_info, one_line_errors():
+        preprocess_scene(config, shard_initializer=register)
+    assert exit_info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    error = lines[-1]
+    assert error.startswith("error: --executor submitit --shards 2: shard 0/2 (job ")
+    assert "frame_00004.png: cannot read image" in error and "shard 1/2" not in error
+    assert f"log: {tmp_path / 'submitit'}" in error and error.endswith("rerun the same command to resume")
+    assert not (scene / "ilov3splat_cache" / "manifest.json").exists()  # no finalize after a failed shard
+    masks = sorted(p.stem for p in (scene / "ilov3splat_cache" / "masks").glob("*.npy"))
+    assert masks == ["frame_00000", "frame_00001", "frame_00002", "frame_00003", "frame_00005"]
+    # fixed image: the rerun computes view 4 only and the cache equals the one-process cache
+    (scene / "images" / "frame_00004.png").write_bytes(good)
+    report = preprocess_scene(config, shard_initializer=register)
+    assert report.computed == {s: 1 for s in STAGES} and report.reused == {s: NUM_VIEWS - 1 for s in STAGES}
+    assert cache_files(scene) == cache_files(reference)
+
+
+def test_flags_and_their_checks(tmp_path):
+    import tyro
+
+    args = ["--data", str(tmp_path), "--executor", "submitit", "--shards", "8", "--slurm.cluster", "local",
+            "--slurm.partition", "gpu", "--slurm.gpus-per-node", "1", "--slurm.timeout-min", "90",
+            "--slurm.array-parallelism", "4", "--slurm.folder", str(tmp_path / "jobs")]  # fmt: skip
+    config = tyro.cli(PreprocessConfig, args=args)
+    assert (config.executor, config.shards) == ("submitit", 8)
+    assert config.slurm == SlurmConfig(cluster="local", partition="gpu", gpus_per_node=1, timeout_min=90,
+                                       array_parallelism=4, folder=tmp_path / "jobs")  # fmt: skip
+    cases = [
+        (dict(shards=2), r"--shards 2: is for --executor submitit; use --jobs"),
+        (dict(executor="submitit", jobs=2), r"--jobs 2: is for --executor local"),
+        (dict(executor="submitit", shard="0/2"), r"--shard '0/2': --executor submitit submits"),
+        (dict(executor="submitit", shards=0), r"--shards 0: must be at least 1"),
+    ]
+    for overrides, message in cases:
+        with pytest.raises(PreprocessError, match=message):
+            tiny_config(tmp_path, **overrides).validate()
+    with pytest.raises(JobError, match=r"--slurm.timeout-min 0: must be at least 1"):
+        tiny_config(tmp_path, executor="submitit", slurm=SlurmConfig(timeout_min=0)).validate()
+
+
+def test_last_error_line_of_a_job_trace():
+    trace = ("Job (task=0) failed during processing with trace:\n----------------------\nTraceback (most recent "
+             "call last):\n  File \"x.py\", line 1, in <module>\n    f()\n"
+             "ilov3splat_ns.preprocess.models.PreprocessError: a.png: cannot read image\n")  # fmt: skip
+    assert last_error_line(trace) == "a.png: cannot read image"
+    assert last_error_line("Traceback:\n  x\nRuntimeError: CUDA out of memory") == "RuntimeError: CUDA out of memory"
+
+
+@pytest.mark.slow
+def test_benchmark_suite_through_submitit(tmp_path, capsys):
+    """Two synthetic scenes, each as three dependent jobs; tiny_b's training fails (an unknown flag): named in one
+    line with its log, tiny_a finishes; with the flag fixed the rerun keeps tiny_a and tiny_b's cache."""
+    from ilov3splat_ns.evaluation.benchmark import BenchmarkConfig, BenchmarkError, run_benchmark
+
+    configs = tmp_path / "configs" / "synthetic"
+    configs.mkdir(parents=True)
+
+    def write(name: str, seed: int, extra: str = "") -> None:
+        flags = ('train_args: [--pipeline.model.warmup-length, "5", --pipeline.model.refine-every, "5", '
+                 '--pipeline.model.semantic-start-step, "5", '
+                 '--pipeline.model.language-field.grids.grids.0.log2-hashmap-size, "12", '
+                 f'--pipeline.model.language-field.grids.grids.1.log2-hashmap-size, "12"{extra}]\n')  # fmt: skip
+        (configs / f"{name}.yaml").write_text(
+            f"suite: synthetic\nscene: {name}\ndata: synthetic/{name}\npreprocess: oracle\niterations: 20\n"
+            f"min_cluster_size: 10\nsynthetic: {{seed: {seed}, num_views: 12, width: 48, height: 36}}\n" + flags
+        )
+
+    write("tiny_a", 3)
+    write("tiny_b", 4, extra=', --pipeline.model.no-such-flag, "1"')
+    config = BenchmarkConfig(suite="synthetic", data_root=tmp_path / "data", output_dir=tmp_path / "out",
+                             configs_dir=tmp_path / "configs", jobs=2, executor="submitit",
+                             slurm=local_jobs(tmp_path / "submitit"))  # fmt: skip
+    with pytest.raises(BenchmarkError) as failed:
+        run_benchmark(config)
+    message = str(failed.value)
+    assert "\n" not in message and message.startswith("1 scene(s) failed: tiny_b: train job (job ")
+    out = tmp_path / "out" / "synthetic"
+    assert f"log: {out / 'tiny_b' / 'logs' / 'train.log'}" in message  # the training's own log, and the job's
+    assert f"log: {tmp_path / 'submitit'}" in message and message.endswith("rerun the same command to resume")
+    printed = capsys.readouterr().out
+    assert f"submitit folder and per-job logs: {tmp_path / 'submitit'}" in printed
+    for stage in ("preprocess", "train", "eval"):
+        assert f"tiny_a: {stage} job " in printed
+    assert "tiny_b: eval job" not in printed  # never submitted after the failed training
+    a = json.loads((out / "tiny_a" / "result.json").read_text())
+    assert a["status"] == "done" and set(a["timings_s"]) == {"preprocess", "train", "eval"}
+    assert 0.0 <= a["selection_miou"] <= 1.0 and a["instance_count"] >= 4
+    # within a scene the jobs ran one after the other
+    times = json.loads((out / "tiny_a" / "stage_times.json").read_text())
+    assert times["preprocess"]["window"][1] <= times["train"]["window"][0] <= times["eval"]["window"][0]
+
+    write("tiny_b", 4)
+    table = run_benchmark(config)
+    assert table["scenes"]["tiny_a"]["resumed"] and table["scenes"]["tiny_b"]["status"] == "done"
+    assert (out / "results.md").is_file() and "| tiny_b | done |" in (out / "results.md").read_text()
