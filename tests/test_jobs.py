@@ -176,3 +176,30 @@ def test_benchmark_suite_through_submitit(tmp_path, capsys):
     table = run_benchmark(config)
     assert table["scenes"]["tiny_a"]["resumed"] and table["scenes"]["tiny_b"]["status"] == "done"
     assert (out / "results.md").is_file() and "| tiny_b | done |" in (out / "results.md").read_text()
+
+
+def test_slurm_scripts_of_an_array_and_its_dependent_job(tmp_path):
+    """What reaches sbatch on a cluster (submitit's own mock of sbatch/sacct, no SLURM here): the --slurm.* resources
+    in both scripts, the array's size and parallelism, and the dependent job's afterok on the array id."""
+    from submitit.core.test_core import MockedSubprocess
+
+    from ilov3splat_ns.utils.jobs import make_executor, on_slurm, submit_after
+
+    config = SlurmConfig(cluster="slurm", partition="gpu", gpus_per_node=2, cpus_per_task=4, mem_gb=16,
+                         timeout_min=90, array_parallelism=3, folder=tmp_path)  # fmt: skip
+    with MockedSubprocess(known_cmds=["srun"]).context():
+        executor = make_executor(config, tmp_path / "unused", "preprocess-kitchen")
+        assert on_slurm(executor)
+        shards = executor.map_array(print, [0, 1, 2, 3])
+        finalizer = make_executor(config, tmp_path / "unused", "preprocess-kitchen-finalize", gpus_per_node=0)
+        final = submit_after(finalizer, shards, ["shard 0/4", "shard 1/4", "shard 2/4", "shard 3/4"], print, "x")
+    array_id = shards[0].job_id.split("_")[0]
+    assert [job.job_id for job in shards] == [f"{array_id}_{i}" for i in range(4)] and final.job_id != array_id
+    array = shards[0].paths.submission_file.read_text().splitlines()
+    for line in ("--array=0-3%3", "--partition=gpu", "--gpus-per-node=2", "--cpus-per-task=4", "--mem=16GB",
+                 "--time=90", "--job-name=preprocess-kitchen", f"--error={tmp_path}/%A_%a_0_log.err"):  # fmt: skip
+        assert f"#SBATCH {line}" in array
+    assert not any("dependency" in line for line in array)
+    script = final.paths.submission_file.read_text().splitlines()
+    assert f"#SBATCH --dependency=afterok:{array_id}" in script and "#SBATCH --kill-on-invalid-dep=yes" in script
+    assert "#SBATCH --partition=gpu" in script and not any("gpus" in line for line in script)  # finalize: no GPU

@@ -1,6 +1,8 @@
 """`ilov3splat-preprocess`: a scene's semantic cache from SAM, CLIP and DINOv2 (docs/method.md §1).
 
     ilov3splat-preprocess --data SCENE [--device auto|cuda|cpu] [--sam-model-type vit_h ...]
+    ilov3splat-preprocess --data SCENE --jobs N                            # N local shard processes, then finalize
+    ilov3splat-preprocess --data SCENE --executor submitit --shards N ...  # a SLURM array job, then finalize
 
 Per view and stage (docs/cache_layout.md; the stage table: `stages.py`): SAM "whole" masks painted into an id map (`sam_masks.py`), CLIP of
 each mask's crop and of a multi-scale tile pyramid (`clip_embeddings.py`), DINOv2 patch features reduced by a
@@ -98,8 +100,7 @@ class PreprocessConfig:
     jobs: int = 1
     """Run this many --shard jobs in parallel on this machine (local executor), then finalize."""
     executor: Literal["local", "submitit"] = "local"
-    """Job engine: local (this process, or --jobs processes) or submitit (an array job of --shards view shards,
-    then a finalize job after them: SLURM, or local processes with --slurm.cluster local; docs/preprocessing.md)."""
+    """Job engine: local (this process, or --jobs processes) or submitit (an array job of --shards, then finalize)."""
     shards: int = 1
     """--executor submitit: view shards of the array job (shard i computes views i, i+N, ...)."""
     slurm: SlurmConfig = field(default_factory=SlurmConfig)

@@ -27,8 +27,7 @@ class SlurmConfig:
     """Where and with what resources the jobs run (--executor submitit)."""
 
     cluster: Literal["auto", "slurm", "local", "debug"] = "auto"
-    """submitit executor: auto (SLURM when its commands are on PATH, else local processes), slurm, local, or debug
-    (in this process, for debugging)."""
+    """submitit executor: auto (SLURM if sbatch is on PATH, else local), slurm, local processes, debug (in-process)."""
     partition: Optional[str] = None
     """SLURM partition (None: the cluster's default)."""
     gpus_per_node: int = 1
@@ -42,8 +41,7 @@ class SlurmConfig:
     array_parallelism: int = 64
     """At most this many jobs of an array run at once."""
     folder: Optional[Path] = None
-    """submitit's folder (pickled jobs, results, per-job logs %j_0_log.out/.err); on a cluster it must be on a
-    file system every node sees. Default: chosen by the command (it prints it)."""
+    """submitit's folder of pickled jobs, results and per-job logs, on a shared file system (default: printed)."""
 
     def validate(self) -> None:
         """Range checks; raise JobError naming the flag."""
@@ -73,14 +71,11 @@ def make_executor(config: SlurmConfig, folder: Path, name: str, gpus_per_node: O
     config.validate()
     cluster = None if config.cluster == "auto" else config.cluster
     executor = submitit.AutoExecutor(folder=str(Path(config.folder or folder)), cluster=cluster)
-    parameters = dict(
-        name=name,
-        timeout_min=config.timeout_min,
-        gpus_per_node=config.gpus_per_node if gpus_per_node is None else gpus_per_node,
-        cpus_per_task=config.cpus_per_task,
-        mem_gb=config.mem_gb,
-        slurm_array_parallelism=config.array_parallelism,
-    )
+    gpus = config.gpus_per_node if gpus_per_node is None else gpus_per_node
+    parameters: dict = dict(name=name, timeout_min=config.timeout_min, cpus_per_task=config.cpus_per_task,
+                            mem_gb=config.mem_gb, slurm_array_parallelism=config.array_parallelism)  # fmt: skip
+    if gpus > 0:  # none asked: no --gpus-per-node line (some SLURM versions refuse a count of 0)
+        parameters["gpus_per_node"] = gpus
     if config.partition:
         parameters["slurm_partition"] = config.partition
     executor.update_parameters(**parameters)
@@ -105,7 +100,8 @@ def submit_after(executor, after: Sequence[Any], names: Sequence[str], function:
         JobError: (local / debug) a job of `after` failed: one line naming each failed job and its log.
     """
     if on_slurm(executor) and after:
-        ids = ":".join(str(job.job_id) for job in after)
+        # an array's tasks are "<array>_<i>": afterok on the array id waits for all of them
+        ids = ":".join(dict.fromkeys(str(job.job_id).split("_")[0] for job in after))
         executor.update_parameters(slurm_additional_parameters={"dependency": f"afterok:{ids}",
                                                                 "kill-on-invalid-dep": "yes"})  # fmt: skip
         try:
