@@ -203,3 +203,18 @@ def test_slurm_scripts_of_an_array_and_its_dependent_job(tmp_path):
     script = final.paths.submission_file.read_text().splitlines()
     assert f"#SBATCH --dependency=afterok:{array_id}" in script and "#SBATCH --kill-on-invalid-dep=yes" in script
     assert "#SBATCH --partition=gpu" in script and not any("gpus" in line for line in script)  # finalize: no GPU
+
+
+def test_a_cancelled_job_is_named_by_its_state(tmp_path):
+    """A job cancelled before it wrote a result (scancel on SLURM; here a local job) is one line: its name, id,
+    state and log, not a traceback."""
+    import time
+
+    from ilov3splat_ns.utils.jobs import job_failure, make_executor
+
+    executor = make_executor(local_jobs(tmp_path), tmp_path, "cancelled")
+    job = executor.submit(time.sleep, 600)  # the job's own wait, ended by the cancel below
+    job.cancel(check=False)
+    line = job_failure(job, "shard 0/2")
+    assert line == f"shard 0/2 (job {job.job_id}) ended {job.state} without a result; log: {job.paths.stderr}"
+    assert job.state in ("INTERRUPTED", "CANCELLED", "FAILED") and job_failure(executor.submit(int, "3"), "ok") is None
