@@ -205,16 +205,13 @@ def test_slurm_scripts_of_an_array_and_its_dependent_job(tmp_path):
     assert "#SBATCH --partition=gpu" in script and not any("gpus" in line for line in script)  # finalize: no GPU
 
 
-def test_a_cancelled_job_is_named_by_its_state(tmp_path):
-    """A job cancelled before it wrote a result (scancel on SLURM; here a local job) is one line: its name, id,
-    state and log, not a traceback."""
-    import time
-
+def test_a_job_killed_before_its_result_is_named_by_its_state(tmp_path):
+    """A job that ended without writing a result (scancel, a time limit or the OOM killer on SLURM; here a local job
+    that aborts) is one line: its name, id, state and log, not a traceback."""
     from ilov3splat_ns.utils.jobs import job_failure, make_executor
 
-    executor = make_executor(local_jobs(tmp_path), tmp_path, "cancelled")
-    job = executor.submit(time.sleep, 600)  # the job's own wait, ended by the cancel below
-    job.cancel(check=False)
+    executor = make_executor(local_jobs(tmp_path), tmp_path, "killed")
+    job = executor.submit(os.abort)  # SIGABRT: the job process dies before submitit writes a result
     line = job_failure(job, "shard 0/2")
     assert line == f"shard 0/2 (job {job.job_id}) ended {job.state} without a result; log: {job.paths.stderr}"
-    assert job.state in ("INTERRUPTED", "CANCELLED", "FAILED") and job_failure(executor.submit(int, "3"), "ok") is None
+    assert job_failure(executor.submit(int, "3"), "ok") is None

@@ -68,7 +68,7 @@ class BenchmarkConfig:
     iterations: Optional[int] = None
     """Train every scene for this many iterations instead of its config's (quick checks)."""
     jobs: int = 1
-    """Local executor: scenes run at a time."""
+    """Scenes run at a time on this machine (local executor, and submitit's --slurm.cluster local)."""
     executor: Literal["local", "submitit"] = "local"
     """Job engine: local processes, or SLURM through submitit (pip install submitit)."""
     slurm: SlurmConfig = field(default_factory=SlurmConfig)
