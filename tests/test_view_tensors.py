@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from joint_models import make_view
 
 from ilov3splat_ns.data.datamanager import ViewSemantics
 from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
@@ -14,29 +15,6 @@ from ilov3splat_ns.data.view_tensors import ViewTensorCache, load_view_tensors, 
 from ilov3splat_ns.formats.cache_layout import CacheError
 from ilov3splat_ns.formats.cache_record import ViewCache
 from ilov3splat_ns.formats.npy import memmap_npy
-
-
-def _unit(rng, *shape):
-    v = rng.standard_normal(shape).astype(np.float32)
-    return (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float16)
-
-
-def make_view(seed: int = 0, pyramid: bool = True, dino: bool = True, num_scales: int = 4) -> ViewCache:
-    """A 30x40 view: 6 block masks over a -1 background, a pyramid with some empty tiles, a 1/4 DINO map."""
-    rng = np.random.default_rng(seed)
-    masks = -np.ones((30, 40), np.int16)
-    for k in range(6):
-        y, x = rng.integers(0, 25), rng.integers(0, 34)
-        masks[y : y + rng.integers(3, 12), x : x + rng.integers(3, 12)] = k
-    tiles = _unit(rng, num_scales, 5, 7, 24)
-    tiles[:, 0, :3] = 0  # no embedding at those tiles
-    return ViewCache(
-        stem="frame_0", height=30, width=40, masks=masks, clip=_unit(rng, 6, 24),
-        pyramid=tiles if pyramid else None,
-        pyramid_scales=tuple(np.linspace(0.1, 0.6, num_scales).tolist()) if pyramid else None,
-        dino=rng.standard_normal((8, 10, 5)).astype(np.float16) if dino else None,
-    )  # fmt: skip
-
 
 # A view whose features are affine in (u, v, scale): bilinear and linear interpolation reproduce them exactly
 # between cell centres (and clamp to the outermost centre beyond), so every target has a closed form.
