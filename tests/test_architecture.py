@@ -171,3 +171,15 @@ def test_every_console_script_goes_through_the_runner() -> None:
         body = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == function)
         calls = {c.func.id for c in ast.walk(body) if isinstance(c, ast.Call) and isinstance(c.func, ast.Name)}
         assert calls & {"run_cli", "one_line_errors"}, f"{name} ({target}) does not use run_cli / one_line_errors"
+
+
+def test_no_test_module_imports_another() -> None:
+    """Shared test code lives in helper modules (runs.py, joint_models.py, ...), never in a test_*.py: importing
+    one test module from another collects and runs its tests twice and hides where a helper lives."""
+    tests = Path(__file__).resolve().parent
+    test_modules = {path.stem for path in tests.glob("test_*.py")}
+    offenders = {
+        path.name: sorted(name for name in _imports(path) if name.split(".")[0] in test_modules)
+        for path in sorted(tests.glob("*.py"))
+    }
+    assert not {name: found for name, found in offenders.items() if found}

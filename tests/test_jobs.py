@@ -15,7 +15,8 @@ import shutil
 from pathlib import Path
 
 import pytest
-from test_preprocess import STAGES, cache_files, tiny_config
+from cache_snapshots import STAGES, cache_files
+from tiny_models import tiny_config
 
 from ilov3splat_ns.preprocess.cli import PreprocessConfig, preprocess_scene
 from ilov3splat_ns.preprocess.models import PreprocessError

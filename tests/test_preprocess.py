@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cache_snapshots import STAGES, cache_files
 from PIL import Image
 from tiny_models import tiny_config, tiny_test_dino
 
@@ -44,8 +45,6 @@ from ilov3splat_ns.preprocess.models import (
 from ilov3splat_ns.preprocess.sam_masks import _whole_level_predictor_class, mask_nms, paint_masks
 from ilov3splat_ns.preprocess.stages import PreprocessWarning
 
-STAGES = ("masks", "clip", "pyramid", "dino")
-
 
 @pytest.fixture(scope="module")
 def base_scene(tmp_path_factory) -> Path:
@@ -67,19 +66,6 @@ def built(base_scene, tmp_path_factory):
     """The scene preprocessed once with the tiny models, and its report."""
     scene = Path(shutil.copytree(base_scene, tmp_path_factory.mktemp("built") / "scene"))
     return scene, preprocess_scene(tiny_config(scene))
-
-
-def cache_files(scene: Path) -> dict:
-    """Every cache file's bytes (the PCA's arrays: its zip records a time stamp)."""
-    root = scene / "ilov3splat_cache"
-    files = {}
-    for path in sorted(root.rglob("*")):
-        if path.name == "_pca.npz":
-            with np.load(path) as data:
-                files[str(path.relative_to(root))] = {k: data[k].tobytes() for k in data.files}
-        elif path.is_file() and path.name != "manifest.json":
-            files[str(path.relative_to(root))] = path.read_bytes()
-    return files
 
 
 # --------------------------------------------------------------------------------------------------------------
