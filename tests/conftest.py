@@ -10,11 +10,13 @@ from types import SimpleNamespace
 import pytest
 
 # Before torch loads OpenMP (tiny_models imports torch): passive waiting and threads from the idle cores, for this
-# process and the ns-train / ns-eval subprocesses of the end-to-end tests (docs/performance.md). An
-# OMP_NUM_THREADS in the environment wins.
-from ilov3splat_ns.utils.threads import apply_thread_policy, thread_env  # noqa: I001
+# process and the ns-train / ns-eval subprocesses of the end-to-end tests (docs/performance.md). Under pytest-xdist
+# (the README's command runs one worker per core) each worker takes its share of the cores instead: the other
+# workers are the load. An OMP_NUM_THREADS in the environment wins.
+from ilov3splat_ns.utils.threads import apply_thread_policy, available_cores, thread_env  # noqa: I001
 
-os.environ.update(thread_env())
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+os.environ.update(thread_env(max(1, available_cores() // _WORKERS) if _WORKERS else None))
 apply_thread_policy()
 
 from tiny_models import register as register_tiny_models  # noqa: E402
@@ -26,13 +28,62 @@ register_tiny_models()
 TRAINED_RUN_FIXTURES = {"semantic_run", "open_backdrop_run", "tiny_run", "tiny_rgb_run", "tiny_scannet_run"}
 """The session fixtures below that train: a test that uses one, directly or through another fixture, is `slow`."""
 
+RUN_SECONDS = {"semantic_run": 300, "open_backdrop_run": 200, "tiny_run": 40, "tiny_scannet_run": 30}
+"""Rough training time of the larger runs (one idle core, docs/performance.md "Test suite"): the order in which
+the worker groups start. Unlisted runs count 20 s."""
 
-def pytest_collection_modifyitems(items) -> None:
+MAX_WORKERS = 4
+"""Most pytest-xdist workers `-n auto` starts: the longest group (the semantic run and its tests) bounds the time
+beyond that."""
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """`-n auto`: one worker per core this process may use (its affinity, not the host's count), at most
+    MAX_WORKERS."""
+    return min(MAX_WORKERS, available_cores())
+
+
+def _run_groups(items) -> dict:
+    """{item: group}: tests that share a trained run, directly or through another test's runs, form one group
+    (connected components over the runs they use), so that under pytest-xdist's `--dist loadgroup` each run is
+    trained by one worker only. Each group is named after its runs."""
+    parent = {}
+
+    def find(name):
+        while parent.setdefault(name, name) != name:
+            name = parent[name]
+        return name
+
+    uses = {item: sorted(TRAINED_RUN_FIXTURES & set(getattr(item, "fixturenames", ()))) for item in items}
+    for names in uses.values():
+        for name in names:
+            parent[find(name)] = find(names[0])
+    members = {}
+    for name in list(parent):
+        members.setdefault(find(name), []).append(name)
+    return {item: "+".join(sorted(members[find(names[0])])) for item, names in uses.items() if names}
+
+
+def pytest_collection_modifyitems(config, items) -> None:
     """Mark every test that needs a trained run `slow`, so `pytest -m "not slow"` (the development subset,
-    docs/install.md) trains nothing in-process."""
-    for item in items:
-        if TRAINED_RUN_FIXTURES & set(getattr(item, "fixturenames", ())):
-            item.add_marker(pytest.mark.slow)
+    docs/install.md) trains nothing in-process; put the tests that share runs into one pytest-xdist group each;
+    and order the work longest first (the groups by their runs' training time, then the other slow tests), so
+    that the longest group starts at once and the short tests fill the other workers around it."""
+    groups = _run_groups(items)
+    for item, group in groups.items():
+        item.add_marker(pytest.mark.slow)
+        item.add_marker(pytest.mark.xdist_group(group))
+
+    def group_seconds(group: str) -> int:
+        return sum(RUN_SECONDS.get(name, 20) for name in group.split("+"))
+
+    def order(indexed):
+        index, item = indexed
+        if item in groups:
+            return (0, -group_seconds(groups[item]), groups[item], index)
+        return (1 if item.get_closest_marker("slow") else 2, 0, "", index)
+
+    items[:] = [item for _, item in sorted(enumerate(items), key=order)]
 
 
 @pytest.fixture(scope="session")
