@@ -4,7 +4,7 @@ nerfstudio's own tests do (`TrainerConfig` -> `train_loop`: `trainer.setup()`, `
 session fixtures of conftest.py. Only tests/test_training_e2e.py runs `ns-train` as a subprocess (the console
 script, its flags and resume).
 
-    SEMANTIC      demo-size joint run: semantic training, open vocabulary, evaluation, object map
+    SEMANTIC      demo-size joint run (300 steps): semantic training, open vocabulary, evaluation, object map
     OPEN_BACKDROP the held-out open-backdrop variant at CI size (learned background, per-view bars)
     TINY          40 steps on the small scene in the LERF-OVS layout: viewer, LERF-layout evaluation, reliability
     TINY_RGB      5 RGB-only steps (no semantic heads): the viewer's "no semantic heads" path
@@ -43,8 +43,10 @@ SMALL_SCENE = SyntheticSceneConfig(seed=3, num_views=12, width=64, height=48)
 
 SEMANTIC_SCENE = SyntheticSceneConfig(seed=0, num_views=20, width=112, height=84)
 """The demo's scene (seed 0) at 112x84, 18 train and 2 eval views."""
-SEMANTIC = RunRecipe("ilov3splat-short", 500, {
-    "pipeline.model.semantic_start_step": 150,
+SEMANTIC = RunRecipe("ilov3splat-short", 300, {
+    # 300 steps, semantic losses from 100 (500 from 150 until 2026-12-18): every bar of the tests that read this run
+    # held unchanged at the shorter recipe (docs/performance.md "Test suite").
+    "pipeline.model.semantic_start_step": 100,
     # The semantic bars were set before the short recipe gained flat seeds and the opacity penalty (made for the
     # open backdrop's skirt): this run keeps splatfacto's round seeds and no penalty.
     "pipeline.model.seed_normal_scale": 1.0,
@@ -53,7 +55,9 @@ SEMANTIC = RunRecipe("ilov3splat-short", 500, {
 
 OPEN_BACKDROP_SCENE = open_backdrop_scene(seed=0, num_views=20, width=80, height=80, num_sparse_points=3000)
 """CI size of the held-out variant: 18 train and 2 eval views (nerfstudio's 0.9 split) at 80x80, 3k seed points."""
-OPEN_BACKDROP = RunRecipe("ilov3splat-short", 400, {"pipeline.model.semantic_start_step": 130})
+OPEN_BACKDROP = RunRecipe("ilov3splat-short", 300, {"pipeline.model.semantic_start_step": 100})
+"""300 steps, semantic losses from 100 (400 from 130 until 2026-12-18): its bars held unchanged, the 25 dB strict xfail
+still fails."""
 
 TINY_SETTINGS = {
     "pipeline.model.warmup_length": 5,

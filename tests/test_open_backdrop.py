@@ -266,7 +266,7 @@ def test_per_view_selection_and_photometric_numbers() -> None:
 # ---------------------------------------------------------------------------------------------- trained (slow)
 
 TRAINED_SCENE = runs.OPEN_BACKDROP_SCENE
-"""CI size of the held-out variant (runs.OPEN_BACKDROP: 400 steps of ilov3splat-short, semantic losses from 130)."""
+"""CI size of the held-out variant (runs.OPEN_BACKDROP: 300 steps of ilov3splat-short, semantic losses from 100)."""
 
 
 @pytest.fixture(scope="module")
