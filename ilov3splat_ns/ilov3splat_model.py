@@ -449,14 +449,30 @@ class Ilov3SplatModel(SplatfactoModel):
         )
 
     def _gaussians_in_view(self) -> Dict[str, torch.Tensor]:
-        """The Gaussian parameters to render, restricted to the crop box when one is set (viewer)."""
+        """The Gaussian parameters to render, restricted to the crop box when one is set (viewer) and to the subset
+        of `get_outputs_of_subset`."""
         crop_ids = None
         if self.crop_box is not None and not self.training:
             crop_ids = self.crop_box.within(self.means).squeeze()
+        subset = getattr(self, "_render_subset", None)
+        if subset is not None and not self.training:
+            crop_ids = subset if crop_ids is None else crop_ids & subset
         params = dict(self.gauss_params.items())
         if crop_ids is not None:
             params = {name: value[crop_ids] for name, value in params.items()}
         return params
+
+    @torch.no_grad()
+    def get_outputs_of_subset(self, camera: Cameras, keep: torch.Tensor) -> Dict[str, Union[torch.Tensor, list]]:
+        """`get_outputs` (eval mode) of the Gaussians `keep` (bool [N]) only: the render of a scene without the
+        others (the viewer's Hide / Show only selection, the renders of ilov3splat-edit)."""
+        if keep.shape != (self.num_points,):
+            raise ValueError(f"keep must be a bool [N={self.num_points}] mask, got {tuple(keep.shape)}")
+        self._render_subset = keep.to(self.device).bool()
+        try:
+            return self.get_outputs(camera.to(self.device))
+        finally:
+            self._render_subset = None
 
     def _camera_matrices(
         self, camera: Cameras, camera_to_world: torch.Tensor

@@ -109,6 +109,11 @@ class TrainedRun:
         return data if data.is_dir() else data.parent
 
     @property
+    def data_path(self) -> Path:
+        """The run's --data (absolute: a relative one is resolved when the run is opened)."""
+        return Path(self.pipeline.datamanager.dataparser.config.data).absolute()
+
+    @property
     def semantics(self) -> SemanticsRecord:
         """The cache and text encoder the run was trained with (from its checkpoint)."""
         record = self._model.semantics_record
@@ -168,6 +173,49 @@ class TrainedRun:
         params["opacities"] = params["opacities"].squeeze(-1)
         return {name: value.cpu() for name, value in params.items()}
 
+    def splat_parameters(self, index: Optional[Tensor] = None) -> Dict[str, Optional[Tensor]]:
+        """What nerfstudio's `ns-export gaussian-splat` writes of the Gaussians `index` (bool [N] or int [n]; all
+        when None), as CPU tensors: means [n, 3], scales [n, 3] (log), quats [n, 4] (wxyz), opacities [n] (logits),
+        sh_dc [n, 3] (splatfacto's shs_0: the DC coefficients, or RGB2SH of the colours at SH degree 0) and sh_rest
+        [n, K, 3] (None at SH degree 0, where ns-export writes no f_rest)."""
+        params = self.gaussian_parameters(index)
+        if int(self._model.config.sh_degree) > 0:
+            sh_dc, sh_rest = params["features_dc"], params["features_rest"]
+        else:
+            from nerfstudio.models.splatfacto import RGB2SH
+
+            sh_dc, sh_rest = RGB2SH(torch.sigmoid(params["features_dc"])), None
+        return {"means": params["means"], "scales": params["scales"], "quats": params["quats"],
+                "opacities": params["opacities"], "sh_dc": sh_dc, "sh_rest": sh_rest}  # fmt: skip
+
+    def subset_checkpoint(self, keep: Tensor) -> Dict:
+        """The loaded checkpoint with only the Gaussians `keep` (bool [N]): every per-Gaussian tensor of the model
+        (`gauss_params.*`: the 3DGS parameters, instance and DINO features) and of their optimisers' state (Adam's
+        moments) indexed; everything else (the language hash grid and MLPs, functions of position; the camera
+        optimiser; schedulers; the step) as saved. nerfstudio's eval_setup (ns-viewer, ns-render, ns-eval) resizes
+        the Gaussians to the checkpoint's, so the result loads as any run."""
+        keep = keep.detach().cpu().bool()
+        if self.checkpoint is not None:
+            register_safe_globals()
+            state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
+        else:  # a live pipeline (the viewer during training): its current state, as the trainer would save it
+            state = {"step": int(getattr(self._model, "step", 0)), "optimizers": {}, "schedulers": {}, "scalers": {},
+                     "pipeline": {k: v.detach().cpu() for k, v in self.pipeline.state_dict().items()}}  # fmt: skip
+        prefix = "_model.gauss_params."
+        names = [key[len(prefix) :] for key in state["pipeline"] if key.startswith(prefix)]
+        count = int(state["pipeline"][prefix + "means"].shape[0])
+        if keep.shape != (count,):
+            raise RunError(f"{self.checkpoint}: holds {count} Gaussians, the mask has {tuple(keep.shape)}")
+        for name in names:
+            state["pipeline"][prefix + name] = state["pipeline"][prefix + name][keep].clone()
+        for name in names:
+            optimizer = state.get("optimizers", {}).get(name)
+            for moments in (optimizer or {}).get("state", {}).values():
+                for key, value in moments.items():
+                    if isinstance(value, Tensor) and value.ndim > 0 and value.shape[0] == count:
+                        moments[key] = value[keep].clone()
+        return state
+
     def dataparser_transform(self) -> Tuple[np.ndarray, float]:
         """nerfstudio's ([3, 4] [R | t], scale) with x_train = scale * (R @ x_scene + t)."""
         outputs = self.pipeline.datamanager.train_dataparser_outputs
@@ -186,6 +234,16 @@ class TrainedRun:
     def render(self, camera, values: Tensor) -> Tuple[Tensor, Tensor]:
         """Composite per-Gaussian values [N, C] into one camera: ([H, W, C], alpha [H, W, 1])."""
         return self._model.render_channels(camera, values)
+
+    @torch.no_grad()
+    def render_rgb(self, camera, keep: Optional[Tensor] = None) -> Dict[str, Tensor]:
+        """The model's render of one camera (rgb [H, W, 3], accumulation [H, W, 1], depth [H, W, 1]) of all Gaussians,
+        or of the Gaussians `keep` (bool [N]) only, as if the others were removed."""
+        if keep is None:
+            outputs = self._model.get_outputs(camera.to(self.device))
+        else:
+            outputs = self._model.get_outputs_of_subset(camera, keep)
+        return {name: outputs[name] for name in ("rgb", "accumulation", "depth") if outputs.get(name) is not None}
 
     def eval_views(self) -> List[Tuple[str, object]]:
         """(image stem, camera) of each eval view."""
@@ -213,9 +271,7 @@ class TrainedRun:
         or an unreadable one, is rebuilt. A live pipeline (the viewer during training) keeps it in memory.
         """
         config = config or ClusteringConfig()
-        source = _checkpoint_fingerprint(self.checkpoint) if self.checkpoint is not None else "live"
-        key = hashlib.sha256(json.dumps({"checkpoint": source, "config": asdict(config)}, sort_keys=True,
-                                        default=str).encode()).hexdigest()  # fmt: skip
+        source, key = clustering_key(self.checkpoint, config)
         if key in self._clusterings and not rebuild:
             return self._clusterings[key]
         path = self.clustering_path()
@@ -239,6 +295,15 @@ class TrainedRun:
                       f"for this command", file=sys.stderr)  # fmt: skip
         self._clusterings[key] = result
         return result
+
+
+def clustering_key(checkpoint: Optional[Path], config: ClusteringConfig) -> Tuple[str, str]:
+    """(source, key) of the clustering of `checkpoint` (None: a live pipeline) with `config`: the checkpoint's
+    fingerprint and the key a saved clustering (step-*.instances.npz) must carry to be read for it."""
+    source = _checkpoint_fingerprint(checkpoint) if checkpoint is not None else "live"
+    key = hashlib.sha256(json.dumps({"checkpoint": source, "config": asdict(config)}, sort_keys=True,
+                                    default=str).encode()).hexdigest()  # fmt: skip
+    return source, key
 
 
 def pipeline_views(pipeline, split: str = "eval") -> List[Tuple[str, object]]:

@@ -127,7 +127,8 @@ def test_consumers_read_runs_only_through_trained_run() -> None:
     # Attribute names of the model's internals that queries, evaluation and export must not touch.
     internals = {"gauss_params", "semantic_heads", "language_decoder", "language_field", "render_channels"}
     found = []
-    for path in [*_modules("query"), *_modules("viewer"), *_modules("evaluation"), PACKAGE / "query_cli.py"]:
+    for path in [*_modules("query"), *_modules("editing"), *_modules("viewer"), *_modules("evaluation"),
+                 PACKAGE / "query_cli.py"]:  # fmt: skip
         for node in ast.walk(ast.parse(path.read_text(encoding="utf8"))):
             if isinstance(node, ast.Attribute) and node.attr in internals:
                 found.append(f"{path.name}:{node.lineno} .{node.attr}")

@@ -615,3 +615,45 @@ def cluster_instances(
         num_clustered=int(sample.shape[0]),
         timings=timings,
     )
+
+
+def restrict_instances(result: InstanceLabels, keep: ArrayLike, positions: ArrayLike) -> InstanceLabels:
+    """The clustering of the Gaussians `keep` only (a scene with the others removed): as `cluster_instances` would
+    label this partition of them, without clustering again.
+
+    Instance and stage-1 ids are renumbered 0.. by first remaining Gaussian (the canonical numbering), ids left
+    without Gaussians are dropped; counts, centroids, boxes and each instance's stage-1 cluster are recomputed over
+    the remaining Gaussians (unchanged for an instance that kept all of its Gaussians); the DBSCAN radii follow their
+    stage-1 clusters. Settings, backend and `num_clustered` are the source's; `source` is left for the caller.
+
+    Args:
+        result: the clustering of all N Gaussians.
+        keep: bool [N] the remaining Gaussians.
+        positions: [n, 3] means of the remaining Gaussians (the positions the clustering was computed from).
+    """
+    keep_np = _to_numpy("keep", keep, np.float64).reshape(-1) > 0.5
+    positions_np = _to_numpy("positions", positions, np.float64)
+    if keep_np.shape[0] != result.labels.shape[0] or positions_np.shape != (int(keep_np.sum()), 3):
+        raise ValueError(f"keep must be [N={result.labels.shape[0]}] and positions [n={int(keep_np.sum())}, 3], got "
+                         f"{keep_np.shape} and {positions_np.shape}")  # fmt: skip
+    device = result.labels.device
+    labels = relabel_by_first_index(result.labels.cpu().numpy()[keep_np])
+    old_semantic = result.semantic_labels.cpu().numpy()[keep_np]
+    semantic = relabel_by_first_index(old_semantic)
+    eps = None
+    if result.spatial_eps is not None:
+        valid = old_semantic >= 0
+        old_ids = np.zeros(int(semantic.max()) + 1 if valid.any() else 0, dtype=np.int64)
+        old_ids[semantic[valid]] = old_semantic[valid]
+        eps = torch.from_numpy(result.spatial_eps.cpu().numpy()[old_ids])
+    counts, centroids, bbox_min, bbox_max, instance_semantic = _summaries(labels, positions_np, semantic)
+
+    def to_t(array: np.ndarray) -> Tensor:
+        return torch.from_numpy(np.ascontiguousarray(array)).to(device)
+
+    return InstanceLabels(
+        labels=to_t(labels), semantic_labels=to_t(semantic), instance_semantic=to_t(instance_semantic),
+        counts=to_t(counts), centroids=to_t(centroids), bbox_min=to_t(bbox_min), bbox_max=to_t(bbox_max),
+        spatial_eps=None if eps is None else eps.to(device), backend=result.backend,
+        num_clustered=result.num_clustered, parameters=dict(result.parameters), source=result.source,
+    )  # fmt: skip

@@ -53,6 +53,22 @@ def ply_property_names(num_rest_coeffs: int) -> list:
     return names
 
 
+NS_EXPORT_MIN_OPACITY_LOGIT = -5.5373
+"""logit(1/255): `ns-export gaussian-splat` leaves out Gaussians below this opacity (rasterizers skip them)."""
+
+
+def ns_export_rows(params: Dict[str, Optional[ArrayLike]]) -> np.ndarray:
+    """bool [N]: the Gaussians `ns-export gaussian-splat` writes of these parameters (PLY names or
+    `TrainedRun.splat_parameters` names: any [N, ...] arrays, opacities as logits): every value finite and the
+    opacity at least 1/255."""
+    arrays = {name: _np(name, value) for name, value in params.items() if value is not None}
+    count = arrays["opacities"].shape[0]
+    keep = np.ones(count, dtype=bool)
+    for value in arrays.values():
+        keep &= np.isfinite(value.reshape(count, -1)).all(axis=1)
+    return keep & ~(arrays["opacities"].reshape(count) < NS_EXPORT_MIN_OPACITY_LOGIT)
+
+
 def write_gaussians_ply(
     path: PathLike,
     means: ArrayLike,

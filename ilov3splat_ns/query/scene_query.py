@@ -298,13 +298,17 @@ def render_instances(run: TrainedRun, labels: np.ndarray) -> Dict[str, np.ndarra
     return out
 
 
-def write_selection_ply(run: TrainedRun, path: Path, gaussian_mask: Tensor) -> int:
-    """The selected Gaussians as a standard 3DGS PLY; returns how many."""
-    from ilov3splat_ns.query.export import write_gaussians_ply
+def write_selection_ply(run: TrainedRun, path: Path, gaussian_mask: Tensor, like_ns_export: bool = False) -> int:
+    """The selected Gaussians as a standard 3DGS PLY (`run.splat_parameters`: what ns-export writes); returns how
+    many. `like_ns_export`: also leave out, as `ns-export gaussian-splat` does, Gaussians with NaN/Inf parameters or
+    an opacity below 1/255 (which rasterizers skip), so the file equals ns-export's of the same Gaussians."""
+    from ilov3splat_ns.query.export import ns_export_rows, write_gaussians_ply
 
-    p = run.gaussian_parameters(gaussian_mask)
-    return write_gaussians_ply(path, p["means"], p["scales"], p["quats"], p["opacities"], p["features_dc"],
-                               p["features_rest"])  # fmt: skip
+    p = run.splat_parameters(gaussian_mask)
+    if like_ns_export:
+        rows = torch.from_numpy(ns_export_rows(p))
+        p = {name: value[rows] if value is not None else None for name, value in p.items()}
+    return write_gaussians_ply(path, p["means"], p["scales"], p["quats"], p["opacities"], p["sh_dc"], p["sh_rest"])
 
 
 def write_json(path: Path, data: Dict) -> None:
