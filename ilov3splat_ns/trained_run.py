@@ -237,13 +237,14 @@ class TrainedRun:
 
     @torch.no_grad()
     def render_rgb(self, camera, keep: Optional[Tensor] = None) -> Dict[str, Tensor]:
-        """The model's render of one camera (rgb [H, W, 3], accumulation [H, W, 1], depth [H, W, 1]) of all Gaussians,
-        or of the Gaussians `keep` (bool [N]) only, as if the others were removed."""
+        """The model's render of one camera (rgb [H, W, 3], accumulation [H, W, 1], depth [H, W, 1], background
+        [H, W, 3]) of all Gaussians, or of the Gaussians `keep` (bool [N]) only, as if the others were removed."""
         if keep is None:
             outputs = self._model.get_outputs(camera.to(self.device))
         else:
             outputs = self._model.get_outputs_of_subset(camera, keep)
-        return {name: outputs[name] for name in ("rgb", "accumulation", "depth") if outputs.get(name) is not None}
+        return {name: outputs[name] for name in ("rgb", "accumulation", "depth", "background")
+                if outputs.get(name) is not None}  # fmt: skip
 
     def eval_views(self) -> List[Tuple[str, object]]:
         """(image stem, camera) of each eval view."""

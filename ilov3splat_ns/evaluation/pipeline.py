@@ -121,7 +121,7 @@ class Ilov3SplatPipeline(VanillaPipeline):
         super().__init__(config, device, test_mode, *args, **kwargs)
         # The viewer's query panel; nerfstudio's viewer names its folder after this attribute ("Ilov3Splat").
         self.Ilov3Splat = QueryPanel()
-        self.model.camera_output_hook = self.Ilov3Splat.outputs_for_camera
+        self.model.camera_output_hook = self.Ilov3Splat.camera_outputs
 
     def get_training_callbacks(self, training_callback_attributes):
         trainer = getattr(training_callback_attributes, "trainer", None)

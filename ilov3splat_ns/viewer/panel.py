@@ -36,6 +36,7 @@ from nerfstudio.viewer.viewer_elements import (
 from torch import Tensor
 
 from ilov3splat_ns.clustering.two_stage import ClusteringConfig
+from ilov3splat_ns.editing.scene_edit import EditError, plan_from_selection, write_edited_scene
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.query.export import instance_colors, write_mask_png
 from ilov3splat_ns.query.relevancy import (
@@ -131,6 +132,7 @@ class QueryPanel(torch.nn.Module):
         self._elements = elements
         for index, (name, element) in enumerate(elements.items()):
             setattr(self, f"element_{index:02d}_{name}", element)  # nerfstudio installs them sorted by name
+        self._init_editing()
 
     # ---------------------------------------------------------------------------------------------------------
     # The run
@@ -429,3 +431,112 @@ class QueryPanel(torch.nn.Module):
             write_json(out / "summary.json", summary)
             self._set("exported", str(out / "summary.json"))
             return out / "summary.json"
+
+    # ---------------------------------------------------------------------------------------------------------
+    # Editing: Hide selection / Show only selection (the RGB render without, or with only, the selected instances)
+    # and Save edited scene (what ilov3splat-edit writes). Reached through `camera_outputs`, the model's hook.
+
+    EDIT_VIEWS = ("all", "hide", "only")
+    """What the RGB render shows: everything, the scene without the selection, or the selection only."""
+
+    def _init_editing(self) -> None:
+        self._edit_view = "all"
+        elements: Dict[str, ViewerElement] = {
+            "hide_selection": ViewerCheckbox("Hide selection", False, cb_hook=lambda e: self._toggled("hide", e.value),
+                                             hint="Render the scene without the selected instances (what Save "
+                                                  "edited scene and ilov3splat-edit --remove save)"),
+            "show_only_selection": ViewerCheckbox("Show only selection", False,
+                                                  cb_hook=lambda e: self._toggled("only", e.value),
+                                                  hint="Render only the selected instances (ilov3splat-edit --keep)"),
+            "save_edit": ViewerButton("Save edited scene", cb_hook=lambda _: self.save_edited_scene()),
+            "edited": ViewerText("Edited scene", "", disabled=True,
+                                 hint="Where Save edited scene wrote (a 3DGS PLY and a run for ns-viewer)"),
+        }  # fmt: skip
+        for index, (name, element) in enumerate(elements.items()):
+            setattr(self, f"element_{50 + index:02d}_{name}", element)  # after the query elements
+        self._elements.update(elements)
+
+    def _toggled(self, view: str, on: bool) -> None:
+        if on:
+            self.set_edit_view(view)
+        elif self._edit_view == view:
+            self.set_edit_view("all")
+
+    def set_edit_view(self, view: str) -> None:
+        """Show everything ("all"), the scene without the selection ("hide") or the selection only ("only")."""
+        if view not in self.EDIT_VIEWS:
+            raise ValueError(f"edit view {view!r}: one of {self.EDIT_VIEWS}")
+        with self._lock:
+            self._edit_view = view  # first: unticking the other box calls _toggled, which then leaves it be
+            self._set("hide_selection", view == "hide")
+            self._set("show_only_selection", view == "only")
+        if self._viewer is not None and hasattr(self._viewer, "_trigger_rerender"):
+            self._viewer._trigger_rerender()
+
+    def selected_gaussians(self) -> Optional[Tensor]:
+        """bool [N]: the Gaussians of the selected instances (queries and click); None when nothing is selected."""
+        run = self._run
+        if run is None or not self._show_selection:
+            return None
+        selected = torch.zeros(run.num_gaussians, dtype=torch.bool)
+        for result in self._results:
+            if result.selection.mask.shape[0] != selected.shape[0]:
+                return None  # densified since the query (training)
+            selected |= result.selection.mask.cpu()
+        if self._clicked >= 0:
+            labels = run.clustering(ClusteringConfig()).labels
+            if labels.shape[0] == selected.shape[0]:
+                selected |= labels.cpu() == self._clicked
+        return selected if bool(selected.any()) else None
+
+    @torch.no_grad()
+    def edited_view(self, camera) -> Dict[str, Tensor]:
+        """The render (rgb, accumulation, depth) without / with only the selection while Hide / Show only selection
+        is on; {} otherwise."""
+        if self._edit_view == "all":
+            return {}
+        selected = self.selected_gaussians()
+        if selected is None:
+            return {}
+        assert self._run is not None
+        return self._run.render_rgb(camera, selected if self._edit_view == "only" else ~selected)
+
+    def camera_outputs(self, camera, rgb: Tensor) -> Dict[str, Tensor]:
+        """The model's `camera_output_hook`: the edited render (Hide / Show only selection) replacing the RGB model's
+        outputs, and the query outputs (`outputs_for_camera`) composed over it."""
+        edited = self.edited_view(camera)
+        return {**self.outputs_for_camera(camera, edited.get("rgb", rgb)), **edited}
+
+    def save_edited_scene(self) -> Optional[Path]:
+        """Write the scene without the selection (with only it while Show only selection is on) as ilov3splat-edit
+        does, into RUN/edits/<remove|keep>_<queries>[_2, ...]. Returns the folder (None when nothing was written)."""
+        with self._lock:
+            run, selected = self._run, self.selected_gaussians()
+            if run is None or selected is None:
+                self._set("edited", "nothing selected: type a query or click an instance first")
+                return None
+            keep_selected = self._edit_view == "only"
+            texts = [result.text for result in self._results]
+            if self._clicked >= 0:
+                texts.append(f"instance {self._clicked}")
+            request = {"viewer": {"queries": [result.text for result in self._results],
+                                  "negatives": split_queries(self._get("negatives")),
+                                  "clicked_instance": self._clicked if self._clicked >= 0 else None,
+                                  "mode": "keep" if keep_selected else "remove", "clustering_of": self._clustered_at},
+                       "selection": {"threshold": float(self._get("threshold")), "threshold_mode": "relative",
+                                     "min_score": float(self._get("min_score")), "score_level": "instance"}}  # fmt: skip
+            verb = "keep" if keep_selected else "remove"
+            run_dir = run.config_path.parent if run.config_path is not None else Path("outputs")
+            base = run_dir / "edits" / (f"{verb}_" + "_".join(file_slug(t) for t in texts))[:80]
+            folder, count = base, 1
+            while folder.exists():
+                count += 1
+                folder = base.with_name(f"{base.name}_{count}")
+            try:
+                plan = plan_from_selection(run, selected, keep_selected, ClusteringConfig(), request=request)
+                scene = write_edited_scene(run, plan, folder, command="ilov3splat viewer (Save edited scene)")
+            except (EditError, OSError) as err:
+                self._set("edited", f"not saved: {err}")
+                return None
+            self._set("edited", f"{scene.config} ({scene.num_gaussians} Gaussians; {scene.ply.name} beside)")
+            return scene.folder
