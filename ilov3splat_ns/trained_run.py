@@ -189,9 +189,9 @@ class TrainedRun:
                 "opacities": params["opacities"], "sh_dc": sh_dc, "sh_rest": sh_rest}  # fmt: skip
 
     def subset_checkpoint(self, keep: Tensor) -> Dict:
-        """The loaded checkpoint with only the Gaussians `keep` (bool [N]): every per-Gaussian tensor of the model
-        (`gauss_params.*`: the 3DGS parameters, instance and DINO features) and of their optimisers' state (Adam's
-        moments) indexed; everything else (the language hash grid and MLPs, functions of position; the camera
+        """The loaded checkpoint (a live pipeline: its current state, without optimisers) with only the Gaussians
+        `keep` (bool [N]): every per-Gaussian tensor of the model (`gauss_params.*`: the 3DGS parameters, instance
+        and DINO features) and of their optimisers' state (Adam's moments) indexed; everything else (the language hash grid and MLPs, functions of position; the camera
         optimiser; schedulers; the step) as saved. nerfstudio's eval_setup (ns-viewer, ns-render, ns-eval) resizes
         the Gaussians to the checkpoint's, so the result loads as any run."""
         keep = keep.detach().cpu().bool()

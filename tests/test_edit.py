@@ -177,9 +177,14 @@ def test_removing_red_ball_clears_its_pixels_and_keeps_the_rest(edits) -> None:
     assert answers[0].selection.is_empty
     assert not answers[1].selection.is_empty and not answers[2].selection.is_empty
     # Its clustering is the saved, restricted one (loaded, not recomputed), consistent with its Gaussians.
+    from ilov3splat_ns.clustering.saved import load_clustering
+    from ilov3splat_ns.trained_run import clustering_key
+
+    saved = load_clustering(edited.clustering_path(), clustering_key(edited.checkpoint, ClusteringConfig())[1],
+                            edited.num_gaussians)  # fmt: skip
     instances = edited.clustering()
+    assert torch.equal(instances.labels, saved.labels) and instances.labels.shape == (edited.num_gaussians,)
     assert instances.num_instances == run.clustering().num_instances - len(removed_ids)
-    assert instances.labels.shape == (edited.num_gaussians,) and instances.source.startswith(edited.checkpoint.name)
     # The before | after picture the command wrote.
     assert [Path(p).name for p in edits.record["renders"]] == [f"{stem}.png" for stem, *_ in views]
 
