@@ -10,6 +10,10 @@ A query is answered once per Gaussian; each frame then costs one extra five-chan
 (`ilov3splat_ns.viewer.outputs`), whatever the number of queries and instances. Without a query (or click) the
 model's outputs are the RGB model's, unchanged.
 
+*Hide selection* / *Show only selection* render the scene without, or with only, the selected instances (the model's
+`get_outputs_of_subset` through `TrainedRun.render_rgb`, replacing the RGB model's outputs in `camera_outputs`, the
+hook the pipeline installs); *Save edited scene* writes what `ilov3splat-edit` writes (`editing.scene_edit`).
+
 Threading: nerfstudio calls the elements' callbacks and renders under the same lock (the viewer's train lock), so
 the panel's state never changes during a frame; the click callback takes that lock itself.
 """
