@@ -23,9 +23,16 @@ from ilov3splat_ns.data.targets import pixel_centers_uv, sample_view_targets
 from ilov3splat_ns.data.view_tensors import same_device
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.fields.language_field import LanguageFieldConfig
+from ilov3splat_ns.fields.lifted_language import LiftedLanguage
 from ilov3splat_ns.fields.semantic_heads import SemanticHeads, SemanticLossWeights, weighted_losses
 from ilov3splat_ns.formats.cache_record import SEMANTICS_METADATA_KEY, SemanticsRecord
-from ilov3splat_ns.kernels.backend import rasterize, resolve_backend, spherical_harmonics, visible_gaussians
+from ilov3splat_ns.kernels.backend import (
+    blending_weight_sums,
+    rasterize,
+    resolve_backend,
+    spherical_harmonics,
+    visible_gaussians,
+)
 from ilov3splat_ns.kernels.compiled import CompiledFunction
 from ilov3splat_ns.kernels.lattice import LATTICE_TILE_SIZE, PixelLattice, auto_stride, random_lattice
 from ilov3splat_ns.losses import SemanticLossSchedule
@@ -80,6 +87,13 @@ class Ilov3SplatModelConfig(SplatfactoModelConfig):
     """LPIPS in eval metrics: auto = only when its AlexNet weights are already cached (no download is attempted)."""
     semantics: bool = True
     """Train the language, instance and DINO heads where the data manager supplies semantics (off: RGB only)."""
+    language_source: Literal["field", "lifted"] = "field"
+    """Per-Gaussian language and instance features: trained (the hash-grid field, learned features) or lifted onto a
+    trained run's Gaussians without optimisation and stored with them (`ilov3splat-lift` writes such runs)."""
+    lifted_rank: int = 64
+    """Lifted runs: rows k of the basis the lifted language codes are written in (`fields/lifted_language.py`)."""
+    lifted_pyramid_scales: Tuple[float, ...] = ()
+    """Lifted runs: the cache's pyramid scales, one tile part of the code each (empty: mask part only)."""
     language_field: LanguageFieldConfig = field(default_factory=LanguageFieldConfig)
     """Hash grid at the Gaussian means and its compact, rasterised code."""
     clip_dim: Optional[int] = None
@@ -271,6 +285,9 @@ class Ilov3SplatModel(SplatfactoModel):
         self.semantics_record: Optional[SemanticsRecord] = self.kwargs.get("metadata", {}).get(SEMANTICS_METADATA_KEY)
         self.semantic_supervision = self.semantics_record is not None
         self.semantic_heads: Optional[SemanticHeads] = None
+        # A lifted run's language decoder (`language_source` "lifted") and the record of how it was lifted.
+        self.lifted_language: Optional[LiftedLanguage] = None
+        self.lift_record: Optional[Dict] = None
         # Extra outputs of a viewer camera, (camera, rgb [H, W, 3]) -> {name: [H, W, C]}: the pipeline's query panel
         # sets it (`evaluation/pipeline.py`); None: splatfacto's outputs only.
         self.camera_output_hook: Optional[Callable[[Cameras, torch.Tensor], Dict[str, torch.Tensor]]] = None
@@ -317,6 +334,14 @@ class Ilov3SplatModel(SplatfactoModel):
     def _populate_semantic_modules(self, clip_dim: int, dino_dim: int) -> None:
         cfg = self.config
         num_points = self.gauss_params["means"].shape[0]
+        if cfg.language_source == "lifted":
+            # Values written by `ilov3splat-lift`, stored per Gaussian (pruned and loaded with them); no field to train.
+            self.lifted_language = LiftedLanguage(cfg.lifted_rank, clip_dim, cfg.lifted_pyramid_scales)
+            self.gauss_params["lifted_language"] = torch.nn.Parameter(
+                torch.zeros(num_points, self.lifted_language.code_dim), requires_grad=False
+            )
+            self.gauss_params["instance_features"] = torch.nn.Parameter(torch.zeros(num_points, cfg.instance_dim))
+            return
         # Near zero: a pixel's feature is a blend of many Gaussians, so per-Gaussian noise is never corrected and
         # would blur the clusters; a little noise still breaks the symmetry the margin term cannot break.
         self.gauss_params["instance_features"] = torch.nn.Parameter(torch.randn(num_points, cfg.instance_dim) * 0.01)
@@ -416,13 +441,17 @@ class Ilov3SplatModel(SplatfactoModel):
     def get_extra_state(self) -> Dict:
         """Saved in the checkpoint: the cache and text encoder this model was trained with (plain JSON types, so
         the weights-only loader reads it)."""
-        return {"semantics": self.semantics_record.to_json() if self.semantics_record is not None else None,
-                "background": self.background_mode}  # fmt: skip
+        state = {"semantics": self.semantics_record.to_json() if self.semantics_record is not None else None,
+                 "background": self.background_mode}  # fmt: skip
+        if self.lift_record is not None:
+            state["lifted"] = self.lift_record  # how `ilov3splat-lift` made this run
+        return state
 
     def set_extra_state(self, state) -> None:
         if isinstance(state, dict):
             # the mode the run was trained with (checkpoints from before the learned background: splatfacto's)
             self.background_mode = state.get("background", "splatfacto")
+            self.lift_record = state.get("lifted")
         recorded = state.get("semantics") if isinstance(state, dict) else None
         if recorded is None:
             return
@@ -489,13 +518,27 @@ class Ilov3SplatModel(SplatfactoModel):
         )  # fmt: skip
         return render[0], alpha[0]
 
+    def blending_weight_sums(self, camera: Cameras, pixel_values: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """Per Gaussian, the sum over the camera's pixels of its blending weight times `pixel_values` [H, W, C]
+        (`kernels.backend.blending_weight_sums`): {"sums": [N, C], "means2d": [N, 2] projected means in pixels,
+        "radii": [N] (0: culled)}; what `ilov3splat-lift` accumulates."""
+        camera = camera.to(self.device)
+        viewmat, K, W, H = self._camera_matrices(camera, camera.camera_to_worlds)
+        sums, meta = blending_weight_sums(
+            self.means, self.quats, torch.exp(self.scales), torch.sigmoid(self.opacities).squeeze(-1), viewmat, K, W,
+            H, pixel_values, rasterize_mode=self.config.rasterize_mode,
+            backend=resolve_backend(self.config.rasterizer_backend, self.device),
+        )  # fmt: skip
+        return {"sums": sums, "means2d": meta["means2d"][0].detach(), "radii": meta["radii"][0]}
+
     # ---------------------------------------------------------------------------------------------------------
     # What trained-run consumers (queries, evaluation, export, viewer) read; nothing else of the model is theirs.
 
     @property
     def has_semantics(self) -> bool:
         """Whether the model carries the language, instance and DINO heads."""
-        return self.semantic_heads is not None and "instance_features" in self.gauss_params
+        heads = self.semantic_heads is not None or self.lifted_language is not None
+        return heads and "instance_features" in self.gauss_params
 
     @property
     def instance_features(self) -> torch.Tensor:
@@ -508,6 +551,9 @@ class Ilov3SplatModel(SplatfactoModel):
     @torch.no_grad()
     def language_codes(self, indices: Optional[torch.Tensor] = None) -> torch.Tensor:
         """[N, code_dim] per-Gaussian language codes (of the Gaussians `indices` [M] when given)."""
+        if self.lifted_language is not None:
+            codes = self.gauss_params["lifted_language"]
+            return codes if indices is None else codes[indices]
         assert self.semantic_heads is not None
         means = self.means if indices is None else self.means[indices]
         return self.semantic_heads.language_field(means, self.scene_box.aabb)
@@ -515,6 +561,8 @@ class Ilov3SplatModel(SplatfactoModel):
     @torch.no_grad()
     def decode_language(self, codes: torch.Tensor, scale: float) -> torch.Tensor:
         """[M, clip_dim] unit CLIP-space embeddings of language codes [M, code_dim] at a tile scale."""
+        if self.lifted_language is not None:
+            return self.lifted_language(codes, float(scale))
         assert self.semantic_heads is not None
         return self.semantic_heads.language_decoder(codes, float(scale)).embedding
 

@@ -171,3 +171,37 @@ def visible_gaussians(
     # gsplat 1.4 returns [C, N]; later versions [C, N, 2] (culled: both zero)
     radii = radii.reshape(viewmats.shape[0], means.shape[0], -1)
     return (radii > 0).all(dim=-1).any(dim=0)
+
+
+def blending_weight_sums(
+    means: Tensor,  # [N, 3]
+    quats: Tensor,  # [N, 4]
+    scales: Tensor,  # [N, 3]
+    opacities: Tensor,  # [N]
+    viewmats: Tensor,  # [1, 4, 4]
+    Ks: Tensor,  # [1, 3, 3]
+    width: int,
+    height: int,
+    pixel_values: Tensor,  # [H, W, C]
+    rasterize_mode: Literal["classic", "antialiased"] = "classic",
+    backend: BackendName = "auto",
+) -> Tuple[Tensor, Dict]:
+    """Per Gaussian i, sum over the camera's pixels p of its blending weight w_i(p) = T_i(p) alpha_i(p) times
+    `pixel_values` [H, W, C]: ([N, C], the render's meta).
+
+    A render of values v [N, C] is linear in them, render(p) = sum_i w_i(p) v_i, so the gradient of
+    sum_p <render(p), pixel_values(p)> with respect to v is exactly these sums: one backward of the same rasteriser
+    (gsplat or the reference), all channels at once, no per-pixel contribution lists. The geometry is detached.
+    """
+    if tuple(pixel_values.shape[:2]) != (height, width) or pixel_values.ndim != 3:
+        raise RasterizerBackendError(f"pixel_values must be [{height}, {width}, C], got {tuple(pixel_values.shape)}")
+    values = torch.zeros(means.shape[0], pixel_values.shape[-1], device=means.device, requires_grad=True)
+    with torch.enable_grad():
+        render, _, meta = rasterize(
+            means=means.detach(), quats=quats.detach(), scales=scales.detach(), opacities=opacities.detach(),
+            colors=values, viewmats=viewmats, Ks=Ks, width=width, height=height, packed=False,
+            rasterize_mode=rasterize_mode, backend=backend,
+        )  # fmt: skip
+        render[0].backward(pixel_values.to(means.device, torch.float32))
+    assert values.grad is not None
+    return values.grad, meta
