@@ -6,10 +6,12 @@ they are overlap: IoU = |G_a ∩ G_b| / (|G_a ∩ seen(v)| + |G_b ∩ seen(u)| -
 restricted to the Gaussians both views see (an object half hidden in one view is not penalised for it). The
 connected components of the links are the scene's instances.
 
-Features: instance g gets a random unit code c_g in R^d (seeded); Gaussian i the vote-weighted mix
-f_i = sum_g p_ig c_g, p_ig its blending weight inside masks of instance g over its total weight in all views. Clean
-Gaussians sit at their instance's code, mixed ones between, unseen ones at 0: HDBSCAN (stage 1) finds the codes and
-the spatial split (stage 2) separates apart instances, as for trained features.
+Features: instance g gets a random unit code c_g in R^d (seeded); Gaussian i the code of the instance with the most
+of its blending weight inside that instance's masks (summed over views), or 0 when no mask of any view holds most of
+its weight in that view. HDBSCAN (stage 1) finds the codes and the spatial split (stage 2) separates apart
+instances, as for trained features. A vote-weighted mix of the codes instead (boundary Gaussians between their
+instances) made HDBSCAN find the mixtures as clusters of their own: demo scene 3D instance mIoU 0.713 against 0.976
+(docs/lifting.md).
 """
 
 from __future__ import annotations
@@ -62,7 +64,8 @@ def instance_features(
     assignments: Sequence[np.ndarray], mask_instance: np.ndarray, num_instances: int, total: Tensor, dim: int,
     seed: int = 0,
 ) -> Tensor:  # fmt: skip
-    """[N, dim] per-Gaussian instance features (module docstring) on the device of `total` [N] (summed weights)."""
+    """[N, dim] per-Gaussian instance features (module docstring) on the device of `total` [N] (summed weights; only
+    its length and device are used)."""
     num_gaussians = total.shape[0]
     if num_instances == 0:
         return total.new_zeros(num_gaussians, dim)
@@ -73,9 +76,10 @@ def instance_features(
     gaussians = pairs[:, 0].astype(np.int64)
     instances = mask_instance[pairs[:, 1].astype(np.int64)]
     votes = sparse.csr_matrix((pairs[:, 2], (gaussians, instances)), shape=(num_gaussians, num_instances))
-    mixed = torch.from_numpy(np.asarray(votes @ codes.numpy()))  # [N, dim] sum_g votes_ig c_g
-    weight = total.detach().cpu().double().clamp_min(1e-12)[:, None]
-    return (mixed / weight).float().to(total.device)
+    best = np.asarray(votes.argmax(axis=1)).reshape(-1)
+    voted = np.asarray(votes.max(axis=1).todense()).reshape(-1) > 0
+    features = torch.where(torch.from_numpy(voted)[:, None], codes[torch.from_numpy(best)], 0.0)
+    return features.float().to(total.device)
 
 
 def instance_sizes(assignments: List[np.ndarray], mask_instance: np.ndarray, num_instances: int) -> np.ndarray:
