@@ -23,7 +23,8 @@ from tiny_models import register as register_tiny_models  # noqa: E402
 register_tiny_models()
 
 
-TRAINED_RUN_FIXTURES = {"semantic_run", "open_backdrop_run", "tiny_run", "tiny_rgb_run", "tiny_scannet_run"}
+TRAINED_RUN_FIXTURES = {"semantic_run", "open_backdrop_run", "tiny_run", "tiny_rgb_run", "tiny_scannet_run",
+                        "lift_rgb_run"}  # fmt: skip
 """The session fixtures below that train: a test that uses one, directly or through another fixture, is `slow`."""
 
 
@@ -117,3 +118,18 @@ def tiny_scannet_run(small_scene: Path, tmp_path_factory) -> SimpleNamespace:
     dataparser = ScanNetDataParserConfig(ply_file_path=scene / f"{scene.name}_vh_clean_2.ply")
     config = runs.train(runs.trainer_config(runs.TINY_SCANNET, scene, root / "out", dataparser, experiment="e"))
     return SimpleNamespace(config=config, scene=scene, expected=expected)
+
+
+@pytest.fixture(scope="session")
+def lift_rgb_run(tmp_path_factory) -> Path:
+    """config.yml of runs.LIFT_RGB: an RGB-only run on the demo scene at 112x84 with its oracle cache (for
+    ilov3splat-lift)."""
+    import runs
+
+    from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
+    from ilov3splat_ns.synthetic.scene import generate_scene
+
+    root = tmp_path_factory.mktemp("lift_rgb_run")
+    scene = generate_scene(runs.SEMANTIC_SCENE, root / "scene")
+    build_oracle_cache(OracleCacheConfig(data=scene))
+    return runs.train(runs.trainer_config(runs.LIFT_RGB, scene, root, experiment="l"))

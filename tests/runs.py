@@ -10,6 +10,7 @@ script, its flags and resume).
     TINY_RGB      5 RGB-only steps (no semantic heads): the viewer's "no semantic heads" path
     TINY_SCANNET  30 steps on the small scene in the ScanNet layout: ScanNet-layout evaluation
     TINY_ALT_CACHE 20 steps on a cache in another folder (test_training_e2e trains it on its own copy of the scene)
+    LIFT_RGB      an RGB-only run on the demo scene at 112x84, the capture ilov3splat-lift lifts (test_lift)
 
 Tests that write into a run (clusterings, query answers) work on a `copy_run` of it.
 """
@@ -163,3 +164,7 @@ def console(main, config_type, *args) -> int:
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else 1
     return 0
+
+
+LIFT_RGB = RunRecipe("ilov3splat-short", 300, {"pipeline.model.semantics": False})
+"""An RGB-only capture of SEMANTIC_SCENE (no semantic heads: what a splatfacto user has) for ilov3splat-lift."""

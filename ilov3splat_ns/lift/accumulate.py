@@ -20,7 +20,7 @@ as sparse lists for the instance association (`lift/instances.py`).
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, Iterable, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -33,25 +33,27 @@ VISIBLE_WEIGHT = 1e-3
 """A Gaussian counts as seen by a view when its blending weights there sum to at least this (pixels' worth)."""
 
 
-def scene_basis(views: Sequence[ViewCache], rank: int, max_rows: int = 20000, seed: int = 0) -> Tensor:
-    """[k, D] orthonormal basis (k <= rank) of the scene's CLIP embeddings: the masks' and the pyramid tiles' of every
-    view (a random subset of `max_rows` tile rows at most), by SVD; directions below 1e-2 of the largest singular
-    value are left out, so a cache whose embeddings span few directions (the oracle's categories) gets a small k."""
+def scene_basis(views: Iterable[ViewCache], rank: int, tiles_per_view: int = 1024, seed: int = 0) -> Tensor:
+    """[k, D] orthonormal basis (k <= rank) of the scene's CLIP embeddings: the leading eigenvectors of the second
+    moment of the masks' embeddings and of up to `tiles_per_view` random pyramid tiles of every view (streamed: one
+    [D, D] sum); directions whose singular value is below 1e-2 of the largest are left out, so a cache whose
+    embeddings span few directions (the oracle's categories) gets a small k."""
     generator = np.random.default_rng(seed)
-    rows: List[np.ndarray] = []
-    tiles: List[np.ndarray] = []
+    moment: Optional[np.ndarray] = None
     for view in views:
-        rows.append(np.asarray(view.clip, dtype=np.float32))
+        rows = np.asarray(view.clip, dtype=np.float64)
         if view.pyramid is not None:
-            flat = np.asarray(view.pyramid, dtype=np.float32).reshape(-1, view.clip_dim)
-            tiles.append(flat[np.linalg.norm(flat, axis=1) > 0.5])
-    tile_rows = np.concatenate(tiles) if tiles else np.zeros((0, views[0].clip_dim), np.float32)
-    if tile_rows.shape[0] > max_rows:
-        tile_rows = tile_rows[generator.choice(tile_rows.shape[0], max_rows, replace=False)]
-    matrix = torch.from_numpy(np.concatenate(rows + [tile_rows])).double()
-    _, singular, vh = torch.linalg.svd(matrix, full_matrices=False)
-    keep = int((singular > 1e-2 * singular[0]).sum()) if singular.numel() and singular[0] > 0 else 1
-    return vh[: max(1, min(rank, keep))].float()
+            flat = np.asarray(view.pyramid).reshape(-1, view.clip_dim)
+            pick = generator.choice(flat.shape[0], min(tiles_per_view, flat.shape[0]), replace=False)
+            tiles = flat[np.sort(pick)].astype(np.float64)
+            rows = np.concatenate([rows, tiles[np.linalg.norm(tiles, axis=1) > 0.5]])
+        moment = rows.T @ rows if moment is None else moment + rows.T @ rows
+    if moment is None:
+        raise ValueError("scene_basis needs at least one view")
+    values, vectors = np.linalg.eigh(moment)  # ascending
+    singular = np.sqrt(np.clip(values[::-1], 0, None))
+    keep = int((singular > 1e-2 * singular[0]).sum()) if singular[0] > 0 else 1
+    return torch.from_numpy(vectors[:, ::-1][:, : max(1, min(rank, keep))].T.copy()).float()
 
 
 def view_mask_pixels(view: ViewCache, height: int, width: int) -> Tensor:

@@ -300,7 +300,6 @@ def lift(config: LiftConfig) -> Path:
     trainer.relative_model_dir = Path("nerfstudio_models")
     trainer.vis = "tensorboard"
     run_dir = trainer.get_base_dir()
-    claim_output_folder(run_dir, COMMAND)
     key = _settings_key(config, source)
     done_marker = run_dir / "lift.json"
     if done_marker.is_file() and (run_dir / "config.yml").is_file():
@@ -322,7 +321,7 @@ def lift(config: LiftConfig) -> Path:
     with status("Opening the capture and its semantic cache"):
         stems = cache.stems
         if accumulator is None:
-            basis = scene_basis([cache.view(stem) for stem in stems], config.rank, seed=config.seed).to(device)
+            basis = scene_basis((cache.view(stem) for stem in stems), config.rank, seed=config.seed).to(device)
         else:
             basis = accumulator.basis
         model_config.lifted_rank = int(basis.shape[0])
@@ -331,6 +330,8 @@ def lift(config: LiftConfig) -> Path:
         pipeline.eval()
     model = pipeline.model
     _load_gaussians(model, source)
+    claim_output_folder(run_dir, COMMAND)  # after every check of the input: a refused input writes nothing
+    setup_s = time.perf_counter() - start
 
     dataset = pipeline.datamanager.train_dataset
     names = [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
@@ -399,8 +400,8 @@ def lift(config: LiftConfig) -> Path:
     labels = run.clustering(pipeline.config.semantic_eval.clustering
                             if hasattr(pipeline.config, "semantic_eval") else None)  # fmt: skip
     clustering_s = time.perf_counter() - clustering_start
-    record["timings_s"] = {"lift": round(lift_s, 2), "views": round(votes_s, 2), "instances": round(instances_s, 2),
-                           "clustering": round(clustering_s, 2)}  # fmt: skip
+    record["timings_s"] = {"lift": round(lift_s, 2), "setup": round(setup_s, 2), "views": round(votes_s, 2),
+                           "instances": round(instances_s, 2), "clustering": round(clustering_s, 2)}  # fmt: skip
     record["decoded_instances"] = int(labels.num_instances)
     atomic_write_text(done_marker, json.dumps(record, indent=2) + "\n")
     if state_path.exists():
