@@ -16,6 +16,9 @@
 #     100k / 1M / 3M Gaussians (CLUSTER_SIZES; each size bounded by CLUSTER_TIMEOUT, default 100 s);
 #     SPEED_PARTS="tests step lego full cluster" picks parts (all of them take two device calls)
 #   JOINT_TIMEOUT (default 420): seconds before the joint run is stopped; its logs and events still come back
+#   LIFT=1: ilov3splat-lift on a real splatfacto run: ns-train splatfacto on lego-400 (LIFT_ITERS, default 3000),
+#     a random cache of realistic size, then the lift (time, peak memory, lift.json), a query and ns-eval of the
+#     lifted run (docs/lifting.md; one device call)
 set -uo pipefail
 . .gpu/prelude.sh || exit 1
 # Extra wheels for the preprocessing/clustering parts (benchmarks/gpu_wheels.sh), when carried as .whl/.
@@ -62,6 +65,26 @@ lego_compare() {  # lego_compare TAG ITERATIONS COMMON_ARGS: splatfacto, the joi
         tail -12 "$f" >> "$OUT/$tag.log"
     done
 }
+
+if [ -n "${LIFT:-}" ]; then
+    echo "== lift: splatfacto on lego-400 (${LIFT_ITERS:-3000} it), then ilov3splat-lift (random cache of realistic size)"
+    python benchmarks/random_cache.py --data $lego > "$OUT/random_cache.log" 2>&1; tail -1 "$OUT/random_cache.log"
+    start=$(date +%s)
+    timeout ${LIFT_TRAIN_TIMEOUT:-360} python -m nerfstudio.scripts.train splatfacto --vis tensorboard \
+        --viewer.quit-on-train-completion True --max-num-iterations ${LIFT_ITERS:-3000} --output-dir /tmp/lift_runs \
+        --experiment-name lego --timestamp sf blender-data --data $lego > "$OUT/lift_train.log" 2>&1
+    echo "splatfacto training: $(( $(date +%s) - start )) s (rc $?)"; tail -2 "$OUT/lift_train.log"
+    lifted=/tmp/lift_out/lego/ilov3splat/lifted/config.yml
+    /usr/bin/time -v timeout ${LIFT_TIMEOUT:-200} python -c "from ilov3splat_ns.lift.cli import entrypoint; entrypoint()" \
+        --load-config /tmp/lift_runs/lego/splatfacto/sf/config.yml --output-dir /tmp/lift_out > "$OUT/lift.log" 2>&1
+    grep -E "^lifted|Elapsed|Maximum resident|error" "$OUT/lift.log"
+    cp /tmp/lift_out/lego/ilov3splat/lifted/lift.json "$OUT/" 2>/dev/null && grep -A6 timings "$OUT/lift.json"
+    timeout 120 python -m ilov3splat_ns.query_cli --load-config $lifted --output-dir /tmp/lift_query --masks none \
+        "excavator bucket" > "$OUT/lift_query.log" 2>&1; tail -2 "$OUT/lift_query.log"
+    timeout 150 python -m nerfstudio.scripts.eval --load-config $lifted --output-path "$OUT/lift_ns_eval.json" \
+        > "$OUT/lift_ns_eval.log" 2>&1; grep -o '"psnr": [0-9.]*' "$OUT/lift_ns_eval.json"
+    exit 0
+fi
 
 if [ -n "${SPEED:-}" ]; then
     # SPEED_PARTS picks parts and their order (default all, ~15 min: two calls of the device tool):

@@ -22,7 +22,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Literal, Optional
+from typing import Dict, Literal, Optional, Tuple
 
 import numpy as np
 import torch
@@ -103,14 +103,23 @@ class Source:
     step: int
 
 
-def _check_cameras(data: Path, flag: str) -> Path:
-    """The scene folder of a nerfstudio dataset; refuses one without cameras (transforms.json)."""
+def _check_cameras(data: Path, flag: str, camera_files: Tuple[str, ...] = ("transforms.json",)) -> Path:
+    """The scene folder of a dataset; refuses one without cameras (none of `camera_files`: transforms.json for
+    nerfstudio-data, transforms_train.json for blender-data; nothing is checked for other dataparsers)."""
     data = Path(data)
-    transforms = data if data.is_file() else data / "transforms.json"
-    if not transforms.is_file():
-        raise LiftError(f"{flag} {data}: no cameras (no transforms.json); lifting needs the capture's training views "
-                        f"and cameras: pass the nerfstudio dataset the capture was trained on")  # fmt: skip
-    return transforms.parent
+    if data.is_file():
+        return data.parent
+    if camera_files and not any((data / name).is_file() for name in camera_files):
+        raise LiftError(f"{flag} {data}: no cameras (no {' or '.join(camera_files)}); lifting needs the capture's "
+                        f"training views and cameras: pass the dataset the capture was trained on")  # fmt: skip
+    return data
+
+
+CAMERA_FILES = {
+    "NerfstudioDataParserConfig": ("transforms.json",),
+    "BlenderDataParserConfig": ("transforms_train.json",),
+}
+"""The file that holds a dataparser's cameras (the dataparsers whose layout is checked before loading)."""
 
 
 def _copy_shared_fields(target, source) -> None:
@@ -142,7 +151,8 @@ def run_source(config_path: Path, cache_dir_name: str) -> Source:
     source = _resolve_run_paths(source, config_path)
     manager = source.pipeline.datamanager
     data = manager.data if getattr(manager, "data", None) is not None else manager.dataparser.data
-    scene = _check_cameras(Path(data), f"{config_path}: the run's data")
+    camera_files = CAMERA_FILES.get(type(manager.dataparser).__name__, ())
+    scene = _check_cameras(Path(data), f"{config_path}: the run's data", camera_files)
 
     trainer = ilov3splat_trainer_config()
     _copy_shared_fields(trainer.pipeline.model, source.pipeline.model)
@@ -403,6 +413,8 @@ def lift(config: LiftConfig) -> Path:
     record["timings_s"] = {"lift": round(lift_s, 2), "setup": round(setup_s, 2), "views": round(votes_s, 2),
                            "instances": round(instances_s, 2), "clustering": round(clustering_s, 2)}  # fmt: skip
     record["decoded_instances"] = int(labels.num_instances)
+    if device.type == "cuda":
+        record["peak_cuda_memory_mib"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
     atomic_write_text(done_marker, json.dumps(record, indent=2) + "\n")
     if state_path.exists():
         os.remove(state_path)
