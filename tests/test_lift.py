@@ -255,6 +255,41 @@ def test_a_3dgs_ply_with_its_dataset_is_lifted(lifted_runs: dict, tmp_path: Path
     _check_demo_queries(next((tmp_path / "out").glob("*/ilov3splat/lifted/config.yml")))
 
 
+def test_an_interrupted_lift_resumes_from_the_views_summed(lifted_runs: dict, tmp_path: Path, monkeypatch,
+                                                           capsys) -> None:  # fmt: skip
+    from ilov3splat_ns.lift import cli
+
+    add_view, calls = cli.LiftAccumulator.add_view, []
+
+    def interrupted(self, *args, **kwargs):
+        if len(calls) == 7:
+            raise KeyboardInterrupt
+        calls.append(args[0])
+        return add_view(self, *args, **kwargs)
+
+    out = tmp_path / "out"
+    args = ("--load-config", lifted_runs["source"], "--output-dir", out, "--timestamp", "rgb", "--save-every-s", "0")
+    monkeypatch.setattr(cli.LiftAccumulator, "add_view", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _lift(*args)
+    run_dir = next(out.glob("*/ilov3splat/rgb"))
+    assert (run_dir / cli.STATE_FILE).is_file() and not (run_dir / "config.yml").exists()
+    monkeypatch.setattr(cli.LiftAccumulator, "add_view", add_view)
+    capsys.readouterr()
+    assert _lift(*args) == 0
+    assert "resuming: 7 of 18 views already summed" in capsys.readouterr().out
+    assert not (run_dir / cli.STATE_FILE).exists()
+
+    def codes(config: Path) -> dict:
+        state = torch.load(next((config.parent / "nerfstudio_models").glob("step-*.ckpt")), weights_only=False)
+        return {k: state["pipeline"][f"_model.gauss_params.{k}"] for k in ("lifted_language", "instance_features")}
+
+    resumed, whole = codes(run_dir / "config.yml"), codes(lifted_runs["rgb"])
+    assert torch.allclose(resumed["lifted_language"], whole["lifted_language"], atol=1e-6)
+    assert torch.equal(resumed["instance_features"], whole["instance_features"])
+    assert _lift(*args) == 0 and "already lifted" in capsys.readouterr().out  # a finished lift is not redone
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Bad input: one line, exit 2, nothing written
 

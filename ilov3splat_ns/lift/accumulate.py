@@ -60,7 +60,7 @@ def view_mask_pixels(view: ViewCache, height: int, width: int) -> Tensor:
     """[H, W] int64 mask id of each pixel of an H x W render (nearest cache cell, as the training targets), -1 none."""
     rows, cols = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
     uv = pixel_centers_uv(rows.reshape(-1), cols.reshape(-1), height, width)
-    masks = torch.from_numpy(np.asarray(view.masks))
+    masks = torch.from_numpy(np.array(view.masks, dtype=np.int64))  # a copy: the cache file is read-only
     ids = masks[nearest_indices(uv[:, 1], masks.shape[0]), nearest_indices(uv[:, 0], masks.shape[1])]
     return ids.long().reshape(height, width)
 

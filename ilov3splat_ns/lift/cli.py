@@ -320,6 +320,8 @@ def lift(config: LiftConfig) -> Path:
         except ValueError:
             pass
 
+    trainer.pipeline.datamanager.require_semantics = True  # our own cache, every training view in it
+    trainer.pipeline.datamanager.langsplat_features = False
     model_config = trainer.pipeline.model
     model_config.semantics = True
     model_config.language_source = "lifted"
