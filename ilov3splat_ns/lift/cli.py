@@ -233,7 +233,7 @@ def ply_source(path: Path, data: Optional[Path], cache_dir_name: str) -> Source:
 
     if data is None:
         raise LiftError("--ply needs --data: the nerfstudio dataset (cameras, images, semantic cache) of the capture")
-    scene = _check_cameras(data, "--data")
+    scene = _check_cameras(data, "--data").resolve()  # recorded in the lifted run's config.yml: absolute
     gaussians = read_3dgs_ply(path)
     trainer = ilov3splat_trainer_config()
     trainer.pipeline.datamanager.dataparser = NerfstudioDataParserConfig(
