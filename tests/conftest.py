@@ -29,7 +29,13 @@ TRAINED_RUN_FIXTURES = {"semantic_run", "open_backdrop_run", "tiny_run", "tiny_r
                         "lift_rgb_run"}  # fmt: skip
 """The session fixtures below that train: a test that uses one, directly or through another fixture, is `slow`."""
 
-RUN_SECONDS = {"semantic_run": 300, "open_backdrop_run": 200, "lift_rgb_run": 120, "tiny_run": 40, "tiny_scannet_run": 30}
+RUN_SECONDS = {
+    "semantic_run": 300,
+    "open_backdrop_run": 200,
+    "lift_rgb_run": 120,
+    "tiny_run": 40,
+    "tiny_scannet_run": 30,
+}
 """Rough training time of the larger runs (one idle core, docs/performance.md "Test suite"): the order in which
 the worker groups start. Unlisted runs count 20 s."""
 
