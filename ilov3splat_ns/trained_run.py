@@ -84,7 +84,7 @@ class TrainedRun:
         if not config_path.is_file():
             raise RunError(f"--load-config {config_path}: no such file; pass a run's config.yml")
         checkpoint_dir = config_path.parent / "nerfstudio_models"
-        checkpoints = _checkpoints(checkpoint_dir)
+        checkpoints = run_checkpoints(checkpoint_dir)
         if not checkpoints:
             raise RunError(f"{checkpoint_dir}: no checkpoint (step-*.ckpt); train the run (or let it save) first")
         method = _method_name(config_path)
@@ -97,7 +97,7 @@ class TrainedRun:
         register_safe_globals()  # nerfstudio's checkpoints hold numpy scalars (weights-only loading)
 
         def locate(config):
-            return _resolve_run_paths(config, config_path)
+            return resolve_run_paths(config, config_path)
 
         _, pipeline, checkpoint, _ = eval_setup(config_path, test_mode="test", update_config_callback=locate)
         return cls(pipeline, Path(checkpoint), config_path)
@@ -330,7 +330,7 @@ def _method_name(config_path: Path) -> str:
     return "unknown"
 
 
-def _checkpoints(folder: Path) -> List[Path]:
+def run_checkpoints(folder: Path) -> List[Path]:
     """step-*.ckpt of a folder by step, last = the one nerfstudio's eval_setup loads."""
     found = []
     for path in Path(folder).glob("step-*.ckpt"):
@@ -346,7 +346,7 @@ def _recorded_run_parts(config) -> Tuple[str, str, str]:
     return str(config.experiment_name), str(config.method_name), str(config.timestamp)
 
 
-def _resolve_run_paths(config, config_path: Path):
+def resolve_run_paths(config, config_path: Path):
     """Open a saved run from the folder its config.yml is in, from any working directory.
 
     nerfstudio finds the checkpoints through the paths the config recorded (output_dir/experiment/method/timestamp),
@@ -406,7 +406,7 @@ def check_run_for_nerfstudio(argv: Sequence[str]) -> None:
                        f"moved run): nerfstudio would load {state}; open it with the ilov3splat-* tools, which read "
                        f"this folder, or set output_dir, experiment_name and timestamp in {config_path.name} to where "
                        f"it is now")  # fmt: skip
-    checkpoints = _checkpoints(own)
+    checkpoints = run_checkpoints(own)
     if checkpoints:
         check_checkpoint_file(checkpoints[-1])
 

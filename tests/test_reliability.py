@@ -742,24 +742,24 @@ def _relative_run(trained, tmp_path):
 
 
 def test_relative_data_resolves_from_another_directory(trained, tmp_path, monkeypatch):
-    from ilov3splat_ns.trained_run import _resolve_run_paths
+    from ilov3splat_ns.trained_run import resolve_run_paths
 
     config, config_path, work = _relative_run(trained, tmp_path)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
-    resolved = _resolve_run_paths(config, config_path)
+    resolved = resolve_run_paths(config, config_path)
     assert Path(resolved.pipeline.datamanager.dataparser.data) == (work / "scene").resolve()
     assert Path(resolved.output_dir) == (work / "outputs").resolve()
 
 
 def test_relative_data_that_exists_nowhere(trained, tmp_path, monkeypatch, capsys):
-    from ilov3splat_ns.trained_run import _resolve_run_paths
+    from ilov3splat_ns.trained_run import resolve_run_paths
 
     config, config_path, work = _relative_run(trained, tmp_path)
     (work / "scene").unlink()
     monkeypatch.chdir(tmp_path)
-    code, err = call_guarded(lambda: _resolve_run_paths(config, config_path), capsys)
+    code, err = call_guarded(lambda: resolve_run_paths(config, config_path), capsys)
     assert_one_line_error(code, err, config_path, "'scene'", "relative")
 
 
@@ -871,7 +871,7 @@ def test_copied_run_under_a_new_name_loads_its_own_checkpoint(trained, tmp_path,
 
 @pytest.mark.parametrize("field", ["experiment_name", "timestamp"])
 def test_relative_data_named_like_the_runs_own_folders(trained, tmp_path, field, monkeypatch, capsys):
-    from ilov3splat_ns.trained_run import _resolve_run_paths
+    from ilov3splat_ns.trained_run import resolve_run_paths
 
     config, config_path, work = _relative_run(trained, tmp_path)
     name = getattr(config, field)
@@ -880,7 +880,7 @@ def test_relative_data_named_like_the_runs_own_folders(trained, tmp_path, field,
     config.pipeline.datamanager.dataparser.data = Path(name)
     monkeypatch.chdir(work)
     before = tree_hashes(work / "outputs")
-    code, err = call_guarded(lambda: _resolve_run_paths(config, config_path), capsys)
+    code, err = call_guarded(lambda: resolve_run_paths(config, config_path), capsys)
     assert code == 0 and "error:" not in err, err
     assert Path(config.pipeline.datamanager.dataparser.data) == trained[1].scene_dir.resolve()
     assert tree_hashes(work / "outputs") == before

@@ -135,7 +135,7 @@ def run_source(config_path: Path, cache_dir_name: str) -> Source:
     import yaml
 
     from ilov3splat_ns.ilov3splat_config import ilov3splat_trainer_config
-    from ilov3splat_ns.trained_run import _checkpoints, _resolve_run_paths
+    from ilov3splat_ns.trained_run import resolve_run_paths, run_checkpoints
 
     config_path = Path(config_path)
     if not config_path.is_file():
@@ -145,10 +145,10 @@ def run_source(config_path: Path, cache_dir_name: str) -> Source:
     if method not in GAUSSIAN_METHODS or not hasattr(source, "pipeline"):
         raise LiftError(f"--load-config {config_path}: a {method!r} run has no Gaussians to lift; pass a splatfacto or "
                         f"ilov3splat run (or --ply with --data)")  # fmt: skip
-    checkpoints = _checkpoints(config_path.parent / "nerfstudio_models")
+    checkpoints = run_checkpoints(config_path.parent / "nerfstudio_models")
     if not checkpoints:
         raise LiftError(f"{config_path.parent / 'nerfstudio_models'}: no checkpoint (step-*.ckpt); train the run first")
-    source = _resolve_run_paths(source, config_path)
+    source = resolve_run_paths(source, config_path)
     manager = source.pipeline.datamanager
     data = manager.data if getattr(manager, "data", None) is not None else manager.dataparser.data
     camera_files = CAMERA_FILES.get(type(manager.dataparser).__name__, ())
