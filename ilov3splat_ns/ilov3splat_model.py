@@ -41,6 +41,9 @@ def lpips_weights_available() -> bool:
     return os.path.exists(os.path.join(torch.hub.get_dir(), "checkpoints", _LPIPS_ALEXNET_CHECKPOINT))
 
 
+LINEAGE_PREFIX = "ilov3splat_lineage:"
+"""Key prefix of the per-Gaussian ancestor indices kept in the densification strategy's state (`start_lineage`)."""
+
 _EAGER_VIEWMAT = getattr(get_viewmat, "_torchdynamo_orig_callable", get_viewmat)
 """splatfacto's get_viewmat without its torch.compile wrapper (same function)."""
 
@@ -266,6 +269,7 @@ class Ilov3SplatModel(SplatfactoModel):
             self._flatten_seeds(self.config.seed_normal_scale)
         self._populate_background(self.kwargs.get("metadata", {}).get(BACKDROP_METADATA_KEY))
         self.info: Dict = {}
+        self._lineage_marks: Dict[str, torch.Tensor] = {}  # name -> the index `start_lineage` stored (unchanged since)
         # What the data manager's semantic cache recorded (nerfstudio hands the dataset metadata to the model);
         # None without a cache. A loaded checkpoint replaces it with the record the run was trained on.
         self.semantics_record: Optional[SemanticsRecord] = self.kwargs.get("metadata", {}).get(SEMANTICS_METADATA_KEY)
@@ -491,6 +495,35 @@ class Ilov3SplatModel(SplatfactoModel):
 
     # ---------------------------------------------------------------------------------------------------------
     # What trained-run consumers (queries, evaluation, export, viewer) read; nothing else of the model is theirs.
+
+    @torch.no_grad()
+    def start_lineage(self, name: str) -> None:
+        """Follow the Gaussians from now on under `name` (see `follow_lineage`). Call it where the Gaussians hold still
+        (the training thread between iterations, or under the trainer's train lock)."""
+        index = torch.arange(self.num_points, device=self.means.device)
+        # gsplat's duplicate and split append a parent's entry of every tensor in the strategy state for each of its
+        # children, and remove drops the entries of pruned Gaussians: an index stored there follows densification.
+        self.strategy_state[LINEAGE_PREFIX + name] = index
+        self._lineage_marks[name] = index
+
+    def follow_lineage(self, name: str) -> Optional[torch.Tensor]:
+        """[N] int64, for each current Gaussian the index of the Gaussian it descends from among those of the previous
+        call (or of `start_lineage`), when densification or pruning changed the Gaussians since; None when they did
+        not (or `name` was never started). Each call that returns the lineage restarts it from the current Gaussians.
+        Call it where the Gaussians hold still."""
+        current = self.strategy_state.get(LINEAGE_PREFIX + name)
+        if current is None or current is self._lineage_marks.get(name):
+            return None
+        if current.shape[0] != self.num_points:  # replaced wholesale (a checkpoint loaded): nothing to follow
+            self.stop_lineage(name)
+            return None
+        self.start_lineage(name)
+        return current
+
+    def stop_lineage(self, name: str) -> None:
+        """Stop following the Gaussians under `name`."""
+        self.strategy_state.pop(LINEAGE_PREFIX + name, None)
+        self._lineage_marks.pop(name, None)
 
     @property
     def has_semantics(self) -> bool:

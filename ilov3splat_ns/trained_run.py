@@ -15,9 +15,9 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -68,6 +68,10 @@ class TrainedRun:
         self.config_path = config_path
         self._clusterings: Dict[str, InstanceLabels] = {}
         self._text_encoders: Dict[Optional[str], TextEncoder] = {}
+        self._lineage = f"trained-run-{id(self)}"  # this run's name for the model's lineage (follow_densification)
+        self._following = False
+        self._followers: List[Callable[[Tensor], None]] = []
+        self._jobs = 0
         if not getattr(self._model, "has_semantics", False):
             where = config_path or "this run"
             raise RunError(f"{where}: the run has no semantic heads (trained with --pipeline.model.semantics False, "
@@ -213,9 +217,9 @@ class TrainedRun:
         or an unreadable one, is rebuilt. A live pipeline (the viewer during training) keeps it in memory.
         """
         config = config or ClusteringConfig()
-        source = _checkpoint_fingerprint(self.checkpoint) if self.checkpoint is not None else "live"
-        key = hashlib.sha256(json.dumps({"checkpoint": source, "config": asdict(config)}, sort_keys=True,
-                                        default=str).encode()).hexdigest()  # fmt: skip
+        source = self._clustering_source()
+        key = self._clustering_key(config)
+        self.follow_gaussians()
         if key in self._clusterings and not rebuild:
             return self._clusterings[key]
         path = self.clustering_path()
@@ -238,6 +242,112 @@ class TrainedRun:
                 print(f"notice: cannot save the clustering to {path} ({err.strerror or err}); it is kept in memory "
                       f"for this command", file=sys.stderr)  # fmt: skip
         self._clusterings[key] = result
+        return result
+
+    def _clustering_source(self) -> str:
+        return _checkpoint_fingerprint(self.checkpoint) if self.checkpoint is not None else "live"
+
+    def _clustering_key(self, config) -> str:
+        return hashlib.sha256(json.dumps({"checkpoint": self._clustering_source(), "config": asdict(config)},
+                                         sort_keys=True, default=str).encode()).hexdigest()  # fmt: skip
+
+    # ---------------------------------------------------------------------------------------------------------
+    # A live run (the viewer during training): the clustering follows densification
+
+    @property
+    def step(self) -> int:
+        """The model's training step (a live run's current step)."""
+        return int(getattr(self._model, "step", 0))
+
+    @property
+    def semantic_start_step(self) -> int:
+        """The step at which the run's semantic losses start (the instance features mean nothing before it)."""
+        return int(self._model.config.semantic_start_step)
+
+    def follow_densification(self, on_change: Optional[Callable[[Tensor], None]] = None) -> None:
+        """Keep this live run's clusterings valid while training densifies and prunes the Gaussians: from now on
+        `follow_gaussians` gives every Gaussian its ancestor's labels (split and duplicated Gaussians inherit their
+        parent's instance, pruned ones drop out). `on_change(lineage [N])` is called with each change, for
+        anything else the caller indexes by Gaussian (`lineage[i]`: the index of Gaussian i's ancestor among the
+        Gaussians of the previous change). Call it where the Gaussians hold still (see `follow_gaussians`)."""
+        if on_change is not None:
+            self._followers.append(on_change)
+        if not self._following:
+            self._following = True
+            self._model.start_lineage(self._lineage)
+
+    def follow_gaussians(self) -> bool:
+        """Map the clusterings (and the followers' values) to the current Gaussians if training changed them since
+        the last call; True when it did. Only after `follow_densification`. Call it where the Gaussians hold still:
+        on the training thread between iterations, or holding the trainer's train lock."""
+        if not self._following:
+            return False
+        lineage = self._model.follow_lineage(self._lineage)
+        if lineage is None:
+            stale = [key for key, found in self._clusterings.items() if found.labels.shape[0] != self.num_gaussians]
+            for key in stale:  # the Gaussians were replaced, not densified (a checkpoint loaded): re-cluster
+                del self._clusterings[key]
+            if stale:
+                self._model.start_lineage(self._lineage)
+            return False
+        lineage = lineage.cpu()
+        means = self.means.cpu()
+        for key, found in self._clusterings.items():
+            self._clusterings[key] = found.follow(lineage, means)
+        for on_change in self._followers:
+            on_change(lineage)
+        return True
+
+    def begin_clustering(self, config=None) -> "ClusteringJob":
+        """A clustering of the Gaussians as they are now (copies of their features, means and opacities), to be
+        computed anywhere (`ClusteringJob.compute`, seconds to minutes: training may go on meanwhile) and installed
+        with `finish_clustering`. Call it where the Gaussians hold still."""
+        config = config or ClusteringConfig()
+        self._jobs += 1
+        name = f"{self._lineage}-job-{self._jobs}"
+        self._model.start_lineage(name)
+        return ClusteringJob(config, self.instance_features.cpu().clone(), self.means.cpu().clone(),
+                             self.opacities.cpu().clone(), name, self.step)  # fmt: skip
+
+    def finish_clustering(self, job: "ClusteringJob") -> InstanceLabels:
+        """Install a computed `ClusteringJob` as this run's clustering with its settings, mapped to the current
+        Gaussians (what densification did since it began). Call it where the Gaussians hold still."""
+        assert job.result is not None, "compute the job first"
+        self.follow_gaussians()
+        lineage = self._model.follow_lineage(job.lineage)
+        self._model.stop_lineage(job.lineage)
+        result = job.result if lineage is None else job.result.follow(lineage.cpu(), self.means.cpu())
+        if result.labels.shape[0] != self.num_gaussians:
+            raise RunError("the Gaussians were replaced while clustering them (a checkpoint loaded); cluster again")
+        self._clusterings[self._clustering_key(job.config)] = result
+        return result
+
+
+@dataclass
+class ClusteringJob:
+    """A live run's clustering of its Gaussians as they were at `step` (`TrainedRun.begin_clustering`)."""
+
+    config: ClusteringConfig
+    """The clustering settings."""
+    features: Tensor
+    """[N, instance_dim] the instance features at `step` (a copy: training goes on)."""
+    means: Tensor
+    """[N, 3] the means at `step`."""
+    opacities: Tensor
+    """[N] the opacities at `step`."""
+    lineage: str
+    """The model's lineage started at `step` (maps the result to the Gaussians when it is installed)."""
+    step: int
+    """The training step of the snapshot."""
+    result: Optional[InstanceLabels] = None
+    """The clustering, once computed."""
+
+    def compute(self) -> InstanceLabels:
+        """Run the two-stage clustering on the snapshot (touches nothing of the model: any thread, any time)."""
+        # no spinner: this runs beside the trainer's own console output (the viewer's status line says it)
+        result = cluster_instances(self.features, self.means, self.opacities, self.config)
+        result.parameters, result.source = asdict(self.config), "live"
+        self.result = result
         return result
 
 

@@ -15,7 +15,7 @@ import io
 import json
 import zipfile
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -80,6 +80,27 @@ class InstanceLabels:
     def num_semantic(self) -> int:
         """Number of stage-1 clusters."""
         return int(self.semantic_labels.max().item()) + 1 if self.semantic_labels.numel() else 0
+
+    def follow(self, lineage: Tensor, means: Tensor) -> "InstanceLabels":
+        """This clustering on Gaussians that densification changed: `lineage` [M] int64 is, for each current
+        Gaussian, the index of the Gaussian it descends from among the N clustered ones (split and duplicated
+        Gaussians carry their parent's index, pruned ones are absent), `means` [M, 3] their positions. Each Gaussian
+        takes its ancestor's labels; the instances keep their ids, their counts, centroids and boxes are those of
+        their current Gaussians (an instance left without Gaussians keeps its old centroid and box)."""
+        lineage = lineage.to(self.labels.device).long()
+        labels, semantic = self.labels[lineage], self.semantic_labels[lineage]
+        means = means.detach().to(self.centroids.device, torch.float32)
+        kept = labels >= 0
+        ids, points = labels[kept], means[kept]
+        counts = torch.bincount(ids, minlength=self.num_instances)
+        sums = torch.zeros_like(self.centroids).index_add_(0, ids, points)
+        present = counts > 0
+        centroids = torch.where(present[:, None], sums / counts.clamp_min(1)[:, None].to(sums.dtype), self.centroids)
+        index = ids[:, None].expand(-1, 3)
+        low = self.bbox_min.scatter_reduce(0, index, points, "amin", include_self=False)
+        high = self.bbox_max.scatter_reduce(0, index, points, "amax", include_self=False)
+        return replace(self, labels=labels, semantic_labels=semantic, counts=counts.to(self.counts.dtype),
+                       centroids=centroids, bbox_min=low, bbox_max=high)  # fmt: skip
 
 
 def save_clustering(path: Path, result: InstanceLabels, key: str) -> None:
