@@ -163,3 +163,39 @@ def console(main, config_type, *args) -> int:
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else 1
     return 0
+
+
+LIVE = RunRecipe("ilov3splat", 300, {**TINY_SETTINGS, "pipeline.model.densify_grad_thresh": 0.003})
+"""test_live_clustering's live panel: the joint model on the small scene, driven while it trains (refined every 5 steps,
+fewer splits than TINY so that it stays a few thousand Gaussians); the iterations are a bound, the test stops
+training once its checks are done."""
+
+
+def live_trainer(config):
+    """The recipe's nerfstudio Trainer set up in this process as `train` sets it up (config.yml saved), not trained:
+    the caller adds its callbacks to `trainer.callbacks` and runs `trainer.train()` inside `restoring_writers()`."""
+    from nerfstudio.scripts.train import _set_random_seed
+
+    config.set_timestamp()
+    config.save_config()
+    _set_random_seed(config.machine.seed)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return trainer
+
+
+def restoring_writers():
+    """A context that drops the event writers a trainer registers (see `train`)."""
+    import contextlib
+
+    from nerfstudio.utils import writer
+
+    @contextlib.contextmanager
+    def restoring():
+        writers = list(writer.EVENT_WRITERS)
+        try:
+            yield
+        finally:
+            writer.EVENT_WRITERS[:] = writers
+
+    return restoring()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import pytest
 import torch
 from gsplat.strategy.ops import duplicate, remove, split
 from joint_models import small_joint_model
@@ -124,3 +125,104 @@ def test_background_clustering_installs_on_the_current_gaussians() -> None:
     assert [k for k in model.strategy_state if k.startswith("ilov3splat_lineage:")] == [
         f"ilov3splat_lineage:{run._lineage}"
     ]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The panel during a live training (tests/runs.py: LIVE), driven through its elements as the viewer drives them
+
+
+class _Driver:
+    """A training callback (after every iteration, on the training thread, as the viewer's renders see the model):
+    types a query, waits for the answer while training goes on, checks it after the next densification, presses
+    Cluster instances, checks the new answer, then stops training."""
+
+    def __init__(self, trainer, panel, query_step: int) -> None:
+        self.trainer, self.panel, self.query_step = trainer, panel, query_step
+        self.model = trainer.pipeline.model
+        self.phase = "wait to type"
+        self.log = []  # (step, phase, detail)
+
+    def _type(self, name: str, value) -> None:
+        element = self.panel._elements[name]
+        element.value = value
+        element.cb_hook(element)  # what viser calls on an edit: the panel's callback, here without a browser
+
+    def _press(self, name: str) -> None:
+        element = self.panel._elements[name]
+        element.cb_hook(element)
+
+    def _answered(self) -> bool:
+        return self.panel.idle(timeout=0) and bool(self.panel._results)
+
+    def __call__(self, step: int) -> None:
+        panel, model = self.panel, self.model
+        if self.phase == "wait to type" and step >= self.query_step:
+            self._type("min_score", 0.0)  # keep the best instance whatever its score: a 30-step run is no oracle
+            self._type("query", "table")
+            self.typed_at, self.phase = step, "typed"
+        elif self.phase == "typed" and self._answered():
+            run = panel._run
+            self.answer = _answer_state(panel)
+            # on the current Gaussians, and exactly the Gaussians of the answered instances
+            assert torch.equal(self.answer["mask"], torch.isin(self.answer["labels"], torch.tensor(self.answer["ids"])))
+            assert self.answer["labels"].shape[0] == model.num_points == self.answer["mask"].shape[0]
+            assert self.answer["ids"], panel._get("status")  # an instance to follow
+            model.start_lineage("test")
+            self.answered_at, self.first_clustering, self.phase = step, panel._clustered_step, "answered"
+            self.log.append((step, "answered", run.num_gaussians))
+        elif self.phase == "answered":
+            lineage = model.follow_lineage("test")
+            if lineage is None:
+                return  # no densification yet
+            now = _answer_state(panel)
+            assert now["labels"].shape[0] == model.num_points == now["mask"].shape[0] != 0
+            assert torch.equal(now["labels"], self.answer["labels"][lineage])  # the same clustering, followed
+            assert torch.equal(now["mask"], self.answer["mask"][lineage])  # the answer's Gaussians: the object's
+            assert torch.equal(now["mask"], torch.isin(now["labels"], torch.tensor(now["ids"])))
+            assert now["ids"] == self.answer["ids"] and now["mask"].any()
+            _, camera = panel._run.eval_views()[0]
+            model.eval()  # as the viewer renders (holding the train lock)
+            try:
+                outputs = model.get_outputs_for_camera(camera)
+            finally:
+                model.train()
+            assert "selection" in outputs and "changed since" not in panel._get("status"), panel._get("status")
+            self.densified_at, self.phase = step, "followed"
+            self.log.append((step, "followed", model.num_points))
+            self._press("cluster")
+        elif self.phase == "followed" and self.panel.idle(timeout=0) and panel._clustered_step != self.first_clustering:
+            assert panel._clustered_step > self.first_clustering and self._answered()
+            now = _answer_state(panel)
+            assert now["labels"].shape[0] == model.num_points == now["mask"].shape[0]
+            assert f"clustering of step {panel._clustered_step}" in panel._get("status"), panel._get("status")
+            self.reclustered_at, self.phase = step, "done"
+            self.trainer.stop_training = True
+
+
+def _answer_state(panel) -> dict:
+    from ilov3splat_ns.clustering.two_stage import ClusteringConfig
+
+    result = panel._results[0]
+    return {"labels": panel._run.clustering(ClusteringConfig()).labels.clone(), "mask": result.selection.mask.clone(),
+            "ids": [i.id for i in result.selection.instances]}  # fmt: skip
+
+
+@pytest.mark.slow
+def test_panel_answers_during_training_and_follows_densification(small_scene, tmp_path) -> None:
+    import runs
+    from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
+
+    trainer = runs.live_trainer(runs.trainer_config(runs.LIVE, small_scene, tmp_path, experiment="live"))
+    pipeline = trainer.pipeline
+    panel = pipeline.Ilov3Splat
+    # what nerfstudio's viewer hands its controls (no browser, no server): the live pipeline, its trainer and lock
+    viewer = SimpleNamespace(pipeline=pipeline, trainer=trainer, train_lock=trainer.train_lock, viser_server=None,
+                             log_filename=trainer.base_dir / "viewer_log.txt", step=0)  # fmt: skip
+    panel.viewer_control._setup(viewer)
+    driver = _Driver(trainer, panel, query_step=30)
+    trainer.callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], driver))
+    with runs.restoring_writers():
+        trainer.train()
+    assert driver.phase == "done", (driver.phase, driver.log)
+    print(f"typed at step {driver.typed_at}, answered at {driver.answered_at}, followed at {driver.densified_at}, "
+          f"re-clustered at {driver.reclustered_at}; {driver.log}")  # fmt: skip

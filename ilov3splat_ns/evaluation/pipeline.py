@@ -128,7 +128,8 @@ class Ilov3SplatPipeline(VanillaPipeline):
         if trainer is not None:  # ns-train: one writer per run folder, held until the process ends
             with nerfstudio_boundary():
                 hold_run_folder(trainer.base_dir, "ns-train")
-        return super().get_training_callbacks(training_callback_attributes)
+        # the query panel's: its clustering follows densification, its reads of the model run between iterations
+        return super().get_training_callbacks(training_callback_attributes) + self.Ilov3Splat.training_callbacks()
 
     def get_average_eval_image_metrics(
         self, step: Optional[int] = None, output_path: Optional[Path] = None, get_std: bool = False

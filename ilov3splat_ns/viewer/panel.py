@@ -10,19 +10,29 @@ A query is answered once per Gaussian; each frame then costs one extra five-chan
 (`ilov3splat_ns.viewer.outputs`), whatever the number of queries and instances. Without a query (or click) the
 model's outputs are the RGB model's, unchanged.
 
-Threading: nerfstudio calls the elements' callbacks and renders under the same lock (the viewer's train lock), so
-the panel's state never changes during a frame; the click callback takes that lock itself.
+Threading (docs/usage.md, "During training"): nerfstudio would call the elements' callbacks holding the trainer's
+train lock, which training takes for every iteration and the viewer for every frame. The panel takes its callbacks
+back (`_take_callbacks`): a callback only queues its action for the panel's one worker thread (an edit made while an
+answer is computed replaces the queued one), so the controls answer at once. The worker reads the model only where
+the Gaussians hold still (`_still`): on the training thread between two iterations while training runs (a training
+callback of the pipeline), else under the train lock; the clustering itself runs on a copy of the Gaussians, off both,
+while training goes on. A clustering made during training follows the Gaussians through densification
+(`TrainedRun.follow_densification`): split and duplicated Gaussians inherit their parent's instance, pruned ones drop
+out, and the answer's masks and per-Gaussian channels follow with it.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
+import traceback
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.viewer.viewer_elements import (
     ViewerButton,
     ViewerCheckbox,
@@ -62,6 +72,10 @@ TOP_MATCHES = 3
 """Text matches shown for a clicked instance."""
 DEFAULTS = SelectionConfig()
 """The sliders start at `ilov3splat-query`'s settings (relative threshold, floor, instance level)."""
+SCHEDULES_ITSELF = frozenset({"query", "negatives", "threshold", "min_score", "auto_scale", "scale", "cluster",
+                              "select"})  # fmt: skip
+"""Elements whose actions read the model in steps of their own (`_still`); the worker runs any other element's
+action as a whole where the Gaussians hold still."""
 
 
 def split_queries(text: str) -> List[str]:
@@ -98,6 +112,15 @@ class QueryPanel(torch.nn.Module):
         self._show_selection = False  # a query or a click is set: relevancy and selection are shown
         self._history: List[str] = []
         self._last_view: Optional[Dict] = None  # camera and selected pixels of the last frame (for the export)
+        self._clustered_step: Optional[int] = None  # live: the training step the clustering was made at
+        self._following = False  # live: the run's clusterings and the panel's values follow densification
+        self._wake = threading.Condition()  # guards the worker's requests and the jobs waiting for a still model
+        self._requests: Dict[str, Callable[[], Any]] = {}  # queued actions by element, oldest first
+        self._busy = False  # the worker runs an action
+        self._worker: Optional[threading.Thread] = None
+        self._still_jobs: List["_Job"] = []  # run by the training callback between two iterations
+        self._training_ended = False
+        self._local = threading.local()  # .still: this thread runs where the Gaussians hold still
         self.viewer_control = _PanelControl(self)
         elements: Dict[str, ViewerElement] = {
             "view": ViewerDropdown("Go to eval view", NO_VIEW, [NO_VIEW], cb_hook=lambda e: self.go_to_view(e.value),
@@ -129,6 +152,7 @@ class QueryPanel(torch.nn.Module):
             "exported": ViewerText("Exported to", "", disabled=True, hint="Where Export selection wrote"),
         }  # fmt: skip
         self._elements = elements
+        self._actions = {name: element.cb_hook for name, element in elements.items()}  # before nerfstudio wraps them
         for index, (name, element) in enumerate(elements.items()):
             setattr(self, f"element_{index:02d}_{name}", element)  # nerfstudio installs them sorted by name
 
@@ -146,6 +170,7 @@ class QueryPanel(torch.nn.Module):
 
     def _on_viewer(self, viewer) -> None:
         self._viewer = viewer
+        self._take_callbacks()
         if not getattr(viewer.pipeline.model, "has_semantics", False):
             self._open_run()  # says "no semantic heads" in the status line right away
         views = [NO_VIEW] + [stem for stem, _ in self._eval_cameras()]
@@ -198,7 +223,8 @@ class QueryPanel(torch.nn.Module):
 
     def _step_label(self) -> str:
         if self.live:
-            return f"step {int(getattr(self._viewer, 'step', 0))}"
+            trainer = getattr(self._viewer, "trainer", None)
+            return f"step {int(getattr(trainer, 'step', 0) or getattr(self._viewer, 'step', 0))}"
         run = self._run
         return run.checkpoint.stem if run is not None and run.checkpoint is not None else "this checkpoint"
 
@@ -207,49 +233,237 @@ class QueryPanel(torch.nn.Module):
 
     def cluster(self, rebuild: bool = False):
         """Run (or load the saved) clustering of this checkpoint; during training `rebuild` re-runs it on the
-        current Gaussians. Returns the clustering, or None without semantic heads."""
-        run = self._open_run()
-        if run is None:
-            self._set("status", self._run_error or "no run attached")
-            return None
-        instances = run.clustering(ClusteringConfig(), rebuild=rebuild)
-        if instances.labels.shape[0] != run.num_gaussians:  # densified since (training): the old labels are stale
-            instances = run.clustering(ClusteringConfig(), rebuild=True)
-            rebuild = True
-        if rebuild or not self._clustered_at:
-            self._clustered_at = self._step_label()
-        self._refresh(run)
-        if not self._show_selection:
-            self._set("status", f"{instances.num_instances} instances (clustering of {self._clustered_at}); "
-                                f"output 'instances' shows them")  # fmt: skip
-        return instances
+        current Gaussians (in the background: training goes on) and answers the query again with it. Returns the
+        clustering, or None without semantic heads."""
+        with self._lock:
+            instances = self._ensure_clustering(rebuild)
+            if instances is None:
+                return None
+            if rebuild and split_queries(self._get("query")):
+                self.update_query()  # the old answer's instance ids were of the old clustering
+            else:
+                self._still(self._show_clustering)
+            return instances
 
     def update_query(self) -> List[QueryResult]:
         """Answer the Query box with the panel's settings (the same call as `ilov3splat-query`)."""
         with self._lock:
             texts = split_queries(self._get("query"))
             if not texts:
-                self._results = []
-                self._show_selection = self._clicked >= 0
-                if self._run is not None and self._values is not None:
-                    self._refresh(self._run)
-                if self._clicked < 0:
-                    self._set("status", self._run_error or NO_QUERY)
+                self._still(self._forget_query)
                 return []
-            if self.cluster() is None:
+            if self._ensure_clustering() is None:
                 return []
             run = self._run
             assert run is not None
+            run.text_encoder()  # built here, not where training waits (CLIP loads its weights once)
             scales = None if self._get("auto_scale") else [float(self._get("scale"))]
             selection = SelectionConfig(threshold=float(self._get("threshold")), threshold_mode="relative",
                                         min_score=float(self._get("min_score")))  # fmt: skip
-            self._results = answer_queries(run, texts, negatives=split_queries(self._get("negatives")),
-                                           selection=selection, scales=scales)  # fmt: skip
-            self._history = list(dict.fromkeys(self._history + texts))
-            self._show_selection = True
-            self._refresh(run)
-            self._set("status", self.describe())
-            return self._results
+            negatives = split_queries(self._get("negatives"))
+            return self._still(lambda: self._answer(run, texts, negatives, selection, scales))
+
+    # ---------------------------------------------------------------------------------------------------------
+    # The clustering during training, and where the model is read
+
+    def _ensure_clustering(self, rebuild: bool = False):
+        """The clustering queries are answered with: the saved one of a checkpoint; during training the one made
+        earlier (it follows densification) unless `rebuild`, or none was made, or it was made before the semantic
+        losses started and they have since; then a new one on the current Gaussians, computed off the lock."""
+        run = self._open_run()
+        if run is None:
+            self._set("status", self._run_error or "no run attached")
+            return None
+        if not self.live:
+            return self._still(lambda: self._cluster_checkpoint(run, rebuild))
+        if not rebuild and self._clustered_step is not None and not self._predates_semantics(run):
+            return self._still(lambda: run.clustering(ClusteringConfig()))
+        job = self._still(lambda: self._begin_clustering(run))
+        self._set("status", f"clustering {job.features.shape[0]} Gaussians of step {job.step} in the background "
+                            f"(training goes on)...")  # fmt: skip
+        job.compute()
+        return self._still(lambda: self._install_clustering(run, job))
+
+    def _predates_semantics(self, run: TrainedRun) -> bool:
+        """Whether the live clustering was made before the semantic losses started, and training is past it."""
+        return self._clustered_step is not None and self._clustered_step < run.semantic_start_step <= run.step
+
+    def _cluster_checkpoint(self, run: TrainedRun, rebuild: bool):
+        instances = run.clustering(ClusteringConfig(), rebuild=rebuild)
+        if rebuild or not self._clustered_at:
+            self._clustered_at = self._step_label()
+        return instances
+
+    def _begin_clustering(self, run: TrainedRun):
+        if not self._following:
+            run.follow_densification(self._follow_values)
+            self._following = True
+        return run.begin_clustering(ClusteringConfig())
+
+    def _install_clustering(self, run: TrainedRun, job):
+        instances = run.finish_clustering(job)
+        self._clustered_step, self._clustered_at = job.step, f"step {job.step}"
+        self._results, self._clicked = [], -1  # their instance ids were of the old clustering
+        self._show_selection = False
+        self._set("matches", "")
+        self._set("status", f"{instances.num_instances} instances (clustering of {self._clustered_at}"
+                            f"{self._clustering_note(run)})")  # fmt: skip
+        return instances
+
+    def _show_clustering(self) -> None:
+        run = self._run
+        assert run is not None
+        instances = run.clustering(ClusteringConfig())
+        self._refresh(run)
+        if not self._show_selection:
+            self._set("status", f"{instances.num_instances} instances (clustering of {self._clustered_at}"
+                                f"{self._clustering_note(run)}); output 'instances' shows them")  # fmt: skip
+
+    def _clustering_note(self, run: TrainedRun) -> str:
+        if not self.live:
+            return ""
+        if self._clustered_step is not None and self._clustered_step < run.semantic_start_step:
+            return (f", made before the semantic losses start at step {run.semantic_start_step}: press Cluster "
+                    f"instances (or edit the query) after it")  # fmt: skip
+        return f", following the Gaussians: {run.num_gaussians} at step {run.step}"
+
+    def _answer(self, run: TrainedRun, texts, negatives, selection, scales) -> List[QueryResult]:
+        self._results = answer_queries(run, texts, negatives=negatives, selection=selection, scales=scales)
+        self._history = list(dict.fromkeys(self._history + texts))
+        self._show_selection = True
+        self._refresh(run)
+        self._set("status", self.describe())
+        return self._results
+
+    def _forget_query(self) -> None:
+        self._results = []
+        self._show_selection = self._clicked >= 0
+        if self._run is not None and self._values is not None:
+            self._refresh(self._run)
+        if self._clicked < 0:
+            self._set("status", self._run_error or NO_QUERY)
+
+    def _follow_values(self, lineage: Tensor) -> None:
+        """The run's clusterings followed densification (`lineage` [N]: each Gaussian's ancestor): so do the
+        answers' masks, heat maps and Gaussian lists and the per-Gaussian channels."""
+        run = self._run
+        assert run is not None
+        labels = run.clustering(ClusteringConfig()).labels
+        for result in self._results:
+            mask = result.selection.mask
+            result.selection.mask = mask[lineage.to(mask.device)]
+            if result.relevancy is not None:
+                result.relevancy = result.relevancy[lineage.to(result.relevancy.device)]
+            for instance in result.selection.instances:
+                members = torch.nonzero(labels == instance.id).reshape(-1)
+                instance.gaussian_indices = members.to(instance.gaussian_indices.device)
+        if self._values is not None:
+            self._values = self._values[lineage.to(self._values.device)]
+
+    def _still(self, action: Callable[[], Any]) -> Any:
+        """Run `action` where the Gaussians hold still and return its result (or raise its error): here when this
+        thread already is there (or there is no viewer); during training on the training thread between two
+        iterations (`_on_training_iteration`); otherwise (training paused or done, `ns-viewer`) under the train
+        lock. Never hold the panel's lock inside `action` and wait here for another thread."""
+        if getattr(self._local, "still", False) or self._viewer is None:
+            return action()
+        lock = getattr(self._viewer, "train_lock", None)
+        job = _Job(action)
+        if self._training_running():
+            with self._wake:
+                self._still_jobs.append(job)
+            while not job.done.wait(0.05):
+                if self._training_running():
+                    continue
+                with self._wake:  # training paused or ended meanwhile: run it here unless its callback took it
+                    claimed = job in self._still_jobs
+                    if claimed:
+                        self._still_jobs.remove(job)
+                if claimed:
+                    self._run_locked(job, lock)
+        else:
+            self._run_locked(job, lock)
+        return job.outcome()
+
+    def _run_locked(self, job: "_Job", lock) -> None:
+        with lock if lock is not None else nullcontext():
+            self._local.still = True
+            try:
+                job.run()
+            finally:
+                self._local.still = False
+
+    def _training_running(self) -> bool:
+        trainer = getattr(self._viewer, "trainer", None) if self._viewer is not None else None
+        return trainer is not None and not self._training_ended and trainer.training_state == "training"
+
+    def training_callbacks(self) -> List[TrainingCallback]:
+        """The pipeline's training callbacks of the panel: after every iteration the clustering and the answer
+        follow densification and the panel's queued reads of the model run (`_still`); after training the panel
+        stops waiting for iterations."""
+        return [TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._on_training_iteration),
+                TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN], self._on_training_end)]  # fmt: skip
+
+    def _on_training_iteration(self, step: int) -> None:
+        with self._wake:
+            jobs, self._still_jobs = self._still_jobs, []
+        self._local.still = True
+        try:
+            run = self._run
+            if run is not None and run.follow_gaussians() and self._results:
+                self._set("status", self.describe())
+            for job in jobs:
+                job.run()
+        finally:
+            self._local.still = False
+
+    def _on_training_end(self, step: int) -> None:
+        self._training_ended = True
+
+    def _take_callbacks(self) -> None:
+        """Make every element's callback queue its action for the worker instead of running it in nerfstudio's
+        wrapper, which holds the train lock (waiting for a training iteration, blocking frames) and which setting a
+        value would re-enter (viser calls the callbacks of a value set in code too)."""
+        for name, element in self._elements.items():
+            action = self._actions[name]
+            if self._elements[name].disabled:  # display-only (status, matches): nothing to run
+                element.cb_hook = lambda element: None
+                continue
+            element.cb_hook = lambda element, name=name, action=action: self._request(name, lambda: action(element))
+
+    def _request(self, name: str, action: Callable[[], Any]) -> None:
+        """Queue `action` for the worker (replacing a queued one of the same element: the latest edit wins)."""
+        with self._wake:
+            self._requests.pop(name, None)
+            self._requests[name] = action if name in SCHEDULES_ITSELF else (lambda: self._still(action))
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._work, name="ilov3splat-panel", daemon=True)
+                self._worker.start()
+            self._wake.notify_all()
+
+    def idle(self, timeout: Optional[float] = None) -> bool:
+        """Wait until the worker has run every queued action; False if `timeout` seconds passed first."""
+        with self._wake:
+            return self._wake.wait_for(lambda: not self._requests and not self._busy, timeout)
+
+    def _work(self) -> None:
+        while True:
+            with self._wake:
+                self._wake.wait_for(lambda: bool(self._requests))
+                name = next(iter(self._requests))
+                action = self._requests.pop(name)
+                self._busy = True
+            try:
+                action()
+            except Exception as err:  # shown, not lost in a thread: the panel keeps working
+                traceback.print_exc(file=sys.stderr)
+                self._set("status", f"error: {err} (the traceback is in the terminal)")
+            finally:
+                with self._wake:
+                    self._busy = False
+                    self._wake.notify_all()
+            if self._viewer is not None and hasattr(self._viewer, "_trigger_rerender"):
+                self._viewer._trigger_rerender()
 
     def _scale_changed(self) -> None:
         if not self._get("auto_scale"):
@@ -260,7 +474,7 @@ class QueryPanel(torch.nn.Module):
         with self._lock:
             self._results, self._clicked, self._values, self._show_selection = [], -1, None, False
             self._last_view = None
-            self._set("query", "")
+            self._set("query", "")  # in the viewer this queues an empty query for the worker: nothing to answer
             self._set("matches", "")
             self._set("status", self._run_error or NO_QUERY)
 
@@ -272,7 +486,8 @@ class QueryPanel(torch.nn.Module):
                               for i in result.selection.instances)  # fmt: skip
             count = len(result.selection.instances)
             parts.append(f"{result.text!r}: " + (f"{count} instance(s): {found}" if count else "no match"))
-        return "; ".join(parts) + f" [clustering of {self._clustered_at}]"
+        note = self._clustering_note(self._run) if self._run is not None else ""
+        return "; ".join(parts) + f" [clustering of {self._clustered_at}{note}]"
 
     def _refresh(self, run: TrainedRun) -> None:
         """Rebuild the per-Gaussian channels from the query results, the click and the clustering."""
@@ -299,36 +514,36 @@ class QueryPanel(torch.nn.Module):
         self._set("matches", "click on the render to select the instance under the pointer")
 
     def _on_click(self, click: ViewerClick) -> None:
-        lock = getattr(self._viewer, "train_lock", None) if self._viewer is not None else None
-        with lock if lock is not None else nullcontext():
-            self.select_at(torch.tensor(click.origin, dtype=torch.float32),
-                           torch.tensor(click.direction, dtype=torch.float32))  # fmt: skip
         self.viewer_control.unregister_pointer_cb()
-        if self._viewer is not None:
-            self._viewer._trigger_rerender()
+        origin = torch.tensor(click.origin, dtype=torch.float32)
+        direction = torch.tensor(click.direction, dtype=torch.float32)
+        self._request("select", lambda: self.select_at(origin, direction))
 
     def select_at(self, origin: Tensor, direction: Tensor) -> int:
         """Select the instance hit by a ray (viewer click, in the training frame) and show its best text matches
         from the query history and the scene's categories. Returns the instance id, -1 for none."""
         with self._lock:
-            instances = self.cluster()
-            if instances is None:
+            if self._ensure_clustering() is None:
                 return -1
-            run = self._run
-            assert run is not None
-            params = run.gaussian_parameters()
-            self._clicked = instance_along_ray(run.means.cpu(), params["scales"], run.opacities.cpu(),
-                                               instances.labels, origin, direction)  # fmt: skip
-            self._show_selection = bool(self._results) or self._clicked >= 0
-            self._refresh(run)
-            if self._clicked < 0:
-                self._set("matches", "no instance under the pointer")
-                return -1
-            count = int((instances.labels == self._clicked).sum())
-            matches = self.text_matches(self._clicked)
-            found = ", ".join(f"{text} {score:.3f}" for text, score in matches) or "no vocabulary yet: type a query"
-            self._set("matches", f"#{self._clicked} ({count} G): {found}")
-            return self._clicked
+            return self._still(lambda: self._select_along(origin, direction))
+
+    def _select_along(self, origin: Tensor, direction: Tensor) -> int:
+        run = self._run
+        assert run is not None
+        instances = run.clustering(ClusteringConfig())
+        params = run.gaussian_parameters()
+        self._clicked = instance_along_ray(run.means.cpu(), params["scales"], run.opacities.cpu(),
+                                           instances.labels, origin, direction)  # fmt: skip
+        self._show_selection = bool(self._results) or self._clicked >= 0
+        self._refresh(run)
+        if self._clicked < 0:
+            self._set("matches", "no instance under the pointer")
+            return -1
+        count = int((instances.labels == self._clicked).sum())
+        matches = self.text_matches(self._clicked)
+        found = ", ".join(f"{text} {score:.3f}" for text, score in matches) or "no vocabulary yet: type a query"
+        self._set("matches", f"#{self._clicked} ({count} G): {found}")
+        return self._clicked
 
     def vocabulary(self) -> List[str]:
         """The texts a clicked instance is matched against: the query history, then the scene's categories."""
@@ -371,10 +586,12 @@ class QueryPanel(torch.nn.Module):
     def outputs_for_camera(self, camera, rgb: Tensor) -> Dict[str, Tensor]:
         """The panel's outputs for one camera: `relevancy` and `selection` while a query or click is set,
         `instances` once clustered; {} otherwise (the RGB model's outputs stay as they are)."""
-        run, values = self._run, self._values
-        if run is None or values is None:
+        if self._run is None or self._values is None:
             return {}
-        if values.shape[0] != run.num_gaussians:  # training densified or pruned since the query
+        run = self._run
+        run.follow_gaussians()  # the viewer renders holding the train lock: the Gaussians hold still
+        values = self._values
+        if values is None or values.shape[0] != run.num_gaussians:  # replaced, not densified (a checkpoint loaded)
             self._values = None
             self._set("status", f"the Gaussians changed since the clustering of {self._clustered_at}: press "
                                 f"Cluster instances (or edit the query) to update")  # fmt: skip
@@ -429,3 +646,26 @@ class QueryPanel(torch.nn.Module):
             write_json(out / "summary.json", summary)
             self._set("exported", str(out / "summary.json"))
             return out / "summary.json"
+
+
+class _Job:
+    """An action to run where the Gaussians hold still (`QueryPanel._still`), and its outcome."""
+
+    def __init__(self, action: Callable[[], Any]) -> None:
+        self.action = action
+        self.done = threading.Event()
+        self.value: Any = None
+        self.error: Optional[BaseException] = None
+
+    def run(self) -> None:
+        try:
+            self.value = self.action()
+        except BaseException as err:  # raised again on the thread that waits for it
+            self.error = err
+        finally:
+            self.done.set()
+
+    def outcome(self) -> Any:
+        if self.error is not None:
+            raise self.error
+        return self.value
