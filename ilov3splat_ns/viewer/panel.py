@@ -252,7 +252,7 @@ class QueryPanel(torch.nn.Module):
             if not texts:
                 self._still(self._forget_query)
                 return []
-            if self._ensure_clustering() is None:
+            if not self._clustering_current() and self._ensure_clustering() is None:
                 return []
             run = self._run
             assert run is not None
@@ -283,6 +283,12 @@ class QueryPanel(torch.nn.Module):
                             f"(training goes on)...")  # fmt: skip
         job.compute()
         return self._still(lambda: self._install_clustering(run, job))
+
+    def _clustering_current(self) -> bool:
+        """Live: whether the clustering made earlier still serves (it follows densification; the answer reads it
+        where the Gaussians hold still, without a round trip of its own)."""
+        run = self._run
+        return self.live and run is not None and self._clustered_step is not None and not self._predates_semantics(run)
 
     def _predates_semantics(self, run: TrainedRun) -> bool:
         """Whether the live clustering was made before the semantic losses started, and training is past it."""
@@ -348,13 +354,15 @@ class QueryPanel(torch.nn.Module):
         answers' masks, heat maps and Gaussian lists and the per-Gaussian channels."""
         run = self._run
         assert run is not None
-        labels = run.clustering(ClusteringConfig()).labels
+        labels = None
         for result in self._results:
             mask = result.selection.mask
             result.selection.mask = mask[lineage.to(mask.device)]
             if result.relevancy is not None:
                 result.relevancy = result.relevancy[lineage.to(result.relevancy.device)]
             for instance in result.selection.instances:
+                if labels is None:  # an answer exists, so does its (already followed) clustering
+                    labels = run.clustering(ClusteringConfig()).labels
                 members = torch.nonzero(labels == instance.id).reshape(-1)
                 instance.gaussian_indices = members.to(instance.gaussian_indices.device)
         if self._values is not None:
@@ -523,7 +531,7 @@ class QueryPanel(torch.nn.Module):
         """Select the instance hit by a ray (viewer click, in the training frame) and show its best text matches
         from the query history and the scene's categories. Returns the instance id, -1 for none."""
         with self._lock:
-            if self._ensure_clustering() is None:
+            if not self._clustering_current() and self._ensure_clustering() is None:
                 return -1
             return self._still(lambda: self._select_along(origin, direction))
 
