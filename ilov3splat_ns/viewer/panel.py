@@ -113,6 +113,7 @@ class QueryPanel(torch.nn.Module):
         self._history: List[str] = []
         self._last_view: Optional[Dict] = None  # camera and selected pixels of the last frame (for the export)
         self._clustered_step: Optional[int] = None  # live: the training step the clustering was made at
+        self._answered: Optional[tuple] = None  # the settings of the answer shown (`_query_settings`)
         self._following = False  # live: the run's clusterings and the panel's values follow densification
         self._wake = threading.Condition()  # guards the worker's requests and the jobs waiting for a still model
         self._requests: Dict[str, Callable[[], Any]] = {}  # queued actions by element, oldest first
@@ -236,53 +237,74 @@ class QueryPanel(torch.nn.Module):
         current Gaussians (in the background: training goes on) and answers the query again with it. Returns the
         clustering, or None without semantic heads."""
         with self._lock:
-            instances = self._ensure_clustering(rebuild)
-            if instances is None:
-                return None
-            if rebuild and split_queries(self._get("query")):
-                self.update_query()  # the old answer's instance ids were of the old clustering
-            else:
-                self._still(self._show_clustering)
-            return instances
+            return self._with_clustering(self._after_clustering if rebuild else self._shown, rebuild)
 
     def update_query(self) -> List[QueryResult]:
         """Answer the Query box with the panel's settings (the same call as `ilov3splat-query`)."""
         with self._lock:
-            texts = split_queries(self._get("query"))
-            if not texts:
+            if not split_queries(self._get("query")):
                 self._still(self._forget_query)
                 return []
-            if not self._clustering_current() and self._ensure_clustering() is None:
-                return []
-            run = self._run
-            assert run is not None
-            run.text_encoder()  # built here, not where training waits (CLIP loads its weights once)
-            scales = None if self._get("auto_scale") else [float(self._get("scale"))]
-            selection = SelectionConfig(threshold=float(self._get("threshold")), threshold_mode="relative",
-                                        min_score=float(self._get("min_score")))  # fmt: skip
-            negatives = split_queries(self._get("negatives"))
-            return self._still(lambda: self._answer(run, texts, negatives, selection, scales))
+            if self._clustering_current() and self._query_settings() == self._answered:
+                return self._results  # answered already (e.g. the queued edit of keys typed while it was answered)
+            run = self._open_run()
+            if run is not None:
+                run.text_encoder()  # built here, not where training waits (CLIP loads its weights once)
+            return self._with_clustering(lambda _: self._answer_box()) or []
 
     # ---------------------------------------------------------------------------------------------------------
     # The clustering during training, and where the model is read
 
-    def _ensure_clustering(self, rebuild: bool = False):
-        """The clustering queries are answered with: the saved one of a checkpoint; during training the one made
-        earlier (it follows densification) unless `rebuild`, or none was made, or it was made before the semantic
-        losses started and they have since; then a new one on the current Gaussians, computed off the lock."""
+    def _with_clustering(self, action: Callable[[Any], Any], rebuild: bool = False) -> Any:
+        """`action(clustering)` where the Gaussians hold still, with the clustering queries are answered with: the
+        saved one of a checkpoint; during training the one made earlier (it follows densification) unless
+        `rebuild`, or none was made, or it was made before the semantic losses started and they have since; then
+        a new one of the current Gaussians, computed off the lock while training goes on. None without a run."""
         run = self._open_run()
         if run is None:
             self._set("status", self._run_error or "no run attached")
             return None
         if not self.live:
-            return self._still(lambda: self._cluster_checkpoint(run, rebuild))
-        if not rebuild and self._clustered_step is not None and not self._predates_semantics(run):
-            return self._still(lambda: run.clustering(ClusteringConfig()))
+            return self._still(lambda: action(self._cluster_checkpoint(run, rebuild)))
+        if not rebuild and self._clustering_current():
+            return self._still(lambda: action(run.clustering(ClusteringConfig())))
         job = self._still(lambda: self._begin_clustering(run))
         self._set("status", f"clustering {job.features.shape[0]} Gaussians of step {job.step} in the background "
                             f"(training goes on)...")  # fmt: skip
         job.compute()
-        return self._still(lambda: self._install_clustering(run, job))
+        return self._still(lambda: action(self._install_clustering(run, job)))
+
+    def _after_clustering(self, instances):
+        """After Cluster instances: the query answered again (its old instance ids were of the old clustering)."""
+        if split_queries(self._get("query")):
+            self._answer_box()
+        else:
+            self._shown(instances)
+        return instances
+
+    def _shown(self, instances):
+        self._show_clustering()
+        return instances
+
+    def _query_settings(self) -> tuple:
+        """What an answer depends on: the Query and Negatives boxes, the sliders, and the clustering."""
+        scales = None if self._get("auto_scale") else (float(self._get("scale")),)
+        return (tuple(split_queries(self._get("query"))), tuple(split_queries(self._get("negatives"))),
+                float(self._get("threshold")), float(self._get("min_score")), scales, self._clustered_at)  # fmt: skip
+
+    def _answer_box(self) -> List[QueryResult]:
+        """Answer what the boxes say now (not when the edit was queued: keys typed meanwhile count)."""
+        settings = self._query_settings()
+        texts, negatives, threshold, min_score, scales, _ = settings
+        if not texts:
+            self._forget_query()
+            return []
+        run = self._run
+        assert run is not None
+        selection = SelectionConfig(threshold=threshold, threshold_mode="relative", min_score=min_score)
+        results = self._answer(run, list(texts), list(negatives), selection, list(scales) if scales else None)
+        self._answered = settings
+        return results
 
     def _clustering_current(self) -> bool:
         """Live: whether the clustering made earlier still serves (it follows densification; the answer reads it
@@ -309,7 +331,7 @@ class QueryPanel(torch.nn.Module):
     def _install_clustering(self, run: TrainedRun, job):
         instances = run.finish_clustering(job)
         self._clustered_step, self._clustered_at = job.step, f"step {job.step}"
-        self._results, self._clicked = [], -1  # their instance ids were of the old clustering
+        self._results, self._clicked, self._answered = [], -1, None  # their ids were of the old clustering
         self._show_selection = False
         self._set("matches", "")
         self._set("status", f"{instances.num_instances} instances (clustering of {self._clustered_at}"
@@ -342,7 +364,7 @@ class QueryPanel(torch.nn.Module):
         return self._results
 
     def _forget_query(self) -> None:
-        self._results = []
+        self._results, self._answered = [], None
         self._show_selection = self._clicked >= 0
         if self._run is not None and self._values is not None:
             self._refresh(self._run)
@@ -481,6 +503,7 @@ class QueryPanel(torch.nn.Module):
         """Forget the query and the click: the viewer shows the RGB model's outputs again."""
         with self._lock:
             self._results, self._clicked, self._values, self._show_selection = [], -1, None, False
+            self._answered = None
             self._last_view = None
             self._set("query", "")  # in the viewer this queues an empty query for the worker: nothing to answer
             self._set("matches", "")
@@ -531,9 +554,8 @@ class QueryPanel(torch.nn.Module):
         """Select the instance hit by a ray (viewer click, in the training frame) and show its best text matches
         from the query history and the scene's categories. Returns the instance id, -1 for none."""
         with self._lock:
-            if not self._clustering_current() and self._ensure_clustering() is None:
-                return -1
-            return self._still(lambda: self._select_along(origin, direction))
+            picked = self._with_clustering(lambda _: self._select_along(origin, direction))
+            return -1 if picked is None else picked
 
     def _select_along(self, origin: Tensor, direction: Tensor) -> int:
         run = self._run
