@@ -111,6 +111,7 @@ def test_low_level_folders_import_no_nerfstudio_and_only_their_modules(folder: s
     assert not bad, f"{folder}/ imports outside its layer: {bad}"
 
 
+@pytest.mark.slow
 def test_importing_the_model_loads_no_viewer_and_no_query() -> None:
     # A fresh interpreter: what `import ilov3splat_ns.ilov3splat_model` itself loads of this package.
     code = ("import sys, ilov3splat_ns.ilov3splat_model\n"

@@ -47,6 +47,7 @@ def test_nothing_that_runs_code_is_allowed() -> None:
     assert not any(bad in name for name in names for bad in ("reduce", "eval", "exec", "system", "apply"))
 
 
+@pytest.mark.slow
 def test_plugin_import_is_quiet() -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONWARNINGS", "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD")}
     code = "import ilov3splat_ns.ilov3splat_config, torch.utils.cpp_extension"

@@ -80,6 +80,7 @@ def test_a_new_kind_is_one_class_and_one_entry(monkeypatch: pytest.MonkeyPatch) 
         build_text_encoder(TextEncoderSpec.make("constant", 4, "c", extra_dims=2))
 
 
+@pytest.mark.slow
 def test_reading_a_spec_imports_no_encoder_module() -> None:
     code = (
         "import sys; from ilov3splat_ns.encoders.base import TextEncoderSpec; import ilov3splat_ns.encoders.registry;"

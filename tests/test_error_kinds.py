@@ -46,6 +46,7 @@ def _run(kind: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", SCRIPT, "--kind", kind], capture_output=True, text=True)
 
 
+@pytest.mark.slow
 def test_user_error_is_one_line_and_exit_2() -> None:
     result = _run("user")
     assert result.returncode == 2
@@ -54,6 +55,7 @@ def test_user_error_is_one_line_and_exit_2() -> None:
 
 @pytest.mark.parametrize("kind,last", [("internal", "InternalError: means must be [N, 3], got (4, 2)"),
                                        ("other", "KeyError: 'missing'")])  # fmt: skip
+@pytest.mark.slow
 def test_a_bug_keeps_its_traceback_and_asks_for_a_report(kind: str, last: str) -> None:
     result = _run(kind)
     lines = result.stderr.strip().splitlines()

@@ -56,6 +56,7 @@ def local_jobs(folder: Path) -> SlurmConfig:
     return SlurmConfig(cluster="local", gpus_per_node=0, cpus_per_task=1, mem_gb=1, timeout_min=30, folder=folder)
 
 
+@pytest.mark.slow
 def test_submitit_shards_equal_one_run(base_scene, reference, tmp_path):
     from tiny_models import register
 
@@ -74,6 +75,7 @@ def test_submitit_shards_equal_one_run(base_scene, reference, tmp_path):
     assert again.models_loaded == []
 
 
+@pytest.mark.slow
 def test_failed_shard_is_named_and_the_rest_kept(base_scene, reference, tmp_path, capsys):
     from tiny_models import register
 
@@ -206,6 +208,7 @@ def test_slurm_scripts_of_an_array_and_its_dependent_job(tmp_path):
     assert "#SBATCH --partition=gpu" in script and not any("gpus" in line for line in script)  # finalize: no GPU
 
 
+@pytest.mark.slow
 def test_a_job_killed_before_its_result_is_named_by_its_state(tmp_path):
     """A job that ended without writing a result (scancel, a time limit or the OOM killer on SLURM; here a local job
     that aborts) is one line: its name, id, state and log, not a traceback."""

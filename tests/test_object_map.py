@@ -95,6 +95,7 @@ def test_map_selection_equals_select_instances_on_constant_instances(tmp_path: P
     assert checked > 20  # the cases select something
 
 
+@pytest.mark.slow
 def test_map_files_and_errors(tmp_path: Path) -> None:
     rows = np.stack([category_embedding(c, DIM) for c in CATEGORIES])
     scene = write_map(tmp_path / "map", rows)
@@ -193,6 +194,7 @@ def test_gaussians_to_world_render_the_same() -> None:
     assert abs(block[0, 0] - 1) < 1e-9 and np.abs(block[0, 1:]).max() < 1e-9  # DC untouched
 
 
+@pytest.mark.slow
 def test_map_query_imports_no_model_code(tmp_path: Path) -> None:
     write_map(tmp_path / "map", np.stack([category_embedding(c, DIM) for c in CATEGORIES]))
     script = (

@@ -204,6 +204,7 @@ def test_resume_after_interruption_is_bitwise_identical(built, scene):
     assert again.computed == {s: 0 for s in STAGES} and again.models_loaded == []
 
 
+@pytest.mark.slow
 def test_shards_in_parallel_equal_one_run(built, base_scene, tmp_path_factory):
     """--jobs 2 (two spawned --shard processes, then finalize) writes bitwise the files of one sequential run; a
     finalize before every shard is done says what is missing, and a shard alone writes no manifest."""
@@ -264,6 +265,7 @@ def test_per_view_pca_and_optional_stages(scene):
         assert abs((dino**2).sum(axis=1).mean() - 1.0) < 5e-3
 
 
+@pytest.mark.slow
 def test_real_architectures_with_random_weights(tmp_path, base_scene):
     """open_clip ViT-B-32 (pretrained=None) and timm DINOv2 ViT-S/14 shapes, on one image of an images/ folder."""
     scene = tmp_path / "one"

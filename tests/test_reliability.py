@@ -431,6 +431,7 @@ def test_preprocess_read_only_scene_before_any_model(preprocessed, monkeypatch, 
 # 5. Scene mistakes checked before nerfstudio parses
 
 
+@pytest.mark.slow
 def test_ns_train_without_transforms_json_is_one_line(tmp_path):
     scene = tmp_path / "scene"
     (scene / "images").mkdir(parents=True)

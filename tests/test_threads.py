@@ -32,6 +32,7 @@ def test_available_cores_follow_the_affinity() -> None:
     assert available_cores() == len(os.sched_getaffinity(0))
 
 
+@pytest.mark.slow
 def test_console_scripts_set_the_wait_policy_before_torch_loads() -> None:
     # A console script imports the package first; torch (and its OpenMP runtime) comes later.
     code = (
