@@ -26,6 +26,7 @@ from ilov3splat_ns.synthetic.scene import (
     SyntheticSceneConfig,
     apply_preset,
     build_layout,
+    clutter_scene,
     entrypoint,
     generate_scene,
     make_cameras,
@@ -92,6 +93,39 @@ def test_preset_fills_only_flags_left_at_the_demo_default(tmp_path: Path, capsys
     with pytest.raises(SystemExit) as info:
         entrypoint(["--output-dir", str(tmp_path / "bad"), "--clutter", "-1"])
     assert info.value.code == 2 and "--clutter: must be >= 0" in capsys.readouterr().err
+
+
+def _footprint(obj) -> tuple:
+    """(xy centre, footprint radius) as the generator places it (a box by its circumscribed circle)."""
+    prim = obj.primitive
+    centre = np.asarray(getattr(prim, "center", getattr(prim, "base_center", None))[:2])
+    radius = float(np.hypot(*prim.half_extents[:2])) if hasattr(prim, "half_extents") else float(prim.radius)
+    return centre, radius
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_clutter_preset_ten_objects_touching_and_duplicated(seed: int) -> None:
+    config = clutter_scene(seed)
+    assert apply_preset("clutter", SyntheticSceneConfig(seed=seed)) == config
+    objects = [o for o in build_layout(config) if o.instance_id > 0]
+    categories = [o.category for o in objects]
+    assert len(objects) == 10 and len(set(categories)) == 8
+    assert sorted(c for c in set(categories) if categories.count(c) == 2) == ["green box", "red ball"]
+    placed = [_footprint(o) for o in objects]
+    gaps = np.array([[np.linalg.norm(a - b) - ra - rb for b, rb in placed] for a, ra in placed])
+    np.fill_diagonal(gaps, np.inf)
+    assert (gaps > -1e-9).all()  # footprints never overlap
+    # objects 2..6 (the `touching` ones) each touch an earlier object; the others keep min_gap to all
+    for k in range(1, 1 + config.touching):
+        assert np.abs(gaps[k, :k]).min() < 1e-9
+    for k in range(1 + config.touching, 10):
+        assert gaps[k, :k].min() >= config.min_gap - 1e-9
+
+
+def test_scenes_without_touching_keep_their_layout() -> None:
+    # the open-backdrop scene of seed 0 as generated before the touching rule existed (same random draws)
+    first = build_layout(open_backdrop_scene(seed=0))[1].primitive
+    np.testing.assert_allclose(first.center, (0.1006643558824883, 0.010491350666735623, 0.114519735681608))
 
 
 # ---------------------------------------------------------------------------------------------- background

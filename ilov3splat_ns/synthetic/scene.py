@@ -94,6 +94,8 @@ CATALOG: Dict[str, CategorySpec] = {
     "yellow cone": CategorySpec("cone", (0.95, 0.80, 0.10), (0.09, 0.22)),
     "purple box": CategorySpec("box", (0.55, 0.20, 0.70), (0.12, 0.06, 0.05)),
     "white ball": CategorySpec("sphere", (0.92, 0.92, 0.90), (0.08,)),
+    "green box": CategorySpec("box", (0.20, 0.62, 0.28), (0.08, 0.08, 0.08)),
+    "orange brick": CategorySpec("box", (0.95, 0.45, 0.08), (0.11, 0.05, 0.045)),
 }
 """Known categories. Names are plain noun phrases so that text queries can name them."""
 
@@ -118,11 +120,14 @@ class SyntheticSceneConfig:
     """Range of camera elevations above the table plane, degrees."""
     categories: Tuple[str, ...] = ("red ball", "blue box", "green cylinder", "red ball", "yellow cone")
     """Category of each instance, in instance-id order (ids 1..K): red ball, blue box, green cylinder, yellow cone,
-    purple box, white ball."""
+    purple box, white ball, green box, orange brick."""
     placement_radius: float = 0.45
     """Object centres are placed within this distance of the table centre."""
     min_gap: float = 0.05
     """Minimum gap between the footprints of two objects."""
+    touching: int = 0
+    """Objects (from the second on, in instance-id order) placed in contact with an earlier object of another
+    category: footprint circles touching (gap 0), so they touch or nearly and occlude each other in many views."""
     same_category_min_distance: float = 0.35
     """Minimum distance between the centres of two instances of the same category."""
     size_jitter: float = 0.15
@@ -178,6 +183,23 @@ def open_backdrop_scene(seed: int = 0, **overrides) -> SyntheticSceneConfig:
     )  # fmt: skip
     fields_.update(overrides)
     return SyntheticSceneConfig(**fields_)
+
+
+def clutter_scene(seed: int = 0, **overrides) -> SyntheticSceneConfig:
+    """The cluttered held-out variant (issue 28): open_backdrop_scene's backdrop, cameras and size with ten objects
+    of eight categories ("red ball" and "green box" twice), five of them placed touching an earlier object, on a
+    tighter table area, plus three uncategorised clutter objects. Keyword arguments override fields."""
+    fields_ = dict(
+        categories=("red ball", "blue box", "green cylinder", "yellow cone", "green box", "purple box",
+                    "white ball", "orange brick", "red ball", "green box"),
+        placement_radius=0.5, min_gap=0.02, same_category_min_distance=0.3, touching=5,
+    )  # fmt: skip
+    fields_.update(overrides)
+    return open_backdrop_scene(seed, **fields_)
+
+
+PRESETS = {"open-backdrop": open_backdrop_scene, "clutter": clutter_scene}
+"""The generator's presets other than the demo (`--preset`)."""
 
 
 @dataclass(frozen=True)
@@ -256,6 +278,8 @@ def validate_config(config: SyntheticSceneConfig) -> None:
         fail("table_point_fraction", f"must lie in [0, 1), got {config.table_point_fraction}")
     if config.clutter < 0:
         fail("clutter", f"must be >= 0, got {config.clutter}")
+    if not 0 <= config.touching < len(config.categories):
+        fail("touching", f"must lie in [0, {len(config.categories) - 1}], got {config.touching}")
     c_lo, c_hi = config.clutter_size
     if not 0.0 < c_lo <= c_hi:
         fail("clutter_size", f"need 0 < min <= max, got {config.clutter_size}")
@@ -274,16 +298,27 @@ def build_layout(config: SyntheticSceneConfig) -> List[SceneObject]:
     objects = [SceneObject(0, "table", TableTop(0.0, config.table_half_size), tuple(config.table_color))]
     placed: List[Tuple[np.ndarray, float, str]] = []  # (xy centre, footprint radius, category)
 
-    def place(footprint: float, category: str, radius: float) -> Tuple[float, float]:
+    def place(footprint: float, category: str, radius: float, touch: bool = False) -> Tuple[float, float]:
+        partners = [p for p in placed if p[2] != category]
         for _ in range(2000):
-            rho = radius * math.sqrt(rng.random())
-            phi = 2.0 * math.pi * rng.random()
-            xy = np.array([rho * math.cos(phi), rho * math.sin(phi)])
+            if touch and partners:
+                # In contact with a random earlier object: footprint circles touching, the gap rule waived for it.
+                partner_xy, partner_fp, _ = partners[int(rng.integers(len(partners)))]
+                phi = 2.0 * math.pi * rng.random()
+                xy = partner_xy + (footprint + partner_fp) * np.array([math.cos(phi), math.sin(phi)])
+                if np.linalg.norm(xy) > radius:
+                    continue
+            else:
+                partner_xy = None
+                rho = radius * math.sqrt(rng.random())
+                phi = 2.0 * math.pi * rng.random()
+                xy = np.array([rho * math.cos(phi), rho * math.sin(phi)])
             clear = all(
-                np.linalg.norm(xy - other_xy) >= footprint + other_fp + config.min_gap
+                np.linalg.norm(xy - other_xy) >= footprint + other_fp + (
+                    -1e-9 if other_xy is partner_xy else config.min_gap)
                 and (other_cat != category or np.linalg.norm(xy - other_xy) >= config.same_category_min_distance)
                 for other_xy, other_fp, other_cat in placed
-            )
+            )  # fmt: skip
             if clear:
                 break
         else:
@@ -295,13 +330,14 @@ def build_layout(config: SyntheticSceneConfig) -> List[SceneObject]:
         placed.append((xy, footprint, category))
         return float(xy[0]), float(xy[1])
 
+    touching = set(range(2, 2 + config.touching))  # instance ids placed in contact with an earlier object
     for instance_id, category in enumerate(config.categories, start=1):
         spec = CATALOG[category]
         scale = 1.0 + config.size_jitter * rng.uniform(-1.0, 1.0)
         size = tuple(s * scale for s in spec.size)
         yaw = float(rng.uniform(0.0, 0.5 * math.pi))
         footprint = math.hypot(size[0], size[1]) if spec.shape == "box" else size[0]
-        x, y = place(footprint, category, config.placement_radius)
+        x, y = place(footprint, category, config.placement_radius, touch=instance_id in touching)
         if spec.shape == "sphere":
             prim: Primitive = Sphere((x, y, size[0]), size[0])
         elif spec.shape == "box":
@@ -701,9 +737,10 @@ class SyntheticSceneCLI:
     """Folder to write the scene to (must not exist or be empty)."""
     overwrite: bool = False
     """Replace an existing scene written by this generator."""
-    preset: Literal["demo", "open-backdrop"] = "demo"
-    """Starting point: the demo's scene, or the held-out open-backdrop variant (open_backdrop_scene); flags you pass with a
-    value other than the demo default override it."""
+    preset: Literal["demo", "open-backdrop", "clutter"] = "demo"
+    """Starting point: the demo's scene, the held-out open-backdrop variant (open_backdrop_scene) or its cluttered
+    variant (clutter_scene: ten objects, touching); flags you pass with a value other than the demo default override
+    it."""
     scene: SyntheticSceneConfig = field(default_factory=SyntheticSceneConfig)
     """Scene parameters."""
 
@@ -712,7 +749,7 @@ def apply_preset(preset: str, scene: SyntheticSceneConfig) -> SyntheticSceneConf
     """`scene` with the preset's values wherever it still has the demo default."""
     if preset == "demo":
         return scene
-    base, defaults = open_backdrop_scene(scene.seed), SyntheticSceneConfig()
+    base, defaults = PRESETS[preset](scene.seed), SyntheticSceneConfig()
     changed = {
         f.name: getattr(scene, f.name) for f in fields(scene) if getattr(scene, f.name) != getattr(defaults, f.name)
     }
