@@ -10,7 +10,13 @@ import pytest
 from PIL import Image
 
 from ilov3splat_ns.evaluation.scenes import REPO_CONFIGS_DIR, SceneConfigError, load_scene_config, load_suite
-from ilov3splat_ns.evaluation.tables import LERF_SCENES, PAPER_TABLE1, SCANNET_SCENES, selection_table
+from ilov3splat_ns.evaluation.tables import (
+    LERF_SCENES,
+    PAPER_TABLE1,
+    SCANNET_SCENES,
+    selection_table,
+    suite_tables,
+)
 
 
 def test_every_config_loads() -> None:
@@ -59,6 +65,19 @@ def test_table_format_and_partial_mean() -> None:
         == "| Ilov3Splat (ours, this run) (2/4 scenes) | 50.00 | – | 25.00 | – | 37.50 | 75.00 | – | 50.00 | – | 62.50 |"
     )
     assert table["ours"]["miou"] == [50.0, None, 25.0, None, 37.5] and table["paper"] == PAPER_TABLE1
+
+
+def test_fragment_table_in_the_synthetic_tables() -> None:
+    results = {"a": {"status": "done", "instance_count": 10, "instance_predicted": 16, "instance_precision_25": 0.625,
+                     "instance_precision_50": 0.5625, "instance_min_iou": 0.74, "selection_count_right": 0.75},
+               "b": {"status": "done", "instance_count": 6, "instance_miou": 0.9, "instance_macc": 1.0}}  # fmt: skip
+    markdown, _ = suite_tables("synthetic", results, ["a", "b"])
+    section = markdown.split("## Fragments and counts (x 100)")[1].split("## Scenes")[0].strip().splitlines()
+    assert section[0] == ("| scene | GT instances | predicted | precision@0.25 | precision@0.5 | worst instance IoU | "
+                          "queries counted right |")  # fmt: skip
+    assert section[2] == "| a | 10 | 16 | 62.50 | 56.25 | 74.00 | 75.00 |"
+    assert section[3] == "| b | 6 | – | – | – | – | – |"  # a result from before these metrics
+    assert "Fragments" not in suite_tables("synthetic", {"b": results["b"]}, ["b"])[0]
 
 
 @pytest.mark.slow

@@ -9,6 +9,9 @@ import torch
 from ilov3splat_ns.evaluation.metrics import (
     MetricsInputError,
     SelectionScores,
+    count_scores,
+    count_table,
+    instance_precision,
     instance_segmentation_scores,
     labels_at_points,
     map_gt_points_to_gaussians,
@@ -42,6 +45,7 @@ def test_instance_scores_hand_computed():
     np.testing.assert_array_equal(scores.matched_pred, [5, 7, -1])
     assert scores.miou == pytest.approx((0.6 + 10 / 15) / 3)
     assert scores.macc == pytest.approx(2 / 3)
+    assert scores.min_iou == 0.0  # instance 3 is missing: the worst instance says so, the mean hides it
     # Threshold is strict (IoU > t) and configurable.
     assert instance_segmentation_scores(pred, gt, iou_threshold=0.6).macc == pytest.approx(1 / 3)
     # Same numbers from tensors.
@@ -116,3 +120,87 @@ def test_mask_iou_and_selection_scores():
     assert mask_iou(np.zeros((4, 4), bool), np.zeros((4, 4), bool)) == 1.0
     scene = selection_scores([0.1, 0.3, 0.5, 0.25])
     assert scene == SelectionScores(pytest.approx(0.2875), pytest.approx(0.5), 4)
+
+
+def fragment_case():
+    """GT: instance 1 = points 0-19, 2 = 20-29, background 30-49.
+
+    Predictions: pred 0 = points 0-13 (instance 1 without its fragment, IoU 14/20), pred 1 = points 14-19 (the
+    fragment, IoU 6/20 with instance 1), pred 2 = instance 2 exactly, pred 3 = the background points (the table),
+    pred 4 = a floater on no GT point.
+    """
+    gt = np.array([1] * 20 + [2] * 10 + [0] * 20)
+    pred = np.full(50, -1)
+    pred[0:14] = 0
+    pred[14:20] = 1
+    pred[20:30] = 2
+    pred[30:50] = 3
+    return pred, gt, np.array([0, 1, 2, 3, 4])
+
+
+def test_instance_precision_counts_fragments_and_floaters():
+    pred, gt, ids = fragment_case()
+    result = instance_precision(pred, gt, ids, iou_thresholds=(0.25, 0.5))
+    # pred 3 lies on background only: not scored. Scored: 0, 1, 2, 4. Matched at both thresholds: 0 (14/20 > 0.5)
+    # and 2 (1.0); the fragment 1 (6/20 = 0.3 > 0.25) loses instance 1 to pred 0 (greedy by IoU), the floater 4
+    # matches nothing.
+    assert result.background == (3,)
+    assert result.num_scored == 4
+    assert result.precision == (pytest.approx(2 / 4), pytest.approx(2 / 4))
+    assert result.unmatched == ((1, 4), (1, 4))
+    # Without pred 0 the fragment is instance 1's best match at 0.25 (0.3 > 0.25) but not at 0.5.
+    pred_no_parent = np.where(pred == 0, -1, pred)
+    result = instance_precision(pred_no_parent, gt, [1, 2, 3], iou_thresholds=(0.25, 0.5))
+    assert result.precision == (1.0, pytest.approx(1 / 2))
+    assert result.unmatched == ((), (1,))
+    # Thresholds are strict: a 0.3 IoU does not pass 0.3.
+    assert instance_precision(pred_no_parent, gt, [1, 2, 3], iou_thresholds=(0.3,)).precision == (pytest.approx(0.5),)
+
+
+def test_instance_precision_background_share_and_bad_ids():
+    pred, gt, ids = fragment_case()
+    # Pred 2 grows onto 12 background points: 10 of its points are GT 2, 12 background (share 12/22).
+    pred = pred.copy()
+    pred[30:42] = 2
+    result = instance_precision(pred, gt, ids)
+    assert 2 in result.background
+    assert 2 not in instance_precision(pred, gt, ids, background_share=0.6).background
+    with pytest.raises(MetricsInputError, match="predicted_ids"):
+        instance_precision(pred, gt, [0, 1])
+
+
+def test_instance_precision_against_a_loop_on_random_labels():
+    rng = np.random.default_rng(3)
+    gt = rng.integers(-1, 6, size=3000)
+    pred = np.where(rng.random(3000) < 0.6, gt * 2 + rng.integers(0, 2, size=3000), rng.integers(-1, 14, size=3000))
+    ids = np.arange(16)
+    for t in (0.1, 0.25, 0.5):
+        result = instance_precision(pred, gt, ids, iou_thresholds=(t,))
+        keep = gt >= 0
+        ious = {}
+        for p in np.unique(pred[keep & (pred >= 0)]):
+            for g in np.unique(gt[gt > 0]):
+                inter = ((pred == p) & (gt == g)).sum()
+                if inter:
+                    ious[(g, p)] = inter / (((pred == p) & keep) | (gt == g)).sum()
+        background = [p for p in ids if ((pred == p) & keep).sum() and ((pred == p) & (gt == 0)).sum()
+                      > 0.5 * ((pred == p) & keep).sum()]  # fmt: skip
+        taken_g, taken_p = set(), set()
+        for (g, p), iou in sorted(ious.items(), key=lambda kv: -kv[1]):
+            if iou > t and g not in taken_g and p not in taken_p and p not in background:
+                taken_g.add(g)
+                taken_p.add(p)
+        assert result.background == tuple(background)
+        assert result.precision[0] == pytest.approx(len(taken_p) / (len(ids) - len(background)))
+
+
+def test_count_scores():
+    scores = count_scores({"green box": 3, "red ball": 2, "table": 1, "banana": 0},
+                          {"green box": 2, "red ball": 2, "banana": 0, "cup": 1})  # fmt: skip
+    assert scores.categories == ("green box", "red ball", "banana")  # "cup" was not queried, "table" has no truth
+    assert scores.error == (1, 0, 0)
+    assert scores.right == pytest.approx(2 / 3)
+    assert scores.mean_abs_error == pytest.approx(1 / 3)
+    assert count_table(scores)["green box"] == {"predicted": 3, "gt": 2, "error": 1}
+    with pytest.raises(MetricsInputError, match="no category"):
+        count_scores({"a": 1}, {"b": 1})

@@ -185,7 +185,9 @@ def run_scene_stage(
     metrics = json.loads(eval_json.read_text(encoding="utf8"))["results"]
     keys = ("psnr", "ssim", "psnr_min", "psnr_min_view", "per_view", "selection_miou", "selection_macc",
             "selection_pairs", "selection_per_view", "selection_worst_view", "selection_worst_view_miou",
-            "selection_min_iou", "instance_miou", "instance_macc", "instance_count", "instance_min_iou")  # fmt: skip
+            "selection_min_iou", "selection_count_right", "selection_counts", "instance_miou", "instance_macc",
+            "instance_count", "instance_min_iou", "instance_predicted", "instance_precision_25",
+            "instance_precision_50")  # fmt: skip
     result = {"scene": scene.scene, "suite": scene.suite, "status": "done", "config": str(run_dir / "config.yml"),
               "fingerprint": scene_fingerprint(scene, iterations), "iterations": iterations,
               **{k: metrics[k] for k in keys if k in metrics}, "eval_json": str(eval_json),

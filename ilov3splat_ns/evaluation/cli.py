@@ -94,7 +94,9 @@ def eval_instances(config: EvalInstancesConfig) -> Dict:
     print(f"instance segmentation: mIoU {format_score(results['miou'], 4)}, mAcc@{config.iou_threshold} "
           f"{format_score(results['macc'], 4)} over {results['num_gt']} GT instances ({results['num_predicted']} "
           f"predicted)" + (f"; worst GT instance {results['worst_instance']['instance']} (IoU "
-                           f"{format_score(results['worst_instance']['iou'])})" if results["worst_instance"] else ""))  # fmt: skip
+                           f"{format_score(results['worst_instance']['iou'])})" if results["worst_instance"] else "")
+          + "; predicted-instance precision " + ", ".join(f"@{t} {format_score(v)}" for t, v in
+                                                          results["precision"].items()))  # fmt: skip
     return results
 
 
@@ -143,6 +145,9 @@ def eval_selection(config: EvalSelectionConfig) -> Dict:
     print(f"text selection: mIoU {format_score(result['miou'], 4)}, mAcc@{config.iou_threshold} "
           f"{format_score(result['macc'], 4)} over {result['count']} (view, category) pairs; "
           + ", ".join(f"{c} {format_score(v)}" for c, v in result["per_category"].items()))  # fmt: skip
+    if result["counts"] is not None:
+        print(f"instance counts: right for {format_score(result['count_right'])} of the categories; "
+              + ", ".join(f"{c} {v['predicted']} (GT {v['gt']})" for c, v in result["counts"].items()))  # fmt: skip
     if result["worst_view"] is not None:
         worst = result["worst_pair"]
         print("per view: " + ", ".join(f"{v} {format_score(m)}" for v, m in result["per_view"].items())

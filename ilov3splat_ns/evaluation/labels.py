@@ -55,6 +55,8 @@ class SelectionLabels:
     """The labelled frames."""
     split: Literal["all", "eval"]
     """Which of the run's views they label: LERF-OVS frames may be in any split, instance maps label eval views."""
+    instance_counts: Optional[Dict[str, int]] = None
+    """GT instances per category, where the labels know them (instance maps; LERF-OVS masks do not)."""
 
 
 @dataclass
@@ -101,7 +103,8 @@ def instance_map_selection_labels(scene_dir: Path, eval_stems: Sequence[str]) ->
     for stem in eval_stems:
         height, width = gt.instance_map(stem).shape
         frames.append(LabelledFrame(stem, height, width, reader(stem)))
-    return SelectionLabels("instance-maps", Path(scene_dir), categories, frames, "eval")
+    counts = {category: len(ids[category]) for category in categories}
+    return SelectionLabels("instance-maps", Path(scene_dir), categories, frames, "eval", counts)
 
 
 def find_selection_labels(

@@ -6,6 +6,10 @@ labels (`evaluation.labels`), adds next to them
     selection_miou, selection_macc, selection_pairs     3D object selection (LERF-OVS labels or instance maps)
     selection_ious {frame: {category: IoU}}, selection_per_category {category: mean IoU}
     instance_miou, instance_macc, instance_count        class-agnostic instances (ScanNet or gt_points.npz)
+    instance_predicted, instance_precision_25, instance_precision_50, instance_unmatched {threshold: ids}
+                                                        predictions matching no GT instance (fragments, floaters)
+    selection_count_right, selection_counts {category: {predicted, gt, error}}
+                                                        instances each query answers vs the truth (instance maps)
 
 and per view, not only means (the worst view is what an open backdrop or floaters ruin):
 
@@ -80,16 +84,26 @@ def semantic_metrics(pipeline, config: SemanticEvalConfig, output_path: Optional
             metrics.update(selection_worst_view=result["worst_view"]["view"],
                            selection_worst_view_miou=result["worst_view"]["miou"],
                            selection_min_iou=result["worst_pair"]["iou"])  # fmt: skip
+        counted = ""
+        if result["counts"] is not None:
+            metrics.update(selection_count_right=result["count_right"], selection_counts=result["counts"])
+            wrong = [f"{c} {v['predicted']} for {v['gt']}" for c, v in result["counts"].items() if v["error"]]
+            counted = f"; instance count right for {result['count_right']:.0%} of the queries" + (
+                f" ({', '.join(wrong)})" if wrong else "")  # fmt: skip
         CONSOLE.print(f"3D object selection ({result['source']}, {result['count']} (frame, category) pairs): "
-                      f"mIoU {result['miou']:.4f}, mAcc@{config.iou_threshold} {result['macc']:.4f}")  # fmt: skip
+                      f"mIoU {result['miou']:.4f}, mAcc@{config.iou_threshold} {result['macc']:.4f}{counted}")  # fmt: skip
     if points is not None:
         result = evaluate_instances(run, points, config)
-        metrics.update(instance_miou=result["miou"], instance_macc=result["macc"], instance_count=result["count"])
+        metrics.update(instance_miou=result["miou"], instance_macc=result["macc"], instance_count=result["count"],
+                       instance_predicted=result["num_predicted"], instance_unmatched=result["unmatched"])  # fmt: skip
+        metrics.update({f"instance_precision_{round(100 * float(t))}": v for t, v in result["precision"].items()})
         if result["worst_instance"] is not None:
             metrics.update(instance_min_iou=result["worst_instance"]["iou"], instance_worst=result["worst_instance"])
+        precision = ", ".join(f"@{t} {v:.3f}" for t, v in result["precision"].items())
         CONSOLE.print(f"class-agnostic instances ({result['source']}, {result['count']} GT instances, "
                       f"{result['num_predicted']} predicted): mIoU {result['miou']:.4f}, "
-                      f"mAcc@{config.iou_threshold} {result['macc']:.4f}")  # fmt: skip
+                      f"mAcc@{config.iou_threshold} {result['macc']:.4f}, worst instance "
+                      f"{result['worst_instance']['iou']:.3f}, precision {precision}")  # fmt: skip
     return metrics
 
 

@@ -6,9 +6,14 @@ the accumulated opacity >= 0.5) in each labelled view, rendered at the label's r
 mask; IoU per (frame, category) pair of the categories the frame shows; mIoU = mean over the pairs, mAcc@0.25 =
 fraction of pairs with IoU > 0.25 (OpenGaussian's LERF-OVS protocol).
 
+Where the labels know how many instances each category has (instance maps), the count of instances each query
+selected is scored against it (`evaluation.metrics.count_scores`).
+
 Class-agnostic instance segmentation: every labelled point takes the instance of its nearest Gaussian (GT ->
 Gaussians, in the scene's frame); each GT instance is matched to the prediction of best IoU; mIoU and mAcc@0.25
-over GT instances (`evaluation.metrics.instance_segmentation_scores`; background evaluated, not scored).
+over GT instances (`evaluation.metrics.instance_segmentation_scores`; background evaluated, not scored), the worst
+GT instance, and the predicted-instance precision at IoU 0.25 / 0.5 (`evaluation.metrics.instance_precision`:
+fragments and floaters are predictions that match no GT instance).
 
 Both read the model only through `TrainedRun`.
 """
@@ -27,6 +32,9 @@ from ilov3splat_ns.clustering.two_stage import ClusteringConfig
 from ilov3splat_ns.encoders.base import TextEncoder
 from ilov3splat_ns.evaluation.labels import LabelsError, PointLabels, SelectionLabels
 from ilov3splat_ns.evaluation.metrics import (
+    count_scores,
+    count_table,
+    instance_precision,
     instance_segmentation_scores,
     labels_at_points,
     map_gt_points_to_gaussians,
@@ -68,6 +76,8 @@ class SemanticEvalConfig:
     """How the text queries select (see ilov3splat-query)."""
     iou_threshold: float = 0.25
     """mAcc counts pairs / GT instances with IoU above this."""
+    precision_thresholds: Tuple[float, ...] = (0.25, 0.5)
+    """Predicted-instance precision: a prediction matches a GT instance one-to-one with IoU above each of these."""
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     """Two-stage clustering settings (per-scene min cluster size: configs/)."""
 
@@ -121,7 +131,9 @@ def evaluate_selection(
     mask_dir: Optional[Path] = None,
 ) -> Dict:
     """The 3D object selection protocol; returns {"miou", "macc", "count", "pairs", "per_category", "per_view",
-    "worst_view", "worst_pair", ...} (`per_view_selection`).
+    "worst_view", "worst_pair", "counts", "count_right", ...} (`per_view_selection`; the counts, {category:
+    {"predicted", "gt", "error"}} and the share of categories counted right, where the labels know the GT counts,
+    else None).
 
     Args:
         mask_dir: when given, one PNG per (frame, category) pair, `<frame>/<category>.png`: GT | selection | overlap.
@@ -147,9 +159,14 @@ def evaluate_selection(
                 )
     scores = selection_scores([p["iou"] for p in pairs], config.iou_threshold)
     per_category = {c: float(np.mean([p["iou"] for p in pairs if p["category"] == c] or [0.0])) for c in categories}
+    counts = None
+    if labels.instance_counts:
+        counts = count_scores({r.text: len(r.selection.instances) for r in results}, labels.instance_counts)
     return {"source": labels.source, "labels": str(labels.location), "miou": scores.miou, "macc": scores.macc,
             "count": scores.count, "iou_threshold": config.iou_threshold, "pairs": pairs,
             "per_category": per_category, **per_view_selection(pairs),
+            "counts": None if counts is None else count_table(counts),
+            "count_right": None if counts is None else counts.right,
             "queries": {r.text: {"scale": round(r.scale, 4), "instances": len(r.selection.instances)}
                         for r in results}}  # fmt: skip
 
@@ -169,15 +186,22 @@ def per_view_selection(pairs: List[Dict]) -> Dict:
 
 
 def evaluate_instances(run: TrainedRun, points: PointLabels, config: SemanticEvalConfig) -> Dict:
-    """The class-agnostic instance protocol; returns {"miou", "macc", "count", "per_instance", "worst_instance", ...}."""
+    """The class-agnostic instance protocol; returns {"miou", "macc", "count", "per_instance", "worst_instance",
+    "precision", "unmatched", "background_predicted", ...} (precision and unmatched ids keyed by threshold)."""
     labels = run.clustering(config.clustering).labels.numpy()
     nearest = map_gt_points_to_gaussians(points.points, run.gaussians_in_scene_frame())
-    scores = instance_segmentation_scores(labels_at_points(labels, nearest), points.instance, config.iou_threshold)
+    at_points = labels_at_points(labels, nearest)
+    scores = instance_segmentation_scores(at_points, points.instance, config.iou_threshold)
+    precision = instance_precision(at_points, points.instance, np.unique(labels[labels >= 0]),
+                                   config.precision_thresholds)  # fmt: skip
     worst = int(np.argmin(scores.best_iou)) if len(scores.gt_ids) else None
     return {"source": points.source, "gt": str(points.location), "miou": scores.miou, "macc": scores.macc,
             "worst_instance": None if worst is None else {"instance": int(scores.gt_ids[worst]),
                                                           "iou": float(scores.best_iou[worst])},
             "count": int(len(scores.gt_ids)), "iou_threshold": config.iou_threshold,
+            "precision": {f"{t:g}": v for t, v in zip(precision.iou_thresholds, precision.precision)},
+            "unmatched": {f"{t:g}": list(u) for t, u in zip(precision.iou_thresholds, precision.unmatched)},
+            "background_predicted": list(precision.background),
             "num_gt": int(len(scores.gt_ids)), "num_predicted": int(labels.max() + 1), "excluded_classes": list(points.excluded_classes),
             "per_instance": {int(g): {"iou": float(i), "matched": int(m)}
                              for g, i, m in zip(scores.gt_ids, scores.best_iou, scores.matched_pred)}}  # fmt: skip

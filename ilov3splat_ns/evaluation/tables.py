@@ -115,6 +115,20 @@ def timing_table(results: Mapping[str, Mapping], scenes: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def fragment_table(results: Mapping[str, Mapping], scenes: Sequence[str]) -> str:
+    """Per scene, what the best-match mIoU hides (x 100): GT vs predicted instances, predicted-instance precision at
+    IoU 0.25 / 0.5, the worst GT instance's IoU, and the share of text queries answering the right instance count."""
+    lines = [_row("scene", ["GT instances", "predicted", "precision@0.25", "precision@0.5", "worst instance IoU",
+                            "queries counted right"]), "|" + " --- |" * 7]  # fmt: skip
+    for scene in scenes:
+        r = results.get(scene, {})
+        cells = [str(r.get("instance_count", "–")), str(r.get("instance_predicted", "–"))]
+        for key in ("instance_precision_25", "instance_precision_50", "instance_min_iou", "selection_count_right"):
+            cells.append(_fmt(100 * r[key]) if r.get(key) is not None else "–")
+        lines.append(_row(scene, cells))
+    return "\n".join(lines)
+
+
 def suite_tables(suite: str, results: Mapping[str, Mapping], scenes: Sequence[str]) -> Tuple[str, Dict]:
     """The Markdown document and JSON of one suite's tables."""
     parts: List[str] = [f"# Ilov3Splat benchmark: {suite}", ""]
@@ -134,6 +148,8 @@ def suite_tables(suite: str, results: Mapping[str, Mapping], scenes: Sequence[st
                   "## 3D object selection (Table 1 format; x 100)", "", md1, "",
                   "## Class-agnostic 3D instance segmentation (Table 2 format; x 100)", "", md2]  # fmt: skip
     missing = [s for s in scenes if results.get(s, {}).get("status") in (None, "missing")]
+    if any(results.get(s, {}).get("instance_predicted") is not None for s in scenes):
+        parts += ["", "## Fragments and counts (x 100)", "", fragment_table(results, scenes)]
     parts += ["", "## Scenes", "", timing_table(results, scenes)]
     if missing:
         parts += ["", "Missing (not under --data-root): " + ", ".join(missing)]
