@@ -11,6 +11,7 @@ from ilov3splat_ns.clustering.two_stage import (
     ClusteringConfig,
     ClusteringInputError,
     cluster_instances,
+    fragment_parents,
     nearest_neighbors,
     relabel_by_first_index,
 )
@@ -259,7 +260,8 @@ def test_small_spatial_pieces_become_noise(blobs):
     sliver_feats = feats[gt == 0][:15] + 0.01 * rng.normal(size=(15, 8))
     sliver_pos = np.array([30.0, 30.0, 30.0]) + 0.1 * rng.normal(size=(15, 3))
     feats2, pos2 = np.concatenate([feats, sliver_feats]), np.concatenate([pos, sliver_pos])
-    kept = cluster_instances(feats2, pos2, config=ClusteringConfig(min_instance_size=0)).labels.numpy()
+    kept = cluster_instances(feats2, pos2, config=ClusteringConfig(min_instance_size=0, min_instance_fraction=0.0))
+    kept = kept.labels.numpy()
     dropped = cluster_instances(feats2, pos2, config=ClusteringConfig(min_instance_size=25)).labels.numpy()
     sliver = slice(len(feats), None)
     assert len(set(kept[sliver]) - {-1}) == 1 and set(kept[sliver]).isdisjoint(set(kept[: len(feats)]))
@@ -295,3 +297,84 @@ def test_stage1_sample_prefers_opaque_gaussians():
     assert picked.shape == (2000,) and np.all(np.diff(picked) > 0)
     # P(transparent) per draw is 0.02 / (0.02 + 0.98) while both halves last: about 2 % of the sample
     assert (picked < 10000).mean() < 0.05
+
+
+def _ball(rng, centre, radius: float, count: int) -> np.ndarray:
+    """[count, 3] uniform in a ball."""
+    direction = rng.normal(size=(count, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    return np.asarray(centre, dtype=np.float64) + radius * direction * rng.random((count, 1)) ** (1 / 3)
+
+
+def fragment_scene(seed: int = 0):
+    """features [N, 8], positions [N, 3], part [N] of five parts (feature blob, centre, radius, Gaussians):
+
+    0 an object (blob 0, r 1 at the origin, 800); 1 a fragment of it: its features, a 40-Gaussian piece whose gap
+    to the object (~0.4) exceeds the DBSCAN radius (~0.3), so stage 2 makes it an instance of its own; 2 a genuine
+    small object touching 0 (120 Gaussians, its own features); 3 an object (blob 2, 800) and 4 a like one beside it
+    (same features, same size, the same ~0.4 gap).
+    """
+    rng = np.random.default_rng(seed)
+    blobs = rng.normal(scale=3.0, size=(3, 8))
+    parts = [(0, (0, 0, 0), 1.0, 800), (0, (1.7, 0, 0), 0.35, 40), (1, (-1.45, 0, 0), 0.45, 120),
+             (2, (0, 6, 0), 1.0, 800), (2, (2.45, 6, 0), 1.0, 800)]  # fmt: skip
+    feats = [blobs[f] + 0.1 * rng.normal(size=(n, 8)) for f, _, _, n in parts]
+    pos = [_ball(rng, c, r, n) for _, c, r, n in parts]
+    part = np.concatenate([np.full(n, k) for k, (_, _, _, n) in enumerate(parts)])
+    return np.concatenate(feats), np.concatenate(pos), part
+
+
+def test_a_fragment_merges_into_its_object_and_a_small_object_stays():
+    feats, pos, part = fragment_scene()
+    before = cluster_instances(feats, pos, config=ClusteringConfig(merge_fragments=False, min_instance_fraction=0.0))
+    after = cluster_instances(feats, pos, config=ClusteringConfig())
+    b, a = before.labels.numpy(), after.labels.numpy()
+    # Before: five instances, one per part (the fragment is an instance: "how many?" would count it).
+    assert before.num_instances == 5
+    assert all(len(set(b[part == k])) == 1 for k in range(5)) and len({b[part == k][0] for k in range(5)}) == 5
+    # After: the fragment is part of its object; the small touching object (other features) and the like object
+    # beside the other one (same features but as heavy) stay instances of their own.
+    assert after.num_instances == 4
+    assert set(a[part == 1]) == set(a[part == 0]) and len(set(a[part == 0])) == 1
+    assert len({a[part == k][0] for k in (0, 2, 3, 4)}) == 4 and (a >= 0).all()
+    assert after.counts.numpy()[a[0]] == 840 and "fragments" in after.timings
+
+
+def test_fragment_rules_one_at_a_time():
+    feats, pos, part = fragment_scene()
+    labels = part.copy()
+    mass = np.bincount(labels).astype(np.float64)
+    reach = np.full(5, 0.3)
+    config = ClusteringConfig()
+    np.testing.assert_array_equal(fragment_parents(feats, pos, labels, mass, reach, config), [0, 0, 2, 3, 4])
+    # 3D: out of reach (fragment_reach x radius below the ~0.4 gap) nothing merges.
+    np.testing.assert_array_equal(fragment_parents(feats, pos, labels, mass, np.full(5, 0.1), config), np.arange(5))
+    # Features: the fragment with the small object's features does not merge into the object it touches.
+    moved = feats.copy()
+    moved[part == 1] = feats[part == 2][:40]
+    np.testing.assert_array_equal(fragment_parents(moved, pos, labels, mass, reach, config), np.arange(5))
+    # Mass: a fragment as heavy as half its object is not a fragment.
+    heavy = mass.copy()
+    heavy[1] = 400.0
+    np.testing.assert_array_equal(fragment_parents(feats, pos, labels, heavy, reach, config), np.arange(5))
+    # Chains end in the heaviest instance: 1 -> 2 -> 0 when 2 has 0's features and touches it.
+    chain_feats, chain_pos = feats.copy(), pos.copy()
+    chain_feats[part == 2] = feats[part == 0][:120]
+    chain_pos[part == 1] += np.array([-3.15, 0.0, 0.0])  # moved into the small object, far from 0
+    np.testing.assert_array_equal(fragment_parents(chain_feats, chain_pos, labels, mass, reach, config),
+                                  [0, 0, 0, 3, 4])  # fmt: skip
+
+
+def test_instances_below_a_share_of_the_median_become_noise():
+    feats, pos, part = fragment_scene()
+    far = pos.copy()
+    far[part == 1] += np.array([0.0, 0.0, 20.0])  # the fragment far from everything: nothing to merge into
+    config = ClusteringConfig(min_instance_fraction=0.06)  # 40 < 0.06 x 800 (the median), 120 is not
+    labels = cluster_instances(feats, far, config=config).labels.numpy()
+    assert (labels[part == 1] == -1).all() and (labels[part != 1] >= 0).all()
+    # opacity mass, not the count: the small object's Gaussians nearly transparent, it falls below the floor too
+    opacities = np.where(part == 2, 0.02, 0.9)
+    labels = cluster_instances(feats, far, opacities, config).labels.numpy()
+    assert (labels[(part == 1) | (part == 2)] == -1).all() and (labels[(part != 1) & (part != 2)] >= 0).all()
+    kept = cluster_instances(feats, far, config=ClusteringConfig(min_instance_fraction=0.0)).labels.numpy()
+    assert len(set(kept[part == 1])) == 1 and kept[part == 1][0] >= 0

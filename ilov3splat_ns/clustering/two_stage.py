@@ -69,6 +69,20 @@ class ClusteringConfig:
     """DBSCAN: Gaussians within spatial_eps (the point itself included) that make a core point."""
     min_instance_size: int = 25
     """Stage-2 pieces with fewer Gaussians become noise (floaters, slivers split off an object); 0 keeps all."""
+    merge_fragments: bool = True
+    """Fragments: an instance whose features and 3D neighbourhood agree with a larger one is merged into it
+    (docs/instances.md, "Fragments")."""
+    fragment_reach: float = 2.0
+    """Fragment merge, 3D: the two instances touch, a Gaussian of one within this many DBSCAN radii (the larger of
+    their stage-1 clusters') of one of the other."""
+    fragment_feature_quantile: float = 0.95
+    """Fragment merge, features: the lighter instance's mean feature lies within this quantile of the heavier one's
+    distances of its own Gaussians' features from their mean (inside its feature cloud)."""
+    fragment_mass_ratio: float = 0.5
+    """Fragment merge: only an instance lighter than this fraction of the other merges into it."""
+    min_instance_fraction: float = 0.1
+    """After the merge, instances whose opacity mass (Gaussian count without opacities) is below this fraction of
+    the median instance's become noise: scene-relative, where min_instance_size is absolute; 0 keeps all."""
     gpu_chunk_elements: int = 1 << 27
     """CUDA nearest-neighbour search in feature space: distance-matrix entries per chunk (2^27 float64 = 1 GiB)."""
 
@@ -474,6 +488,112 @@ def _assign_spatial(
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# Fragments
+
+
+def _instance_means(values: np.ndarray, labels: np.ndarray, num: int) -> np.ndarray:
+    """[num, D] mean of values [n, D] per label 0..num-1 (labels [n] all >= 0)."""
+    sums = np.zeros((num, values.shape[1]))
+    np.add.at(sums, labels, values)
+    return sums / np.maximum(np.bincount(labels, minlength=num), 1)[:, None]
+
+
+def fragment_parents(
+    features: np.ndarray,
+    positions: np.ndarray,
+    labels: np.ndarray,
+    mass: np.ndarray,
+    reach: np.ndarray,
+    config: ClusteringConfig,
+) -> np.ndarray:
+    """The instance each instance is merged into (itself when none): the fragment merge of docs/instances.md.
+
+    An instance A merges into an instance B when
+      - A is light beside B: mass[A] < fragment_mass_ratio x mass[B] (two like objects side by side stay two);
+      - they touch in 3D: some Gaussian of A lies within fragment_reach x the larger of their DBSCAN radii (``reach``
+        holds that radius per instance) of a Gaussian of B; and
+      - A's features agree with B's: A's mean feature lies inside B's feature cloud, within the
+        fragment_feature_quantile quantile of the distances of B's own Gaussians' features from their mean.
+    Of several such B, the nearest in feature space relative to its cloud. Lightest first, and each merge goes to
+    B's own final instance, so a chain of fragments ends in the heaviest instance they belong to.
+
+    Args:
+        features: [n, D] instance features of the Gaussians that carry a label.
+        positions: [n, 3] their means.
+        labels: [n] their instance ids 0..K-1.
+        mass: [K] opacity mass (or Gaussian count) per instance, over all Gaussians.
+        reach: [K] a 3D length per instance (its stage-1 cluster's DBSCAN radius).
+        config: the thresholds.
+
+    Returns:
+        [K] int64 parent id per instance (a root: parent[parent[k]] == parent[k]).
+    """
+    from scipy.spatial import cKDTree
+
+    num = mass.shape[0]
+    parent = np.arange(num)
+    if num < 2 or labels.shape[0] < 2:
+        return parent
+    centres = _instance_means(features, labels, num)
+    distance = np.linalg.norm(features - centres[labels], axis=1)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(num + 1))
+    members = [order[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+    cloud = np.array([np.quantile(distance[m], config.fragment_feature_quantile) if m.shape[0] else 0.0
+                      for m in members])  # fmt: skip
+    lower = np.array([positions[m].min(0) if m.shape[0] else np.full(3, np.inf) for m in members])
+    upper = np.array([positions[m].max(0) if m.shape[0] else np.full(3, -np.inf) for m in members])
+    trees: Dict[int, object] = {}
+    final = np.arange(num)
+    for a in np.argsort(mass, kind="stable"):
+        if members[a].shape[0] == 0:
+            continue
+        feature_gap = np.linalg.norm(centres - centres[a], axis=1) / np.maximum(cloud, 1e-12)
+        radius = config.fragment_reach * np.maximum(reach, reach[a])
+        boxes_near = np.all((lower - radius[:, None] <= upper[a]) & (lower[a] <= upper + radius[:, None]), axis=1)
+        candidates = np.flatnonzero((mass * config.fragment_mass_ratio > mass[a]) & (feature_gap <= 1.0) & boxes_near)
+        for b in candidates[np.argsort(feature_gap[candidates], kind="stable")]:
+            if b not in trees:
+                trees[b] = cKDTree(positions[members[b]])
+            gap, _ = trees[b].query(positions[members[a]], k=1, distance_upper_bound=radius[b] * (1 + 1e-12))
+            if np.isfinite(gap).any():
+                parent[a] = b
+                break
+    for a in np.argsort(-mass, kind="stable"):  # heaviest first: each parent's own root is already final
+        final[a] = final[parent[a]] if parent[a] != a else a
+    return final
+
+
+def _resolve_fragments(labels: np.ndarray, features: np.ndarray, positions: np.ndarray,
+                       opacities: Optional[np.ndarray], sample: np.ndarray, semantic: np.ndarray, eps: np.ndarray,
+                       config: ClusteringConfig) -> np.ndarray:  # fmt: skip
+    """Labels [N] after the fragment merge (on the Gaussians of ``sample``, applied to all) and the scene-relative
+    size floor (min_instance_fraction of the median instance's mass). ``semantic`` [N] and ``eps`` [C]: the
+    stage-1 clusters and their DBSCAN radii."""
+    valid = labels >= 0
+    if not valid.any():
+        return labels
+    num = int(labels.max()) + 1
+    weights = opacities[valid] if opacities is not None else None
+    mass = np.bincount(labels[valid], weights=weights, minlength=num).astype(np.float64)
+    if config.merge_fragments and num > 1:
+        inside = sample[labels[sample] >= 0]
+        cluster = np.zeros(num, dtype=np.int64)
+        cluster[labels[valid]] = semantic[valid]
+        reach = np.where(np.isfinite(eps[cluster]), eps[cluster], 0.0)
+        parent = fragment_parents(features[inside], positions[inside], labels[inside], mass, reach, config)
+        labels = np.where(valid, parent[np.maximum(labels, 0)], NOISE)
+        mass = np.bincount(labels[valid], weights=weights, minlength=num).astype(np.float64)
+    if config.min_instance_fraction > 0:
+        present = np.flatnonzero(np.bincount(labels[valid], minlength=num) > 0)
+        floor = config.min_instance_fraction * float(np.median(mass[present]))
+        small = np.zeros(num, dtype=bool)
+        small[present] = mass[present] < floor
+        labels = np.where(valid & small[np.maximum(labels, 0)], NOISE, labels)
+    return labels
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Summaries
 
 
@@ -583,6 +703,11 @@ def cluster_instances(
         if config.min_instance_size > 0:
             ids, sizes = np.unique(instances[instances >= 0], return_counts=True)
             instances = np.where(np.isin(instances, ids[sizes < config.min_instance_size]), NOISE, instances)
+        if (config.merge_fragments or config.min_instance_fraction > 0) and eps is not None:
+            instances = relabel_by_first_index(instances)
+            instances = _resolve_fragments(instances, features_np, positions_np, opacities_np, sample, semantic, eps,
+                                           config)  # fmt: skip
+            lap("fragments")
         labels = relabel_by_first_index(instances)
 
     # Subsample order numbered the stage-1 clusters; renumber over all Gaussians so labels are canonical.
