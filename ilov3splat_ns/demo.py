@@ -214,10 +214,14 @@ def run_demo(config: DemoConfig) -> Dict:
         "renders": str(out / "renders"),
         "metrics": metrics,
         "queries": query_summaries,
-        "instance_segmentation": {k: instances[k] for k in ("miou", "macc", "num_predicted", "num_gt")},
+        "instance_segmentation": {
+            k: instances.get(k) for k in ("miou", "macc", "num_predicted", "num_gt", "precision", "worst_instance")
+        },  # fmt: skip
         "text_selection": {
             "miou": selection["miou"],
             "macc": selection["macc"],
+            "counts": selection.get("counts"),
+            "count_right": selection.get("count_right"),
             "per_category": selection["per_category"],
             "per_view": selection.get("per_view"),
             "worst_view": selection.get("worst_view"),
@@ -247,6 +251,15 @@ def run_demo(config: DemoConfig) -> Dict:
         f"| text selection mIoU / mAcc@0.25 (eval views, one query per category) | {format_score(selection['miou'])} "
         f"/ {format_score(selection['macc'])} |",
     ]
+    if instances.get("precision") is not None:
+        lines.append("| predicted-instance precision @0.25 / @0.5 (one-to-one with GT; the table is background, not "
+                     f"scored), worst GT instance IoU | {format_score(instances['precision']['0.25'])} / "
+                     f"{format_score(instances['precision']['0.5'])}, "
+                     f"{format_score(instances['worst_instance']['iou'])} |")  # fmt: skip
+    if selection.get("counts") is not None:
+        lines.append("| text queries answering the GT instance count | "
+                     f"{sum(not v['error'] for v in selection['counts'].values())} / {len(selection['counts'])} ("
+                     + ", ".join(f"{c} {v['predicted']}/{v['gt']}" for c, v in selection["counts"].items()) + ") |")  # fmt: skip
     if selection.get("worst_view"):
         lines.append(f"| text selection mIoU per eval view (worst: {selection['worst_view']['view']}) | "
                      + ", ".join(f"{v}: {format_score(m)}" for v, m in selection["per_view"].items()) + " |")  # fmt: skip
