@@ -1,4 +1,4 @@
-"""Counts in clutter (issue 28): train the cluttered open-backdrop scenes once, then re-cluster the saved runs.
+"""Counts in clutter: train the cluttered open-backdrop scenes once, then re-cluster the saved runs.
 
     python benchmarks/clutter_scenes.py train --seeds 0 1 2            # once: scene, oracle cache, ns-train
     python benchmarks/clutter_scenes.py measure --seeds 0 1 2          # the table, before / after the merge

@@ -1,4 +1,4 @@
-"""Scenes unlike the demo (issue 16): the open-backdrop generator variant, the learned background colour, per-view
+"""Scenes unlike the demo: the open-backdrop generator variant, the learned background colour, per-view
 evaluation numbers, and (slow) the short-run recipe on a CI-sized open-backdrop scene.
 
 The fast tests check the pieces with exact numbers; the slow one trains once (a few minutes on 2 cores) and holds

@@ -1,4 +1,4 @@
-"""Reliability suite (issue 12): bad data and faults, as a hostile but realistic user meets them.
+"""Reliability suite: bad data and faults, as a hostile but realistic user meets them.
 
 Every case runs a console script's entry point in-process (one ns-train subprocess in all: a scene check) and
 asserts the exit code, that a failure is ONE line `error: ...` naming the file or flag with no traceback, and that

@@ -4,7 +4,7 @@
 each GT instance is matched to one predicted instance; mIoU = mean best IoU over GT instances, mAcc@0.25 = fraction
 of GT instances with IoU > 0.25.
 
-Fragments (issue 28), which the best-match mIoU cannot see: predicted-instance precision at an IoU threshold (each
+Fragments, which the best-match mIoU cannot see: predicted-instance precision at an IoU threshold (each
 prediction matched one-to-one to a GT instance; a fragment beside its object's own match is unmatched), the worst
 GT instance's IoU, and the count of instances each category's text query answers against the ground truth.
 

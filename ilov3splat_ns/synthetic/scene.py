@@ -186,7 +186,7 @@ def open_backdrop_scene(seed: int = 0, **overrides) -> SyntheticSceneConfig:
 
 
 def clutter_scene(seed: int = 0, **overrides) -> SyntheticSceneConfig:
-    """The cluttered held-out variant (issue 28): open_backdrop_scene's backdrop, cameras and size with ten objects
+    """The cluttered held-out variant: open_backdrop_scene's backdrop, cameras and size with ten objects
     of eight categories ("red ball" and "green box" twice), five of them placed touching an earlier object, on a
     tighter table area, plus three uncategorised clutter objects. Keyword arguments override fields."""
     fields_ = dict(
