@@ -355,7 +355,7 @@ def test_open_backdrop_is_learned_and_every_view_selects(trained_open: dict) -> 
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="known limitation (issue 16): in a low eval view the table's near edge grows a skirt of table-coloured "
+    reason="known limitation: in a low eval view the table's near edge grows a skirt of table-coloured "
     "Gaussians under it, space no training view sees empty; flat seeds and the opacity penalty shrink it (22.0 -> "
     "24.1 dB at CI size, 25.6 at 128x128 seed 1) but do not remove it at CI size (docs/performance.md)",
 )
