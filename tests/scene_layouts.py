@@ -47,6 +47,10 @@ def export_lerf_layout(scene: Path, root: Path, name: str, stems: Sequence[str])
     return target, label_dir
 
 
+MESH_STRIDE = 8
+"""export_scannet_layout's mesh: every MESH_STRIDE-th ground-truth point."""
+
+
 def export_scannet_layout(scene: Path, root: Path, name: str = "scene0000_00") -> Tuple[Path, np.ndarray]:
     """Write `scene` in ScanNet's layout at root/name with an oracle cache; returns (folder, expected ids [M]):
     the GT instance id of each mesh vertex, 0 for the floor group, -1 for unannotated vertices."""
@@ -81,7 +85,9 @@ def export_scannet_layout(scene: Path, root: Path, name: str = "scene0000_00") -
         shutil.rmtree(path)
     (target / "instances.json").unlink()
 
-    points, instance = gt.points, gt.point_instance
+    # Every 8th GT point as the mesh (2,500 of 20,000): nerfstudio's ScanNet parser seeds a Gaussian at every mesh
+    # vertex, and 20k seeds made the 30-step run several times slower than the same run from 800 seeds.
+    points, instance = gt.points[::MESH_STRIDE], gt.point_instance[::MESH_STRIDE]
     x = points[:, 0]
     segment = np.where(instance > 0, instance * 2 + (x > np.median(x)), 0)  # two segments per instance
     segment = np.where((instance == 0) & (x < FLOOR_SPLIT_X), 1, segment)  # floor segment
