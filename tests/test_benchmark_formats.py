@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scene_layouts import export_lerf_layout, export_scannet_layout
+from scene_layouts import MESH_STRIDE, export_lerf_layout, export_scannet_layout
 
 from ilov3splat_ns.evaluation.metrics import mask_iou
 from ilov3splat_ns.formats.ground_truth import load_ground_truth
@@ -128,8 +128,9 @@ def test_synthetic_scene_in_scannet_layout(small_scene: Path, tmp_path: Path) ->
         "scene0000_00_vh_clean_2.0.010000.segs.json", "scene0000_00_vh_clean_2.ply",
     ]  # fmt: skip
     gt = load_ground_truth(small_scene)
+    mesh = gt.points[::MESH_STRIDE]  # the exported mesh's vertices
     annotations = load_scannet_annotations(scene)
-    np.testing.assert_allclose(annotations.points, gt.points)
+    np.testing.assert_allclose(annotations.points, mesh)
     np.testing.assert_array_equal(annotations.instance, expected)
     assert (expected == 0).any() and (expected == -1).any()
     assert annotations.labels == gt.instance_categories
@@ -142,7 +143,7 @@ def test_synthetic_scene_in_scannet_layout(small_scene: Path, tmp_path: Path) ->
     import open3d as o3d
 
     np.testing.assert_allclose(np.asarray(o3d.io.read_point_cloud(str(scene / "scene0000_00_vh_clean_2.ply")).points),
-                               gt.points, atol=1e-6)  # fmt: skip
+                               mesh, atol=1e-6)  # fmt: skip
     assert read_ply_vertices(scene / "scene0000_00_vh_clean_2.ply")["red"].dtype == np.uint8
     # Files of different scenes: one line naming the segments file.
     segs = scene / "scene0000_00_vh_clean_2.0.010000.segs.json"
