@@ -2,7 +2,8 @@
 `nerfstudio.method_configs` entry point (as nerfstudio registers `splatfacto-big` beside `splatfacto`).
 
 Built from nerfstudio's components directly (not from `nerfstudio.configs.method_configs`, whose import during
-method discovery is circular). Importing it registers the checkpoints' safe globals (`utils.checkpoints`).
+method discovery is circular). Importing it registers the checkpoints' safe globals (`utils.checkpoints`) and gives
+nerfstudio's uninstalled-method stubs a cheap caller check (`utils.nerfstudio_startup`: ~7 s off every ns-* start).
 """
 
 from __future__ import annotations
@@ -22,10 +23,14 @@ from ilov3splat_ns.data.datamanager import Ilov3SplatDataManagerConfig
 from ilov3splat_ns.evaluation.pipeline import Ilov3SplatPipelineConfig
 from ilov3splat_ns.ilov3splat_model import Ilov3SplatModelConfig
 from ilov3splat_ns.utils.checkpoints import register_safe_globals
+from ilov3splat_ns.utils.nerfstudio_startup import check_stub_caller_by_frame
 
 # ns-eval, ns-viewer, ns-render and resuming ns-train import this module (the entry point) before they load a
 # checkpoint: allow-list the numpy scalars nerfstudio saves, so torch's weights-only loader reads our checkpoints.
 register_safe_globals()
+# nerfstudio's method list imports this module before it builds its 26 uninstalled-method stubs, each of which
+# would spend ~0.27 s in inspect.stack(): a frame check instead (utils/nerfstudio_startup.py).
+check_stub_caller_by_frame()
 
 MAX_ITERATIONS = 30000
 
