@@ -1,4 +1,5 @@
-"""The per-scene configs/ and `ilov3splat-benchmark --suite synthetic` end to end (two scenes in parallel)."""
+"""The per-scene configs/ and `ilov3splat-benchmark --suite synthetic` end to end (two scenes in parallel, then a
+third through `--executor submitit`)."""
 
 from __future__ import annotations
 
@@ -80,24 +81,31 @@ def test_fragment_table_in_the_synthetic_tables() -> None:
     assert "Fragments" not in suite_tables("synthetic", {"b": results["b"]}, ["b"])[0]
 
 
+def _write_scene(configs: Path, name: str, seed: int, variant: str = "", extra_flags: str = "") -> None:
+    """A 20-iteration synthetic scene config (12 views 48x36, oracle cache) with the tiny training flags."""
+    flags = ('train_args: [--pipeline.model.warmup-length, "5", --pipeline.model.refine-every, "5", '
+             '--pipeline.model.semantic-start-step, "5", '
+             '--pipeline.model.language-field.grids.grids.0.log2-hashmap-size, "12", '
+             f'--pipeline.model.language-field.grids.grids.1.log2-hashmap-size, "12"{extra_flags}]\n')  # fmt: skip
+    (configs / f"{name}.yaml").write_text(
+        f"suite: synthetic\nscene: {name}\ndata: synthetic/{name}\npreprocess: oracle\niterations: 20\n"
+        f"min_cluster_size: 10\nsynthetic: {{seed: {seed}, num_views: 12, width: 48, height: 36{variant}}}\n" + flags
+    )
+
+
 @pytest.mark.slow
-def test_synthetic_suite_end_to_end(tmp_path: Path) -> None:
-    from ilov3splat_ns.evaluation.benchmark import BenchmarkConfig, run_benchmark
+def test_synthetic_suite_end_to_end_then_through_submitit(tmp_path: Path, capsys) -> None:
+    """Two scenes with the local executor (--jobs 2: trained at the same time), the table and resume; then a third
+    scene through submitit's local executor (each stage a job of its own, after the one before) whose training
+    fails (an unknown flag): named in one line with its logs, the finished scenes kept; with the flag fixed the
+    rerun trains it and keeps the rest. One test, so the suite's scenes train once for both executors."""
+    from ilov3splat_ns.evaluation.benchmark import BenchmarkConfig, BenchmarkError, run_benchmark
 
     configs = tmp_path / "configs" / "synthetic"
     configs.mkdir(parents=True)
-    flags = ('train_args: [--pipeline.model.warmup-length, "5", --pipeline.model.refine-every, "5", '
-             '--pipeline.model.semantic-start-step, "5", '
-             "--pipeline.model.language-field.grids.grids.0.log2-hashmap-size, \"12\", "
-             "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size, \"12\"]\n")  # fmt: skip
     # tiny_b: the open-backdrop variant (opaque light backdrop, clutter, elevations 15-70 degrees)
-    variant = {"tiny_a": "", "tiny_b": ", transparent_backdrop: false, clutter: 2, elevation_range_deg: [15, 70]"}
-    for name, seed in (("tiny_a", 3), ("tiny_b", 4)):
-        (configs / f"{name}.yaml").write_text(
-            f"suite: synthetic\nscene: {name}\ndata: synthetic/{name}\npreprocess: oracle\niterations: 20\n"
-            f"min_cluster_size: 10\nsynthetic: {{seed: {seed}, num_views: 12, width: 48, height: 36{variant[name]}}}\n"
-            + flags
-        )
+    _write_scene(configs, "tiny_a", 3)
+    _write_scene(configs, "tiny_b", 4, ", transparent_backdrop: false, clutter: 2, elevation_range_deg: [15, 70]")
     config = BenchmarkConfig(suite="synthetic", data_root=tmp_path / "data", output_dir=tmp_path / "out",
                              configs_dir=tmp_path / "configs", jobs=2)  # fmt: skip
     table = run_benchmark(config)
@@ -126,3 +134,39 @@ def test_synthetic_suite_end_to_end(tmp_path: Path) -> None:
     again = run_benchmark(config)
     assert again["scenes"]["tiny_a"]["resumed"] and again["missing"] == ["absent"]
     assert "Missing (not under --data-root): absent" in (out / "results.md").read_text()
+
+    # --executor submitit (its local executor: no SLURM here), a third scene whose training fails
+    pytest.importorskip("submitit")
+    from ilov3splat_ns.utils.jobs import SlurmConfig
+
+    _write_scene(configs, "tiny_c", 5, extra_flags=', --pipeline.model.no-such-flag, "1"')
+    jobs = tmp_path / "submitit"
+    slurm = SlurmConfig(cluster="local", gpus_per_node=0, cpus_per_task=1, mem_gb=1, timeout_min=30, folder=jobs)
+    submitted = BenchmarkConfig(suite="synthetic", data_root=tmp_path / "data", output_dir=tmp_path / "out",
+                                configs_dir=tmp_path / "configs", jobs=2, executor="submitit", slurm=slurm)  # fmt: skip
+    capsys.readouterr()
+    with pytest.raises(BenchmarkError) as failed:
+        run_benchmark(submitted)
+    message = str(failed.value)
+    assert "\n" not in message and message.startswith("1 scene(s) failed: tiny_c: train job (job ")
+    assert f"log: {out / 'tiny_c' / 'logs' / 'train.log'}" in message  # the training's own log, and the job's
+    assert f"log: {jobs}" in message and message.endswith("rerun the same command to resume")
+    printed = capsys.readouterr().out
+    assert f"submitit folder and per-job logs: {jobs}" in printed
+    assert "tiny_c: preprocess job " in printed and "tiny_c: train job " in printed
+    assert "tiny_c: eval job" not in printed  # never submitted after the failed training
+    assert " job " not in printed.replace("tiny_c: preprocess job ", "").replace("tiny_c: train job ", "")
+    # (the finished scenes tiny_a and tiny_b submit no job)
+    _write_scene(configs, "tiny_c", 5)
+    table = run_benchmark(submitted)
+    assert table["scenes"]["tiny_a"]["resumed"] and table["scenes"]["tiny_b"]["resumed"]
+    c = table["scenes"]["tiny_c"]
+    assert c["status"] == "done" and set(c["timings_s"]) == {"preprocess", "train", "eval"}
+    assert 0.0 <= c["selection_miou"] <= 1.0 and c["instance_count"] >= 4
+    printed = capsys.readouterr().out
+    for stage in ("preprocess", "train", "eval"):
+        assert f"tiny_c: {stage} job " in printed
+    # within a scene the jobs ran one after the other
+    times = json.loads((out / "tiny_c" / "stage_times.json").read_text())
+    assert times["preprocess"]["window"][1] <= times["train"]["window"][0] <= times["eval"]["window"][0]
+    assert "| tiny_c | done |" in (out / "results.md").read_text()

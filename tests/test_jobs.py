@@ -4,12 +4,13 @@ with each job a separate process.
 Checked: `ilov3splat-preprocess --executor submitit --shards 2` (an array of two shard jobs, then the finalize job)
 writes bitwise the cache of one sequential run; a shard that fails (a corrupt view) is named in one line with its
 log, the exit status is 2, the other shard's views are kept and the rerun computes only what is missing; the
-`--slurm.*` flags parse into the shared `SlurmConfig`; the failure line of a job's traceback.
+`--slurm.*` flags parse into the shared `SlurmConfig`; the failure line of a job's traceback. The benchmark's
+jobs (preprocess, train, eval of a scene, a failed training, resume): tests/test_benchmark.py, after the same suite
+with the local executor.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from pathlib import Path
@@ -130,55 +131,6 @@ def test_last_error_line_of_a_job_trace():
              "ilov3splat_ns.preprocess.models.PreprocessError: a.png: cannot read image\n")  # fmt: skip
     assert last_error_line(trace) == "a.png: cannot read image"
     assert last_error_line("Traceback:\n  x\nRuntimeError: CUDA out of memory") == "RuntimeError: CUDA out of memory"
-
-
-@pytest.mark.slow
-def test_benchmark_suite_through_submitit(tmp_path, capsys):
-    """Two synthetic scenes, each as three dependent jobs; tiny_b's training fails (an unknown flag): named in one
-    line with its log, tiny_a finishes; with the flag fixed the rerun keeps tiny_a and tiny_b's cache."""
-    from ilov3splat_ns.evaluation.benchmark import BenchmarkConfig, BenchmarkError, run_benchmark
-
-    configs = tmp_path / "configs" / "synthetic"
-    configs.mkdir(parents=True)
-
-    def write(name: str, seed: int, extra: str = "") -> None:
-        flags = ('train_args: [--pipeline.model.warmup-length, "5", --pipeline.model.refine-every, "5", '
-                 '--pipeline.model.semantic-start-step, "5", '
-                 '--pipeline.model.language-field.grids.grids.0.log2-hashmap-size, "12", '
-                 f'--pipeline.model.language-field.grids.grids.1.log2-hashmap-size, "12"{extra}]\n')  # fmt: skip
-        (configs / f"{name}.yaml").write_text(
-            f"suite: synthetic\nscene: {name}\ndata: synthetic/{name}\npreprocess: oracle\niterations: 20\n"
-            f"min_cluster_size: 10\nsynthetic: {{seed: {seed}, num_views: 12, width: 48, height: 36}}\n" + flags
-        )
-
-    write("tiny_a", 3)
-    write("tiny_b", 4, extra=', --pipeline.model.no-such-flag, "1"')
-    config = BenchmarkConfig(suite="synthetic", data_root=tmp_path / "data", output_dir=tmp_path / "out",
-                             configs_dir=tmp_path / "configs", jobs=2, executor="submitit",
-                             slurm=local_jobs(tmp_path / "submitit"))  # fmt: skip
-    with pytest.raises(BenchmarkError) as failed:
-        run_benchmark(config)
-    message = str(failed.value)
-    assert "\n" not in message and message.startswith("1 scene(s) failed: tiny_b: train job (job ")
-    out = tmp_path / "out" / "synthetic"
-    assert f"log: {out / 'tiny_b' / 'logs' / 'train.log'}" in message  # the training's own log, and the job's
-    assert f"log: {tmp_path / 'submitit'}" in message and message.endswith("rerun the same command to resume")
-    printed = capsys.readouterr().out
-    assert f"submitit folder and per-job logs: {tmp_path / 'submitit'}" in printed
-    for stage in ("preprocess", "train", "eval"):
-        assert f"tiny_a: {stage} job " in printed
-    assert "tiny_b: eval job" not in printed  # never submitted after the failed training
-    a = json.loads((out / "tiny_a" / "result.json").read_text())
-    assert a["status"] == "done" and set(a["timings_s"]) == {"preprocess", "train", "eval"}
-    assert 0.0 <= a["selection_miou"] <= 1.0 and a["instance_count"] >= 4
-    # within a scene the jobs ran one after the other
-    times = json.loads((out / "tiny_a" / "stage_times.json").read_text())
-    assert times["preprocess"]["window"][1] <= times["train"]["window"][0] <= times["eval"]["window"][0]
-
-    write("tiny_b", 4)
-    table = run_benchmark(config)
-    assert table["scenes"]["tiny_a"]["resumed"] and table["scenes"]["tiny_b"]["status"] == "done"
-    assert (out / "results.md").is_file() and "| tiny_b | done |" in (out / "results.md").read_text()
 
 
 def test_slurm_scripts_of_an_array_and_its_dependent_job(tmp_path):
