@@ -87,7 +87,9 @@ class HashGridConfig(InstantiateConfig):
     init_scale: float = TCNN_INIT_SCALE
     """Parameters are initialised uniform in [-init_scale, init_scale]."""
     chunk_size: int = 1 << 16
-    """Points processed at once by the torch reference (bounds its temporary memory: ~8 * 50 bytes a point)."""
+    """Points processed at once by the torch reference (bounds its temporary memory: ~8 * 50 bytes a point). An input
+    of at most this many points keeps its corners for the backward (~100 bytes a point and level) instead of
+    recomputing them."""
 
     def resolved_per_level_scale(self) -> float:
         """The growth factor between levels, as handed to tcnn."""
@@ -230,7 +232,9 @@ def _level_corners(x: Tensor, level: GridLevel) -> Tuple[Tensor, Tensor, Tensor]
         hy = _mul_uint32(iy, COHERENT_PRIMES[1])
         hz = _mul_uint32(iz, COHERENT_PRIMES[2])
         rows = ix[:, None, None, :] ^ hy[:, None, :, None] ^ hz[:, :, None, None]
-    rows = rows % level.table_size
+    size = level.table_size
+    # hashed levels have 2^k entries: the remainder is a mask (int64 `%` is several times slower on the CPU)
+    rows = rows & (size - 1) if size & (size - 1) == 0 else rows % size
     axis_weights = torch.stack([1.0 - frac, frac], dim=-1)  # [n, 3, 2]
     wx, wy, wz = axis_weights[:, 0], axis_weights[:, 1], axis_weights[:, 2]
     weights = (wx[:, None, None, :] * wy[:, None, :, None]) * wz[:, :, None, None]
@@ -262,24 +266,31 @@ def _trilinear_position_grad(dot: Tensor, axis_weights: Tensor) -> Tensor:
 
 
 class _HashGridFunction(torch.autograd.Function):
-    """Forward and backward of the reference; backward recomputes the corners (like tcnn) to keep memory low."""
+    """Forward and backward of the reference. An input of one chunk keeps its corners (rows and weights) for the
+    backward; a longer one has the backward recompute them chunk by chunk (like tcnn) to keep memory low."""
 
     @staticmethod
     def forward(ctx, x, params, levels, features_per_level, chunk_size):  # type: ignore[override]
-        ctx.save_for_backward(x, params)
         ctx.levels, ctx.features_per_level, ctx.chunk_size = levels, features_per_level, chunk_size
         f = features_per_level
         out = x.new_empty((x.shape[0], len(levels) * f), dtype=params.dtype)
         tables = _level_tables(params, levels, f)
+        kept = []
         for start in range(0, x.shape[0], chunk_size):
             xc = x[start : start + chunk_size]
             n = xc.shape[0]
             for l, (level, table) in enumerate(zip(levels, tables)):
-                rows, weights, _ = _level_corners(xc, level)
-                corner_values = table.index_select(0, rows.reshape(-1)).view(n, 8, f)
-                out[start : start + n, l * f : (l + 1) * f] = (
-                    weights.reshape(n, 8, 1).to(params.dtype) * corner_values
-                ).sum(dim=1)
+                corners = _level_corners(xc, level)
+                rows, weights, _ = corners
+                # gather and weighted sum of the 8 corners in one kernel (a broadcast multiply over F = 1-8
+                # features is slow on the CPU)
+                out[start : start + n, l * f : (l + 1) * f] = torch.nn.functional.embedding_bag(
+                    rows.reshape(n, 8), table, per_sample_weights=weights.reshape(n, 8).to(params.dtype), mode="sum"
+                )
+                if x.shape[0] <= chunk_size:
+                    kept.append(corners)
+        ctx.save_for_backward(x, params)
+        ctx.kept_corners = kept  # [] when the backward recomputes them
         return out
 
     @staticmethod
@@ -287,6 +298,7 @@ class _HashGridFunction(torch.autograd.Function):
     def backward(ctx, grad_out):  # type: ignore[override]
         x, params = ctx.saved_tensors
         levels, f, chunk_size = ctx.levels, ctx.features_per_level, ctx.chunk_size
+        kept, ctx.kept_corners = ctx.kept_corners, None
         need_x, need_params = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_x = torch.zeros_like(x) if need_x else None
         grad_params = torch.zeros_like(params) if need_params else None
@@ -297,7 +309,7 @@ class _HashGridFunction(torch.autograd.Function):
             xc = x[start : start + chunk_size]
             n = xc.shape[0]
             for l, (level, table, grad_table) in enumerate(zip(levels, tables, grad_tables)):
-                rows, weights, axis_weights = _level_corners(xc, level)
+                rows, weights, axis_weights = kept[l] if kept else _level_corners(xc, level)
                 g = grad_out[start : start + n, l * f : (l + 1) * f]  # [n, F]
                 if need_params:
                     contrib = weights.reshape(n, 8, 1).to(params.dtype) * g[:, None, :]
@@ -305,7 +317,7 @@ class _HashGridFunction(torch.autograd.Function):
                 if need_x:
                     # dL/dx_d = s * sum_corners (d w_c / d t_d) <value_c, g>
                     corner_values = table.index_select(0, rows.reshape(-1)).view(n, 8, f)
-                    dot = (corner_values * g[:, None, :]).sum(-1).view(n, 2, 2, 2).to(x.dtype)  # [z][y][x]
+                    dot = torch.bmm(corner_values, g[:, :, None]).view(n, 2, 2, 2).to(x.dtype)  # [z][y][x]
                     grad_x[start : start + n] += level.scale * _trilinear_position_grad(dot, axis_weights)
         return grad_x, grad_params, None, None, None
 
