@@ -134,7 +134,8 @@ def test_background_clustering_installs_on_the_current_gaussians() -> None:
 class _Driver:
     """A training callback (after every iteration, on the training thread, as the viewer's renders see the model):
     types a query, waits for the answer while training goes on, checks it after the next densification, presses
-    Cluster instances, checks the new answer, then stops training."""
+    Cluster instances, checks the new answer, waits for the panel to cluster and answer again by itself (its refresh
+    after `live_refresh_steps`), then stops training."""
 
     def __init__(self, trainer, panel, query_step: int) -> None:
         self.trainer, self.panel, self.query_step = trainer, panel, query_step
@@ -195,7 +196,16 @@ class _Driver:
             now = _answer_state(panel)
             assert now["labels"].shape[0] == model.num_points == now["mask"].shape[0]
             assert f"clustering of step {panel._clustered_step}" in panel._get("status"), panel._get("status")
-            self.reclustered_at, self.phase = step, "done"
+            self.reclustered_at, self.manual_clustering, self.phase = step, panel._clustered_step, "refresh"
+            # No press from here on: the answered query's clustering is made again once it is 10 steps old
+            panel.live_refresh_steps, panel.live_refresh_seconds = 10, 0.0
+        elif self.phase == "refresh" and self.panel.idle(timeout=0) and panel._clustered_step > self.manual_clustering:
+            assert panel._clustered_step - self.manual_clustering >= 10 and self._answered()
+            now = _answer_state(panel)
+            assert now["labels"].shape[0] == model.num_points == now["mask"].shape[0]
+            assert torch.equal(now["mask"], torch.isin(now["labels"], torch.tensor(now["ids"])))
+            assert f"clustering of step {panel._clustered_step}" in panel._get("status"), panel._get("status")
+            self.refreshed_at, self.phase = step, "done"
             self.trainer.stop_training = True
 
 
@@ -225,4 +235,4 @@ def test_panel_answers_during_training_and_follows_densification(small_scene, tm
         trainer.train()
     assert driver.phase == "done", (driver.phase, driver.log)
     print(f"typed at step {driver.typed_at}, answered at {driver.answered_at}, followed at {driver.densified_at}, "
-          f"re-clustered at {driver.reclustered_at}; {driver.log}")  # fmt: skip
+          f"re-clustered at {driver.reclustered_at}, refreshed at {driver.refreshed_at}; {driver.log}")  # fmt: skip

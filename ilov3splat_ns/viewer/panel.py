@@ -22,13 +22,16 @@ the Gaussians hold still (`_still`): on the training thread between two iteratio
 callback of the pipeline), else under the train lock; the clustering itself runs on a copy of the Gaussians, off both,
 while training goes on. A clustering made during training follows the Gaussians through densification
 (`TrainedRun.follow_densification`): split and duplicated Gaussians inherit their parent's instance, pruned ones drop
-out, and the answer's masks and per-Gaussian channels follow with it.
+out, and the answer's masks and per-Gaussian channels follow with it. While a query is answered, the panel clusters
+and answers again in the background once its clustering is `live_refresh_steps` steps and `live_refresh_seconds`
+old (the features keep training: an early "no match" becomes the object), without a button press.
 """
 
 from __future__ import annotations
 
 import sys
 import threading
+import time
 import traceback
 from contextlib import nullcontext
 from pathlib import Path
@@ -77,6 +80,11 @@ TOP_MATCHES = 3
 """Text matches shown for a clicked instance."""
 DEFAULTS = SelectionConfig()
 """The sliders start at `ilov3splat-query`'s settings (relative threshold, floor, instance level)."""
+LIVE_REFRESH_STEPS = 100
+"""During training, an answered query is clustered and answered again (in the background) once its clustering is this
+many training steps old..."""
+LIVE_REFRESH_SECONDS = 30.0
+"""...and this many seconds: a fast GPU run re-clusters at most this often (a clustering costs seconds of CPU)."""
 SCHEDULES_ITSELF = frozenset({"query", "negatives", "threshold", "min_score", "auto_scale", "scale", "cluster",
                               "select"})  # fmt: skip
 """Elements whose actions read the model in steps of their own (`_still`); the worker runs any other element's
@@ -118,6 +126,12 @@ class QueryPanel(torch.nn.Module):
         self._history: List[str] = []
         self._last_view: Optional[Dict] = None  # camera and selected pixels of the last frame (for the export)
         self._clustered_step: Optional[int] = None  # live: the training step the clustering was made at
+        self._clustered_time = 0.0  # live: when that clustering was installed (time.monotonic)
+        self._refresh_asked: Optional[int] = None  # live: the step a background refresh was last queued at
+        self.live_refresh_steps = LIVE_REFRESH_STEPS
+        """Live: steps after which an answered query's clustering is made again in the background."""
+        self.live_refresh_seconds = LIVE_REFRESH_SECONDS
+        """Live: and the seconds (both must have passed)."""
         self._answered: Optional[tuple] = None  # the settings of the answer shown (`_query_settings`)
         self._following = False  # live: the run's clusterings and the panel's values follow densification
         self._wake = threading.Condition()  # guards the worker's requests and the jobs waiting for a still model
@@ -337,6 +351,7 @@ class QueryPanel(torch.nn.Module):
     def _install_clustering(self, run: TrainedRun, job):
         instances = run.finish_clustering(job)
         self._clustered_step, self._clustered_at = job.step, f"step {job.step}"
+        self._clustered_time = time.monotonic()
         self._results, self._clicked, self._answered = [], -1, None  # their ids were of the old clustering
         self._show_selection = False
         self._set("matches", "")
@@ -443,6 +458,10 @@ class QueryPanel(torch.nn.Module):
     def _on_training_iteration(self, step: int) -> None:
         with self._wake:
             jobs, self._still_jobs = self._still_jobs, []
+            refresh = self._refresh_due(step)
+        if refresh:  # queued for the worker like a press of Cluster instances: clustered off the lock, answered again
+            self._refresh_asked = step
+            self._request("cluster", lambda: self.cluster(rebuild=True))
         self._local.still = True
         try:
             run = self._run
@@ -455,6 +474,15 @@ class QueryPanel(torch.nn.Module):
 
     def _on_training_end(self, step: int) -> None:
         self._training_ended = True
+
+    def _refresh_due(self, step: int) -> bool:
+        """Whether an answered query's live clustering is old enough to be made again (the worker idle; under
+        `_wake`)."""
+        if self._clustered_step is None or not self._results or self._busy or self._requests:
+            return False
+        since = max(self._clustered_step, self._refresh_asked if self._refresh_asked is not None else -1)
+        return (step - since >= self.live_refresh_steps
+                and time.monotonic() - self._clustered_time >= self.live_refresh_seconds)  # fmt: skip
 
     def _take_callbacks(self) -> None:
         """Make every element's callback queue its action for the worker instead of running it in nerfstudio's
