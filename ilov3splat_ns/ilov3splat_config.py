@@ -3,7 +3,7 @@
 
 Built from nerfstudio's components directly (not from `nerfstudio.configs.method_configs`, whose import during
 method discovery is circular). Importing it registers the checkpoints' safe globals (`utils.checkpoints`) and gives
-nerfstudio's uninstalled-method stubs a cheap caller check (`utils.nerfstudio_startup`: ~7 s off every ns-* start).
+nerfstudio's uninstalled-method stubs a cheap caller check (`utils.nerfstudio_startup`: ~5 s off every ns-* start).
 """
 
 from __future__ import annotations

@@ -234,7 +234,7 @@ def _level_corners(x: Tensor, level: GridLevel) -> Tuple[Tensor, Tensor, Tensor]
         rows = ix[:, None, None, :] ^ hy[:, None, :, None] ^ hz[:, :, None, None]
     size = level.table_size
     # hashed levels have 2^k entries: the remainder is a mask (int64 `%` is several times slower on the CPU)
-    rows = rows & (size - 1) if size & (size - 1) == 0 else rows % size
+    rows = rows & (size - 1) if (size & (size - 1)) == 0 else rows % size
     axis_weights = torch.stack([1.0 - frac, frac], dim=-1)  # [n, 3, 2]
     wx, wy, wz = axis_weights[:, 0], axis_weights[:, 1], axis_weights[:, 2]
     weights = (wx[:, None, None, :] * wy[:, None, :, None]) * wz[:, :, None, None]

@@ -1,12 +1,12 @@
-"""Seven seconds off every `ns-*` command: nerfstudio's uninstalled-method stubs, checked without `inspect.stack()`.
+"""About five seconds off every `ns-*` command: nerfstudio's uninstalled-method stubs checked without
+`inspect.stack()`.
 
 `nerfstudio.configs.method_configs` registers a stub (`ExternalMethodDummyTrainerConfig`) for each of 26
 installable methods. The stub's `__post_init__` asks `inspect.stack()[2].function == "get_external_methods"` to
 tell method registration (return) from a user choosing that method on the command line (print the install
 instructions). `inspect.stack()` reads the source line of every frame on the stack and, for each, searches
-`sys.modules` for the file's module; with torch's compiler modules loaded that is 26 x ~0.27 s: about 7 s of the
-~18 s `import nerfstudio.configs.method_configs` costs on one core here (every ns-train, ns-eval, ns-viewer and
-ns-render start). The same question asked of the frame object alone (`sys._getframe(2).f_code.co_name`) costs
+`sys.modules` for the file's module, which torch's compiler modules make long: 26 such calls at every ns-train,
+ns-eval, ns-viewer and ns-render start (`ns-train ilov3splat --help`: 19.3 s before, 14.6 s after, one core here). The same question asked of the frame object alone (`sys._getframe(2).f_code.co_name`) costs
 microseconds. nerfstudio's method list imports this plugin's entry point (discover_methods) before it builds the
 stubs, so importing `ilov3splat_ns.ilov3splat_config` installs the check in time.
 
