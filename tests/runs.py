@@ -56,9 +56,11 @@ SEMANTIC = RunRecipe("ilov3splat-short", 300, {
 
 OPEN_BACKDROP_SCENE = open_backdrop_scene(seed=0, num_views=20, width=80, height=80, num_sparse_points=3000)
 """CI size of the held-out variant: 18 train and 2 eval views (nerfstudio's 0.9 split) at 80x80, 3k seed points."""
-OPEN_BACKDROP = RunRecipe("ilov3splat-short", 300, {"pipeline.model.semantic_start_step": 100})
-"""300 steps, semantic losses from 100 (400 from 130 until 2026-12-18): its bars held unchanged, the 25 dB strict xfail
-still fails."""
+OPEN_BACKDROP = RunRecipe("ilov3splat-short", 250, {"pipeline.model.semantic_start_step": 100})
+"""250 steps, semantic losses from 100 (300 until 2026-12-21, 400 from 130 until 2026-12-18): its bars held unchanged.
+Measured 300 -> 250 steps (bar): best eval view 30.40 -> 29.68 dB (28), backdrop within 0.05 of its colour 0.971 ->
+0.956 (0.9), selection mIoU 0.887 -> 0.869 (0.8), worst view 0.876 -> 0.853 (0.7), instance mIoU 0.982 -> 0.976 (0.9);
+the 25 dB strict xfail still fails (worst view 24.37 -> 24.12 dB)."""
 
 TINY_SETTINGS = {
     "pipeline.model.warmup_length": 5,
@@ -143,6 +145,27 @@ def ns_eval(config: Path, output_path: Path, render_output_path: Path = None) ->
     return json.loads(Path(output_path).read_text())["results"]
 
 
+def ns_train_console(*args) -> int:
+    """`ns-train ARGS` in this process: nerfstudio's console entry point with `sys.argv[0]` "ns-train", so that our
+    errors read as under the console script (`utils.cli.under_nerfstudio_cli`); returns its exit code (0, or the
+    SystemExit's). For the runs that stop before training (bad input): one interpreter less than a subprocess (an
+    ns-* start imports nerfstudio's every method, ~14 s on one core). Read its output with pytest's capsys."""
+    import sys
+
+    from nerfstudio.scripts.train import entrypoint
+
+    argv = sys.argv
+    sys.argv = ["ns-train", *(str(a) for a in args)]
+    try:
+        with restoring_writers():
+            entrypoint()
+    except SystemExit as exit_:
+        return exit_.code if isinstance(exit_.code, int) else 1
+    finally:
+        sys.argv = argv
+    return 0
+
+
 def copy_run(config: Path, root: Path) -> Path:
     """A copy of a run under `root`, for a test that writes into it; returns the copy's config.yml. Its
     experiment/method/timestamp folders are kept and its saved output_dir is `root`, so nerfstudio's `eval_setup`
@@ -170,8 +193,11 @@ def console(main, config_type, *args) -> int:
     return 0
 
 
-LIFT_RGB = RunRecipe("ilov3splat-short", 300, {"pipeline.model.semantics": False})
-"""An RGB-only capture of SEMANTIC_SCENE (no semantic heads: what a splatfacto user has) for ilov3splat-lift."""
+LIFT_RGB = RunRecipe("ilov3splat-short", 200, {"pipeline.model.semantics": False})
+"""An RGB-only capture of SEMANTIC_SCENE (no semantic heads: what a splatfacto user has) for ilov3splat-lift. 200 steps
+(300 until 2026-12-21): test_lift's bars held unchanged. Measured 300 -> 200 (bar): red balls 0.015 / 0.026 -> 0.014 /
+0.013 m from their GT centroids (0.05), one table, its median z -0.009 -> -0.010 (|z| < 0.03), its x / y extent 1.557 /
+1.557 -> 1.558 / 1.543 m (> 1.0), lifted instance mIoU 0.964 -> 0.972 (0.9), selection mIoU 0.941 -> 0.919 (0.85)."""
 LIVE = RunRecipe("ilov3splat", 300, {**TINY_SETTINGS, "pipeline.model.densify_grad_thresh": 0.003})
 """test_live_clustering's live panel: the joint model on the small scene, driven while it trains (refined every 5 steps,
 fewer splits than TINY so that it stays a few thousand Gaussians); the iterations are a bound, the test stops

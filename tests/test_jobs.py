@@ -58,26 +58,11 @@ def local_jobs(folder: Path) -> SlurmConfig:
 
 
 @pytest.mark.slow
-def test_submitit_shards_equal_one_run(base_scene, reference, tmp_path):
-    from tiny_models import register
-
-    scene = Path(shutil.copytree(base_scene, tmp_path / "scene"))
-    config = tiny_config(scene, executor="submitit", shards=2, slurm=local_jobs(tmp_path / "submitit"))
-    report = preprocess_scene(config, shard_initializer=register)
-    assert report.computed == {s: NUM_VIEWS for s in STAGES} and report.reused == {s: 0 for s in STAGES}
-    assert report.cache is not None and report.cache.stems == [f"frame_{i:05d}" for i in range(NUM_VIEWS)]
-    assert cache_files(scene) == cache_files(reference)
-    # every job wrote its log into the submitit folder: two shards of the array and the finalize job
-    logs = sorted(p.name for p in (tmp_path / "submitit").glob("*_log.err"))
-    assert len(logs) == 3
-    # a rerun resubmits, and the shards find every view on disk
-    again = preprocess_scene(config, shard_initializer=register)
-    assert again.computed == {s: 0 for s in STAGES} and again.reused == {s: NUM_VIEWS for s in STAGES}
-    assert again.models_loaded == []
-
-
-@pytest.mark.slow
-def test_failed_shard_is_named_and_the_rest_kept(base_scene, reference, tmp_path, capsys):
+def test_failed_shard_is_named_then_the_rerun_equals_one_run(base_scene, reference, tmp_path, capsys):
+    """An array of two shard jobs, one failing on a corrupt view: named in one line with its log, exit status 2, the
+    other views kept, no finalize; with the view fixed the rerun computes only it and the finalize job writes the
+    cache of one sequential run; a third run resubmits and the shards find every view on disk. (One test: each
+    submitit round starts three job processes.)"""
     from tiny_models import register
 
     scene = Path(shutil.copytree(base_scene, tmp_path / "scene"))
@@ -95,10 +80,19 @@ def test_failed_shard_is_named_and_the_rest_kept(base_scene, reference, tmp_path
     assert not (scene / "ilov3splat_cache" / "manifest.json").exists()  # no finalize after a failed shard
     masks = sorted(p.stem for p in (scene / "ilov3splat_cache" / "masks").glob("*.npy"))
     assert masks == ["frame_00000", "frame_00001", "frame_00002", "frame_00003", "frame_00005"]
+    # every job wrote its log into the submitit folder: here the two shards of the array, no finalize job
+    assert len(list((tmp_path / "submitit").glob("*_log.err"))) == 2
     # fixed image: the rerun computes view 4 only and the cache equals the one-process cache
     (scene / "images" / "frame_00004.png").write_bytes(good)
     report = preprocess_scene(config, shard_initializer=register)
     assert report.computed == {s: 1 for s in STAGES} and report.reused == {s: NUM_VIEWS - 1 for s in STAGES}
+    assert report.cache is not None and report.cache.stems == [f"frame_{i:05d}" for i in range(NUM_VIEWS)]
+    assert cache_files(scene) == cache_files(reference)
+    assert len(list((tmp_path / "submitit").glob("*_log.err"))) == 2 + 3  # two shards and the finalize job
+    # a rerun resubmits, and the shards find every view on disk
+    again = preprocess_scene(config, shard_initializer=register)
+    assert again.computed == {s: 0 for s in STAGES} and again.reused == {s: NUM_VIEWS for s in STAGES}
+    assert again.models_loaded == []
     assert cache_files(scene) == cache_files(reference)
 
 

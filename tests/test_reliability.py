@@ -431,15 +431,16 @@ def test_preprocess_read_only_scene_before_any_model(preprocessed, monkeypatch, 
 # 5. Scene mistakes checked before nerfstudio parses
 
 
-@pytest.mark.slow
-def test_ns_train_without_transforms_json_is_one_line(tmp_path):
+def test_ns_train_without_transforms_json_is_one_line(tmp_path, capsys):
+    import runs
+
     scene = tmp_path / "scene"
     (scene / "images").mkdir(parents=True)
-    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--vis", "tensorboard",
-               "--output-dir", str(tmp_path / "out"), "nerfstudio-data", "--data", str(scene)]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert_one_line_error(result.returncode, result.stderr, scene / "transforms.json", "ns-process-data")
-    assert "Traceback" not in result.stdout
+    code = runs.ns_train_console("ilov3splat", "--vis", "tensorboard", "--output-dir", tmp_path / "out",
+                                 "nerfstudio-data", "--data", scene)  # fmt: skip
+    out, err = capsys.readouterr()
+    assert_one_line_error(code, err, scene / "transforms.json", "ns-process-data")
+    assert "Traceback" not in out
 
 
 def _edit_transforms(scene: Path, edit: Callable[[dict], None]) -> None:

@@ -95,16 +95,18 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
     assert num_saved != 800  # the scene's 800 seed points: densification ran before the save
 
 
-def test_missing_cache_is_one_line_error(tmp_path: Path) -> None:
+def test_missing_cache_is_one_line_error(tmp_path: Path, capsys) -> None:
+    import runs
+
     from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 
     scene = generate_scene(SyntheticSceneConfig(seed=1, num_views=12, width=32, height=24), tmp_path / "scene")
-    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--vis", "tensorboard",
-               "--output-dir", str(tmp_path / "out"), "nerfstudio-data", "--data", str(scene)]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert result.returncode == 2
-    assert "Traceback" not in result.stderr + result.stdout
-    last = result.stderr.strip().splitlines()[-1]
+    code = runs.ns_train_console("ilov3splat", "--vis", "tensorboard", "--output-dir", tmp_path / "out",
+                                 "nerfstudio-data", "--data", scene)  # fmt: skip
+    out, err = capsys.readouterr()
+    assert code == 2
+    assert "Traceback" not in err + out
+    last = err.strip().splitlines()[-1]
     assert last.startswith("error: ") and "no semantic cache" in last and "ilov3splat-oracle-cache" in last
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").rglob("*.ckpt"))
 
@@ -126,12 +128,13 @@ def test_non_default_cache_flows_from_training_to_query(small_scene: Path, tmp_p
     shutil.copytree(small_scene, scene)
     build_oracle_cache(OracleCacheConfig(data=scene, cache_dir_name="alt_cache", clip_dim=48, dino_dim=6, seed=7))
     # An explicit width that contradicts the cache stops ns-train at setup with one line, before any step.
-    command = [sys.executable, "-m", "nerfstudio.scripts.train", "ilov3splat", "--vis", "tensorboard",
-               "--output-dir", str(tmp_path / "bad"), "--pipeline.datamanager.cache-dir-name", "alt_cache",
-               "--pipeline.model.clip-dim", "512", "nerfstudio-data", "--data", str(scene)]  # fmt: skip
-    bad = subprocess.run(command, capture_output=True, text=True, check=False)
-    assert bad.returncode == 2 and "Traceback" not in bad.stderr + bad.stdout
-    last = bad.stderr.strip().splitlines()[-1]
+    capsys.readouterr()
+    code = runs.ns_train_console("ilov3splat", "--vis", "tensorboard", "--output-dir", tmp_path / "bad",
+                                 "--pipeline.datamanager.cache-dir-name", "alt_cache", "--pipeline.model.clip-dim",
+                                 "512", "nerfstudio-data", "--data", scene)  # fmt: skip
+    out, err = capsys.readouterr()
+    assert code == 2 and "Traceback" not in err + out
+    last = err.strip().splitlines()[-1]
     assert last.startswith("error: --pipeline.model.clip-dim 512 contradicts the semantic cache alt_cache"), last
     assert not list((tmp_path / "bad").rglob("*.ckpt"))
 
