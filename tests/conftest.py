@@ -31,8 +31,8 @@ TRAINED_RUN_FIXTURES = {"semantic_run", "open_backdrop_run", "tiny_run", "tiny_r
 
 RUN_SECONDS = {
     "semantic_run": 300,
-    "open_backdrop_run": 200,
-    "lift_rgb_run": 120,
+    "open_backdrop_run": 170,
+    "lift_rgb_run": 80,
     "tiny_run": 40,
     "tiny_scannet_run": 30,
 }

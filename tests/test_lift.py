@@ -189,12 +189,18 @@ def _check_demo_queries(config: Path) -> None:
     positions = run.gaussians_in_scene_frame()
     centroids = _gt_centroids(run.scene_dir)
     found = sorted(positions[inst.gaussian_indices.numpy()].mean(0).tolist() for inst in red.selection.instances)
+    table_points = [positions[i.gaussian_indices.numpy()] for i in table.selection.instances]
+    distances = [min(np.linalg.norm(np.array(f) - centroids[g]) for f in found) for g in (1, 4)] if found else []
+    print(f"{config.parent.name}: {len(found)} red balls, {np.round(distances, 4).tolist()} m from GT 1 and 4; "
+          f"{len(table_points)} table instance(s), median z "
+          f"{[round(float(np.median(t[:, 2])), 4) for t in table_points]}, "
+          f"x/y extent {[np.round(np.ptp(t[:, :2], axis=0), 3).tolist() for t in table_points]}")  # fmt: skip
     assert len(found) == 2, red.summary()
     # the two red balls (GT instances 1 and 4), one each, within 5 cm of their GT centroids
     for gt in (centroids[1], centroids[4]):
         assert min(np.linalg.norm(np.array(f) - gt) for f in found) < 0.05, (found, centroids)
     assert len(table.selection.instances) == 1
-    table_points = positions[table.selection.instances[0].gaussian_indices.numpy()]
+    table_points = table_points[0]
     assert abs(float(np.median(table_points[:, 2]))) < 0.03  # the table top is the plane z = 0
     assert np.ptp(table_points[:, 0]) > 1.0 and np.ptp(table_points[:, 1]) > 1.0  # 1.5 m square
     assert banana.selection.is_empty
@@ -216,6 +222,8 @@ def test_lifted_run_scores_and_records_how_it_was_made(lifted_runs: dict, tmp_pa
     config = lifted_runs["rgb"]
     instances = eval_instances(EvalInstancesConfig(load_config=config, output_path=tmp_path / "i.json"))
     selection = eval_selection(EvalSelectionConfig(load_config=config, output_path=tmp_path / "s.json"))
+    print(f"lifted run: instance mIoU {instances['miou']:.4f} ({instances['num_gt']} GT), selection mIoU "
+          f"{selection['miou']:.4f}")  # fmt: skip
     assert instances["miou"] > 0.9 and instances["num_gt"] == 5, instances
     assert selection["miou"] > 0.85, selection
     # ns-eval renders the lifted run as the source (same Gaussians): the same PSNR

@@ -300,7 +300,7 @@ def test_per_view_selection_and_photometric_numbers() -> None:
 # ---------------------------------------------------------------------------------------------- trained (slow)
 
 TRAINED_SCENE = runs.OPEN_BACKDROP_SCENE
-"""CI size of the held-out variant (runs.OPEN_BACKDROP: 300 steps of ilov3splat-short, semantic losses from 100)."""
+"""CI size of the held-out variant (runs.OPEN_BACKDROP: 250 steps of ilov3splat-short, semantic losses from 100)."""
 
 
 @pytest.fixture(scope="module")
