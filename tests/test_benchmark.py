@@ -123,6 +123,12 @@ def test_synthetic_suite_end_to_end_then_through_submitit(tmp_path: Path, capsys
         assert r["psnr_min"] == min(v["psnr"] for v in r["per_view"].values())
         assert r["psnr_min_view"] in r["per_view"] and r["selection_worst_view"] in r["selection_per_view"]
         assert f"{r['psnr_min']:.2f} ({r['psnr_min_view']})" in markdown
+        # the ns-train / ns-eval console scripts' own output: nerfstudio's FutureWarnings (it imports its modules
+        # before any plugin) but none of ours, and no CUDA notice on a CPU machine
+        for log in ("train.log", "eval.log"):
+            text = (out / name / "logs" / log).read_text()
+            future = [line for line in text.splitlines() if "FutureWarning" in line]
+            assert not [line for line in future if "ilov3splat_ns" in line] and "No CUDA runtime" not in text, log
     images = sorted((tmp_path / "data" / "synthetic" / "tiny_b" / "images").glob("*.png"))
     assert np.asarray(Image.open(images[0])).shape[-1] == 3  # the variant's images are opaque RGB
     # The two scenes trained at the same time (the local executor, --jobs 2): their train stages overlap.
@@ -164,7 +170,9 @@ def test_synthetic_suite_end_to_end_then_through_submitit(tmp_path: Path, capsys
     assert c["status"] == "done" and set(c["timings_s"]) == {"preprocess", "train", "eval"}
     assert 0.0 <= c["selection_miou"] <= 1.0 and c["instance_count"] >= 4
     printed = capsys.readouterr().out
-    for stage in ("preprocess", "train", "eval"):
+    # the failed run's preprocess job built the cache: no job for it now, a job for each stage after it
+    assert "tiny_c: preprocess done before, no job" in printed and "tiny_c: preprocess job " not in printed
+    for stage in ("train", "eval"):
         assert f"tiny_c: {stage} job " in printed
     # within a scene the jobs ran one after the other
     times = json.loads((out / "tiny_c" / "stage_times.json").read_text())

@@ -1,7 +1,9 @@
 """`ns-train ilov3splat` → `ns-eval` → resume, as a user runs them, on a small synthetic scene (CPU).
 
 test_train_eval_resume is the suite's one training through the `ns-train` console script (its flags, the progress
-log, resume); every other trained run of the tests is trained in-process (tests/runs.py)."""
+log, resume); every other trained run of the tests is trained in-process (tests/runs.py), and so is its ns-eval (the
+`ns-eval` console script runs in the benchmark's eval stages, tests/test_benchmark.py). The bad-input checks call
+ns-train's entry point in this process (`runs.ns_train_console`)."""
 
 from __future__ import annotations
 
@@ -62,16 +64,14 @@ def test_ns_train_lists_the_method_and_its_short_variant(monkeypatch, capsys) ->
 
 
 def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
+    import runs
+
     run_dir = _train(small_scene, tmp_path, 20)
     checkpoints = sorted((run_dir / "nerfstudio_models").glob("step-*.ckpt"))
     assert checkpoints and checkpoints[-1].name == "step-000000019.ckpt"
 
-    eval_json = tmp_path / "eval.json"
-    result = _ns("eval", "--load-config", str(run_dir / "config.yml"), "--output-path", str(eval_json))
-    results = json.loads(eval_json.read_text())["results"]
-    # ns-eval imports nerfstudio's modules (and their FutureWarnings) before any plugin; none of ours, no CUDA notice.
-    future = [line for line in result.stderr.splitlines() if "FutureWarning" in line]
-    assert not [line for line in future if "ilov3splat_ns" in line] and "No CUDA runtime" not in result.stderr
+    # ns-eval in this process (its console script runs in the benchmark's eval stage, tests/test_benchmark.py)
+    results = runs.ns_eval(run_dir / "config.yml", tmp_path / "eval.json")
     # 20 iterations at 1/4 resolution from the coloured point cloud reproduce the scene coarsely (an untrained
     # model, opacity 0.1 everywhere, scores below 9 dB here).
     assert results["psnr"] > 12.0

@@ -102,19 +102,28 @@ def _run_logged(command: List[str], log: Path) -> None:
         raise BenchmarkError(f"{shlex.join(command[:4])} ... exited {returncode}; log: {log}")
 
 
-def _preprocess(scene: SceneConfig, scene_dir: Path, logs: Path) -> None:
+def _cache_ready(scene: SceneConfig, scene_dir: Path) -> bool:
+    """Whether the scene folder holds a whole semantic cache (and a synthetic scene its images): the preprocess
+    stage's output."""
     from ilov3splat_ns.formats.cache_layout import CacheError
     from ilov3splat_ns.formats.cache_reader import SemanticCache
 
     if scene.preprocess == "oracle" and not (scene_dir / "transforms.json").is_file():
+        return False
+    try:
+        SemanticCache.open(scene_dir)
+    except CacheError:
+        return False
+    return True
+
+
+def _preprocess(scene: SceneConfig, scene_dir: Path, logs: Path) -> None:
+    if scene.preprocess == "oracle" and not (scene_dir / "transforms.json").is_file():
         from ilov3splat_ns.synthetic.scene import SyntheticSceneConfig, generate_scene
 
         generate_scene(SyntheticSceneConfig(**scene.synthetic), scene_dir)
-    try:
-        SemanticCache.open(scene_dir)
+    if _cache_ready(scene, scene_dir):
         return  # already built
-    except CacheError:
-        pass
     if scene.preprocess == "oracle":
         from ilov3splat_ns.preprocess.oracle import OracleCacheConfig, build_oracle_cache
 
@@ -160,7 +169,7 @@ def run_scene_stage(
     logs = folder / "logs"
     scene_dir = (data_root / scene.data).resolve()
     labels = (data_root / scene.labels).resolve() if scene.labels else None
-    run_dir = folder / "runs" / scene.scene / scene.method / "run"
+    run_dir = _run_dir(scene, out_dir)
     eval_json = folder / "eval.json"
 
     _status(folder, stage)
@@ -169,7 +178,7 @@ def run_scene_stage(
     if stage == "preprocess":
         _preprocess(scene, scene_dir, logs)
     elif stage == "train":
-        if not _finished(run_dir / "nerfstudio_models" / f"step-{iterations - 1:09d}.ckpt"):
+        if not _finished(_final_checkpoint(scene, out_dir, iterations)):
             _run_logged(train_command(scene, scene_dir, folder / "runs", iterations, labels), logs / "train.log")
     elif stage == "eval":
         _run_logged([sys.executable, "-m", "nerfstudio.scripts.eval", "--load-config", str(run_dir / "config.yml"),
@@ -203,6 +212,25 @@ def _stage_times(folder: Path) -> Dict[str, Dict]:
         return json.loads((folder / STAGE_TIMES_FILE).read_text(encoding="utf8"))
     except (OSError, json.JSONDecodeError):
         return {}
+
+
+def _run_dir(scene: SceneConfig, out_dir: Path) -> Path:
+    return out_dir / scene.scene / "runs" / scene.scene / scene.method / "run"
+
+
+def _final_checkpoint(scene: SceneConfig, out_dir: Path, iterations: int) -> Path:
+    return _run_dir(scene, out_dir) / "nerfstudio_models" / f"step-{iterations - 1:09d}.ckpt"
+
+
+def _stage_done(stage: str, scene: SceneConfig, data_root: Path, out_dir: Path, iterations: int) -> bool:
+    """Whether a stage's output is there already (preprocess: the images and a whole cache; train: the whole final
+    checkpoint), so that --executor submitit submits no job for it. Eval is done only with the scene's result,
+    which is kept before any stage runs."""
+    if stage == "preprocess":
+        return _cache_ready(scene, (data_root / scene.data).resolve())
+    if stage == "train":
+        return _finished(_final_checkpoint(scene, out_dir, iterations))
+    return False
 
 
 def _finished(checkpoint: Path) -> bool:
@@ -267,8 +295,13 @@ def _scene_jobs(config: BenchmarkConfig, scene: SceneConfig, data_root: Path, ou
     from ilov3splat_ns.utils.jobs import failed_jobs, job_failure, make_executor, submit_after
 
     executor = make_executor(config.slurm, _jobs_folder(config, out_dir), f"benchmark-{scene.scene}")
+    iterations = config.iterations or scene.iterations
     jobs, names = [], []
     for stage in STAGES:
+        if not jobs and _stage_done(stage, scene, data_root, out_dir, iterations):
+            # a rerun: a job (queued on SLURM) only to find the output there is not submitted
+            print(f"{scene.scene}: {stage} done before, no job")
+            continue
         try:
             job = submit_after(executor, jobs[-1:], names[-1:], run_scene_stage, stage, scene, data_root, out_dir,
                                config.iterations)  # fmt: skip
