@@ -393,6 +393,25 @@ def test_culled_gaussians_give_finite_zero_gradients():
     assert means.grad[:3].abs().max().item() == 0.0
 
 
+@pytest.mark.parametrize("budget", [0, 3 * 64 * 2])
+def test_backward_from_kept_steps_equals_recomputed(small_steps, monkeypatch, budget):
+    # The backward reads the forward's step values for the first BACKWARD_CACHE_PAIRS pairs and recomputes the rest:
+    # every output and gradient bitwise the same as all kept (the default budget here), with none or some kept.
+    def render():
+        means, quats, scales, opacities, colors, viewmats, Ks = _random_scene(40, 32, 24, n_cams=2, seed=5)
+        params = [t.requires_grad_(True) for t in (means, quats, scales, opacities, colors)]
+        rgb, alpha, meta = reference_rasterization(*params, viewmats, Ks, 32, 24, absgrad=True,
+                                                   backgrounds=torch.tensor([[0.1, 0.2, 0.3], [0.3, 0.2, 0.1]]))  # fmt: skip
+        weights = torch.rand(rgb.shape, generator=torch.Generator().manual_seed(1))
+        ((rgb * weights).sum() + alpha.square().sum()).backward()
+        return [rgb, alpha, meta["means2d"].absgrad, *(p.grad for p in params)]
+
+    kept = render()
+    monkeypatch.setattr(rr, "BACKWARD_CACHE_PAIRS", budget)
+    for a, b in zip(kept, render()):
+        assert torch.equal(a, b)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # channels and SH
 # ---------------------------------------------------------------------------------------------------------------

@@ -18,9 +18,10 @@ Compositing is one `torch.autograd.Function` with a hand-written backward, like 
   once ([tiles, 64 pixels, step] tensors, chunked so no step holds more than `max_pairs_per_chunk` pairs), the
   transmittance within a step is a `cumprod` seeded with the carried per-pixel transmittance, and sub-tiles whose
   pixels are all finished drop out, so opaque scenes stop early as gsplat does;
-- only the per-step start transmittances are kept for backward, which recomputes each step back to front and
-  carries one scalar per pixel (the colour-gradient dot product of everything behind), so memory stays bounded by
-  one chunk whether or not gradients are needed, and |dL/dmeans2d| per pixel (absgrad) comes for free.
+- the backward walks the steps back to front and carries one scalar per pixel (the colour-gradient dot product of
+  everything behind), so |dL/dmeans2d| per pixel (absgrad) comes for free; it reuses the forward's step values for
+  the first `BACKWARD_CACHE_PAIRS` pairs (small renders: all of them, about half the backward's work) and recomputes
+  the others from the per-step start transmittances, so memory stays bounded by that budget plus one chunk.
 """
 
 from __future__ import annotations
@@ -41,6 +42,9 @@ SUBTILE_SIZE = 8
 CANDIDATES_PER_STEP = 32
 #: Upper bound on (pixel, Gaussian) pairs held in memory at once within a step.
 MAX_PAIRS_PER_CHUNK = 1 << 22
+#: (pixel, Gaussian) pairs of a differentiable forward whose step values are kept for the backward (the first ones;
+#: about 30 bytes a pair, ~250 MB at most); the backward recomputes the steps beyond. The same floats either way.
+BACKWARD_CACHE_PAIRS = 1 << 23
 
 ALPHA_MAX = 0.999  # gsplat 1.4.0 rasterize_to_pixels_fwd.cu: min(0.999f, opac * __expf(-sigma))
 ALPHA_MIN = 1.0 / 255.0  # skipped below this
@@ -383,6 +387,11 @@ def _eval_step(lists: Dict, tiles: Tensor, step: int, per_step: int, means2d_f, 
     }
 
 
+_BACKWARD_VALUES = ("ids", "present", "dx", "dy", "ca", "cb", "cc", "vis", "alpha_raw", "alpha", "included", "T_excl",
+                    "weights")  # fmt: skip
+"""The values of `_eval_step` the backward reads."""
+
+
 def _chunks(tiles: Tensor, tiles_per_chunk: int) -> List[Tensor]:
     return list(torch.split(tiles, tiles_per_chunk)) if tiles.numel() else []
 
@@ -401,18 +410,24 @@ class _RasterizeToPixels(torch.autograd.Function):
         done = ~lists["inside"]
         out = torch.zeros(n_tiles, P, D, dtype=colors.dtype, device=colors.device)
         tiles_per_chunk = max(1, max_pairs // (P * per_step))
-        steps = []  # per step: (active tiles, T at start, done at start) -- all backward needs
+        steps = []  # per step: (active tiles, T at start, done at start) -- what the backward recomputes from
+        kept = []  # per step and chunk: the step values the backward reads, or None (recomputed)
+        budget = BACKWARD_CACHE_PAIRS if any(ctx.needs_input_grad[:5]) else 0
         n_steps = int(math.ceil(int(lists["tile_counts"].max().item()) / per_step)) if n_tiles else 0
         for step in range(n_steps):
             active = torch.nonzero((lists["tile_counts"] > step * per_step) & ~done.all(dim=1)).flatten()
             if active.numel() == 0:
                 break
             steps.append((active, T[active], done[active]))
+            kept.append([])
             for tiles in _chunks(active, tiles_per_chunk):
                 r = _eval_step(lists, tiles, step, per_step, means2d_f, conics_f, opac_f, T[tiles], done[tiles])
                 out[tiles] += torch.bmm(r["weights"], colors_f[r["ids"]])
                 T[tiles] = r["T_end"]
                 done[tiles] = r["done_end"]
+                pairs = r["weights"].numel()
+                kept[-1].append({k: r[k] for k in _BACKWARD_VALUES} if pairs <= budget else None)
+                budget -= pairs if pairs <= budget else 0
         T = torch.where(lists["inside"], T, torch.ones_like(T))
         if backgrounds is not None:
             out = out + T[:, :, None] * backgrounds[lists["tile_camera"]][:, None, :]
@@ -420,6 +435,7 @@ class _RasterizeToPixels(torch.autograd.Function):
         render_colors = _tiles_to_image(out, *geom)
         render_alphas = _tiles_to_image((1.0 - T)[:, :, None], *geom)
         ctx.lists, ctx.dims, ctx.steps, ctx.absgrad, ctx.geom = lists, dims, steps, absgrad, geom
+        ctx.kept = kept
         ctx.has_bg = backgrounds is not None
         ctx.save_for_backward(means2d, conics, colors, opacities, backgrounds if ctx.has_bg else None, T)
         return render_colors, render_alphas
@@ -451,13 +467,18 @@ class _RasterizeToPixels(torch.autograd.Function):
         v_colors = torch.zeros(M + 1, D, dtype=colors.dtype, device=colors.device)
         P = T_final.shape[1]
         tiles_per_chunk = max(1, max_pairs // (P * per_step))
+        kept, ctx.kept = ctx.kept, None  # freed step by step below (a second backward recomputes)
         for step in reversed(range(len(steps))):
             active, T_start_all, done_start_all = steps[step]
-            for lo in range(0, active.numel(), tiles_per_chunk):
+            for chunk, lo in enumerate(range(0, active.numel(), tiles_per_chunk)):
                 tiles = active[lo : lo + tiles_per_chunk]
-                T_start = T_start_all[lo : lo + tiles_per_chunk]
-                done_start = done_start_all[lo : lo + tiles_per_chunk]
-                r = _eval_step(lists, tiles, step, per_step, means2d_f, conics_f, opac_f, T_start, done_start)
+                r = kept[step][chunk] if kept is not None else None
+                if r is None:
+                    T_start = T_start_all[lo : lo + tiles_per_chunk]
+                    done_start = done_start_all[lo : lo + tiles_per_chunk]
+                    r = _eval_step(lists, tiles, step, per_step, means2d_f, conics_f, opac_f, T_start, done_start)
+                else:
+                    kept[step][chunk] = None
                 ids = torch.where(r["present"], r["ids"], torch.full_like(r["ids"], M))
                 cand_colors = colors_f[r["ids"]]  # [n, B, D]
                 gc = g_c[tiles]  # [n, P, D]
