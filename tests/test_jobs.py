@@ -155,10 +155,16 @@ def test_slurm_scripts_of_an_array_and_its_dependent_job(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_job_killed_before_its_result_is_named_by_its_state(tmp_path):
+def test_a_job_killed_before_its_result_is_named_by_its_state(tmp_path, monkeypatch):
     """A job that ended without writing a result (scancel, a time limit or the OOM killer on SLURM; here a local job
     that aborts) is one line: its name, id, state and log, not a traceback."""
+    from submitit.core.core import Job
+
     from ilov3splat_ns.utils.jobs import job_failure, make_executor
+
+    # submitit waits 15 s for the result file of an ended job (a shared filesystem may show it late); here the
+    # folder is local and the job wrote none: 1 s
+    monkeypatch.setattr(Job, "_results_timeout_s", 1)
 
     executor = make_executor(local_jobs(tmp_path), tmp_path, "killed")
     job = executor.submit(os.abort)  # SIGABRT: the job process dies before submitit writes a result
