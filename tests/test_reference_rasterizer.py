@@ -400,8 +400,8 @@ def test_backward_from_kept_steps_equals_recomputed(small_steps, monkeypatch, bu
     def render():
         means, quats, scales, opacities, colors, viewmats, Ks = _random_scene(40, 32, 24, n_cams=2, seed=5)
         params = [t.requires_grad_(True) for t in (means, quats, scales, opacities, colors)]
-        rgb, alpha, meta = reference_rasterization(*params, viewmats, Ks, 32, 24, absgrad=True,
-                                                   backgrounds=torch.tensor([[0.1, 0.2, 0.3], [0.3, 0.2, 0.1]]))  # fmt: skip
+        backgrounds = torch.tensor([[0.1, 0.2, 0.3], [0.3, 0.2, 0.1]])
+        rgb, alpha, meta = reference_rasterization(*params, viewmats, Ks, 32, 24, absgrad=True, backgrounds=backgrounds)
         weights = torch.rand(rgb.shape, generator=torch.Generator().manual_seed(1))
         ((rgb * weights).sum() + alpha.square().sum()).backward()
         return [rgb, alpha, meta["means2d"].absgrad, *(p.grad for p in params)]
