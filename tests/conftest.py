@@ -30,14 +30,15 @@ TRAINED_RUN_FIXTURES = {"semantic_run", "open_backdrop_run", "tiny_run", "tiny_r
 """The session fixtures below that train: a test that uses one, directly or through another fixture, is `slow`."""
 
 RUN_SECONDS = {
-    "semantic_run": 300,
-    "open_backdrop_run": 170,
-    "lift_rgb_run": 80,
-    "tiny_run": 40,
-    "tiny_scannet_run": 30,
+    "semantic_run": 135,
+    "open_backdrop_run": 85,
+    "lift_rgb_run": 35,
+    "tiny_run": 20,
+    "tiny_rgb_run": 5,
+    "tiny_scannet_run": 10,
 }
-"""Rough training time of the larger runs (one idle core, docs/performance.md "Test suite"): the order in which
-the worker groups start. Unlisted runs count 20 s."""
+"""Rough setup time of the larger runs in the README's command (2026-12-21, docs/performance.md "Test suite"): the
+order in which the worker groups start. Unlisted runs count 20 s."""
 
 MAX_WORKERS = 4
 """Most pytest-xdist workers `-n auto` starts: the longest group (the semantic run and its tests) bounds the time

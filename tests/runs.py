@@ -147,9 +147,9 @@ def ns_eval(config: Path, output_path: Path, render_output_path: Path = None) ->
 
 def ns_train_console(*args) -> int:
     """`ns-train ARGS` in this process: nerfstudio's console entry point with `sys.argv[0]` "ns-train", so that our
-    errors read as under the console script (`utils.cli.under_nerfstudio_cli`); returns its exit code (0, or the
-    SystemExit's). For the runs that stop before training (bad input): one interpreter less than a subprocess (an
-    ns-* start imports nerfstudio's every method, ~14 s on one core). Read its output with pytest's capsys."""
+    errors read as under the console script (`utils.cli.under_nerfstudio_cli`); returns its exit code as `console`
+    does. For the runs that stop before training (bad input): one interpreter less than a subprocess (an ns-* start
+    imports nerfstudio's every method, ~14 s on one core). Read its output with pytest's capsys."""
     import sys
 
     from nerfstudio.scripts.train import entrypoint
@@ -158,12 +158,9 @@ def ns_train_console(*args) -> int:
     sys.argv = ["ns-train", *(str(a) for a in args)]
     try:
         with restoring_writers():
-            entrypoint()
-    except SystemExit as exit_:
-        return exit_.code if isinstance(exit_.code, int) else 1
+            return _exit_code(entrypoint)
     finally:
         sys.argv = argv
-    return 0
 
 
 def copy_run(config: Path, root: Path) -> Path:
@@ -186,8 +183,13 @@ def console(main, config_type, *args) -> int:
     exit code (0, or the SystemExit's: 2 for a user error). Read its output with pytest's capsys."""
     from ilov3splat_ns.utils.cli import run_cli
 
+    return _exit_code(lambda: run_cli(main, config_type, [str(a) for a in args]))
+
+
+def _exit_code(script) -> int:
+    """Run a console script's body: 0, or the code of the SystemExit it raised (1 for one that is no number)."""
     try:
-        run_cli(main, config_type, [str(a) for a in args])
+        script()
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else 1
     return 0

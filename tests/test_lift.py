@@ -189,18 +189,17 @@ def _check_demo_queries(config: Path) -> None:
     positions = run.gaussians_in_scene_frame()
     centroids = _gt_centroids(run.scene_dir)
     found = sorted(positions[inst.gaussian_indices.numpy()].mean(0).tolist() for inst in red.selection.instances)
-    table_points = [positions[i.gaussian_indices.numpy()] for i in table.selection.instances]
+    tables = [positions[i.gaussian_indices.numpy()] for i in table.selection.instances]
     distances = [min(np.linalg.norm(np.array(f) - centroids[g]) for f in found) for g in (1, 4)] if found else []
     print(f"{config.parent.name}: {len(found)} red balls, {np.round(distances, 4).tolist()} m from GT 1 and 4; "
-          f"{len(table_points)} table instance(s), median z "
-          f"{[round(float(np.median(t[:, 2])), 4) for t in table_points]}, "
-          f"x/y extent {[np.round(np.ptp(t[:, :2], axis=0), 3).tolist() for t in table_points]}")  # fmt: skip
+          f"{len(tables)} table instance(s), median z {[round(float(np.median(t[:, 2])), 4) for t in tables]}, "
+          f"x/y extent {[np.round(np.ptp(t[:, :2], axis=0), 3).tolist() for t in tables]}")  # fmt: skip
     assert len(found) == 2, red.summary()
     # the two red balls (GT instances 1 and 4), one each, within 5 cm of their GT centroids
     for gt in (centroids[1], centroids[4]):
         assert min(np.linalg.norm(np.array(f) - gt) for f in found) < 0.05, (found, centroids)
     assert len(table.selection.instances) == 1
-    table_points = table_points[0]
+    table_points = tables[0]
     assert abs(float(np.median(table_points[:, 2]))) < 0.03  # the table top is the plane z = 0
     assert np.ptp(table_points[:, 0]) > 1.0 and np.ptp(table_points[:, 1]) > 1.0  # 1.5 m square
     assert banana.selection.is_empty

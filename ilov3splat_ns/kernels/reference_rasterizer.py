@@ -20,8 +20,9 @@ Compositing is one `torch.autograd.Function` with a hand-written backward, like 
   pixels are all finished drop out, so opaque scenes stop early as gsplat does;
 - the backward walks the steps back to front and carries one scalar per pixel (the colour-gradient dot product of
   everything behind), so |dL/dmeans2d| per pixel (absgrad) comes for free; it reuses the forward's step values for
-  the first `BACKWARD_CACHE_PAIRS` pairs (small renders: all of them, about half the backward's work) and recomputes
-  the others from the per-step start transmittances, so memory stays bounded by that budget plus one chunk.
+  the first `BACKWARD_CACHE_PAIRS` pairs (small renders: all of them; the tests' 112x84 training 133 -> 125 s) and
+  recomputes the others from the per-step start transmittances, so memory stays bounded by that budget plus one
+  chunk.
 """
 
 from __future__ import annotations
@@ -425,9 +426,9 @@ class _RasterizeToPixels(torch.autograd.Function):
                 out[tiles] += torch.bmm(r["weights"], colors_f[r["ids"]])
                 T[tiles] = r["T_end"]
                 done[tiles] = r["done_end"]
-                pairs = r["weights"].numel()
-                kept[-1].append({k: r[k] for k in _BACKWARD_VALUES} if pairs <= budget else None)
-                budget -= pairs if pairs <= budget else 0
+                keep = r["weights"].numel() <= budget
+                kept[-1].append({k: r[k] for k in _BACKWARD_VALUES} if keep else None)
+                budget -= r["weights"].numel() if keep else 0
         T = torch.where(lists["inside"], T, torch.ones_like(T))
         if backgrounds is not None:
             out = out + T[:, :, None] * backgrounds[lists["tile_camera"]][:, None, :]

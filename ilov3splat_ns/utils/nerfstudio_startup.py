@@ -7,8 +7,9 @@ tell method registration (return) from a user choosing that method on the comman
 instructions). `inspect.stack()` reads the source line of every frame on the stack and, for each, searches
 `sys.modules` for the file's module, which torch's compiler modules make long: 26 such calls at every ns-train,
 ns-eval, ns-viewer and ns-render start (`ns-train ilov3splat --help`: 19.3 s before, 14.6 s after, one core here).
-The same question asked of the frame object alone (`sys._getframe(2).f_code.co_name`) costs microseconds. nerfstudio's method list imports this plugin's entry point (discover_methods) before it builds the
-stubs, so importing `ilov3splat_ns.ilov3splat_config` installs the check in time.
+The same question asked of the frame object alone (`sys._getframe(2).f_code.co_name`) costs microseconds.
+nerfstudio's method list imports this plugin's entry point (discover_methods) before it builds the stubs, so
+importing `ilov3splat_ns.ilov3splat_config` installs the check in time.
 
 Only the registration case is answered here; any other construction (the CLI's) calls nerfstudio's own
 `__post_init__` unchanged, so its install prompt behaves as before.
