@@ -96,11 +96,19 @@ if [ -n "${SPEED:-}" ]; then
     #   profile  host ms per Python function of a training run (cProfile), splatfacto and the joint model,
     #            PROFILE_ITERS (default 1000), PROFILE_ARGS extra ns-train flags for both
     #   preprocess  preprocessing stages per 1000x750 view (random weights; .whl carried)
+    #   triton   the Triton hash grid's CUDA tests (a failed compile's whole traceback in the log), then its speed
+    #            against the torch reference at 300k and 1M points
     #   trace    torch.profiler over TRACE_STEPS (20) iterations of splatfacto and the joint model on lego at full
     #            resolution (benchmarks/train_step_trace.py): host ms per op, GPU busy/idle, syncs, one step's peak
     #            memory and the memory per optimiser group; TRACE_ARGS extra ns-train flags for both
     python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
     for part in ${SPEED_PARTS:-tests step lego full cluster}; do case $part in
+    triton)
+        echo "== CUDA tests: Triton hash grid"
+        timeout ${TRITON_TIMEOUT:-150} python -m pytest -q -m gpu tests/test_hash_grid_triton.py -p no:cacheprovider \
+            > "$OUT/pytest_gpu_triton.log" 2>&1; tail -3 "$OUT/pytest_gpu_triton.log"
+        timeout 150 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-300000 1000000} \
+            > "$OUT/hash_grid.log" 2>&1; tail -5 "$OUT/hash_grid.log" ;;
     tests)
         echo "== CUDA tests: lattice render, compiled losses, visible-only field, device-side targets"
         timeout ${TESTS_TIMEOUT:-180} python -m pytest -q -m gpu tests/test_lattice_render.py \

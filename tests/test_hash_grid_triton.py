@@ -196,6 +196,68 @@ def test_auto_on_cpu_keeps_the_reference():
 
 
 # --------------------------------------------------------------------------------------------------------------
+# The compiler's front end (no GPU needed: Triton generates sm_90 code on any machine)
+# --------------------------------------------------------------------------------------------------------------
+
+_ARG_TYPES = {"scale_ptr": "*fp64", "res_ptr": "*i32", "size_ptr": "*i32", "offset_ptr": "*i64", "dense_ptr": "*i32",
+              "n_points": "i32", "out_stride": "i32"}  # fmt: skip
+"""Triton types of the kernels' non-float32 arguments (the rest are float32 pointers)."""
+
+
+def _compile_for_sm90(kernel, constants):
+    """`kernel` compiled for sm_90 as `JITFunction.run` calls it: which parameters are constexpr comes from the
+    function's own annotations, as on a GPU."""
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    constexprs = {p.name: constants[p.name] for p in kernel.params if p.is_constexpr}
+    signature = {p.name: "constexpr" if p.is_constexpr else _ARG_TYPES.get(p.name, "*fp32") for p in kernel.params}
+    return triton.compile(ASTSource(fn=kernel, signature=signature, constexprs=constexprs),
+                          target=GPUTarget("cuda", 90, 32))  # fmt: skip
+
+
+triton = pytest.importorskip("triton") if hash_grid_triton.triton_import_error() is None else None
+needs_front_end = pytest.mark.skipif(triton is None, reason=f"triton: {hash_grid_triton.triton_import_error()}")
+
+
+@needs_front_end
+def test_compiled_kernels_build_for_sm90_with_their_constexprs():
+    """The kernels the CUDA path launches, compiled for an H100 as the JIT would: F, BLOCK, NEED_* are constexpr
+    (lost with the annotations, BLOCK became a runtime integer and every CUDA compile failed in tl.arange, which
+    the interpreter never noticed)."""
+    forward, backward = hash_grid_triton._kernels(interpret=False)
+    assert [p.name for p in forward.params if p.is_constexpr] == ["F", "BLOCK"]
+    assert [p.name for p in backward.params if p.is_constexpr] == ["F", "BLOCK", "NEED_PARAMS", "NEED_X"]
+    constants = {"F": 4, "BLOCK": hash_grid_triton.CUDA_BLOCK, "NEED_PARAMS": True, "NEED_X": True}
+    for kernel in (forward, backward):
+        assert f".entry {kernel.fn.__name__}" in _compile_for_sm90(kernel, constants).asm["ptx"]
+
+
+@needs_front_end
+def test_a_failed_compile_is_summarised_by_its_innermost_error():
+    """Triton re-raises an error inside a device function at the call site without its message; the one-line
+    summary (the auto fallback's warning) names the innermost error, its position and source line."""
+    with pytest.raises(Exception) as caught:
+        _compile_for_sm90(_kernel_with_a_bad_helper, {})
+    summary = hash_grid_triton.error_summary(caught.value)
+    assert summary.startswith("CompilationError: ValueError: arange's range must be a power of 2 (at ")
+    assert summary.endswith("in `return tl.load(x_ptr + tl.arange(0, 3))`)")
+    assert hash_grid_triton.error_summary(RuntimeError("no GPU")) == "RuntimeError: no GPU"
+
+
+if triton is not None:
+    import triton.language as tl
+
+    @triton.jit
+    def _bad_helper(x_ptr):
+        return tl.load(x_ptr + tl.arange(0, 3))
+
+    @triton.jit
+    def _kernel_with_a_bad_helper(x_ptr):
+        tl.store(x_ptr, _bad_helper(x_ptr))
+
+
+# --------------------------------------------------------------------------------------------------------------
 # CUDA (compiled kernels)
 # --------------------------------------------------------------------------------------------------------------
 

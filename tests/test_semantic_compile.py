@@ -126,6 +126,23 @@ def test_cuda_graph_mode_returns_clones_that_carry_gradients():
     torch.testing.assert_close(x.grad, torch.full((4,), 4.0))  # 1 from the clone, 3 from the product
 
 
+def test_cuda_graph_mode_copies_the_gradients_a_replay_left_before_the_next():
+    """Before each call in "reduce-overhead" mode the gradients on the module arguments' parameters are replaced by
+    copies (a replay's backward outputs, which the next replay overwrites): new tensors, same values, so that
+    accumulating over calls sums every call's gradient."""
+    layer = torch.nn.Linear(3, 1)
+    compiled = CompiledFunction(lambda module, x: module(x).sum(), "reduce-overhead", backend="aot_eager")
+    x = torch.arange(6.0).reshape(2, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # aot_eager ignores the mode (a warning): only the wrapper is tested here
+        compiled(layer, x).backward()
+        first = layer.weight.grad
+        compiled(layer, x).backward()
+    assert compiled.compiled and layer.weight.grad.data_ptr() != first.data_ptr()
+    torch.testing.assert_close(layer.weight.grad, 2 * x.sum(0, keepdim=True))
+    torch.testing.assert_close(layer.bias.grad, torch.tensor([4.0]))
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_graph_semantic_losses_equal_eager_and_outlive_the_next_step():
@@ -148,3 +165,35 @@ def test_cuda_graph_semantic_losses_equal_eager_and_outlive_the_next_step():
     for losses, values in kept:
         for name, value in values.items():
             assert torch.equal(losses[name], value), name
+
+
+def accumulated_gradients(model, semantics, steps: int) -> dict:
+    """The parameters' gradients after `steps` backward passes with no zero_grad between them (accumulated)."""
+    for i in range(steps):
+        torch.manual_seed(4 + i)
+        outputs = model.get_outputs(camera().to(model.device))
+        losses = model._semantic_losses(outputs["semantic_features"], semantics, outputs.get("semantic_lattice"))
+        sum(losses.values()).backward()
+    return {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_graph_gradients_accumulate_over_steps_like_eager():
+    """Gradients accumulated over steps without zero_grad (nerfstudio's gradient accumulation) through the CUDA-graph
+    losses equal eager's: the backward graph's outputs, installed as `.grad`, are copied before the next replay
+    overwrites them (pytorch/pytorch#169545: accessing them raised, or the sum silently lost steps)."""
+    semantics = view_semantics("cuda")
+    eager = compiled_joint_model("cuda", clip_dim=24)
+    graphed = compiled_joint_model("cuda", clip_dim=24)
+    graphed._semantic_functions = (
+        CountingFunction(_semantic_terms, "reduce-overhead"),
+        CountingFunction(_sampled_semantic_terms, "reduce-overhead"),
+    )
+    expected = accumulated_gradients(eager, semantics, 4)
+    got = accumulated_gradients(graphed, semantics, 4)
+    assert all(f.compiled for f in graphed._semantic_functions) and graphed._semantic_functions[1].calls == 4
+    heads = {name for name, _ in graphed.named_parameters() if name.startswith("semantic_heads.")}
+    assert heads and heads <= set(got) and set(got) == set(expected)
+    for name, grad in expected.items():
+        torch.testing.assert_close(got[name], grad, rtol=1e-4, atol=1e-5 + 1e-5 * float(grad.abs().max()), msg=name)

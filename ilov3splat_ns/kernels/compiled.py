@@ -32,7 +32,12 @@ class CompiledFunction:
     With "reduce-overhead" the forward and backward replay as CUDA graphs, whose outputs live in the graphs' memory
     and are overwritten by the next replay: each call starts a new step (`cudagraph_mark_step_begin`) and returns
     clones of the tensor outputs, so that what a caller keeps (nerfstudio keeps the losses for logging until the
-    next step) stays valid. The clones cost one tiny copy per output and pass gradients through unchanged.
+    next step) stays valid. The clones cost one tiny copy per output and pass gradients through unchanged. The
+    backward graph's outputs live there too, and autograd installs them as the parameters' ``.grad`` when those are
+    None: before each replay the gradients left on the parameters of the function's ``nn.Module`` arguments are
+    replaced by copies, so that accumulating over steps (no ``zero_grad`` in between, nerfstudio's gradient
+    accumulation) adds to valid tensors (pytorch/pytorch#169545). Training that sets them to None each step pays
+    nothing for it.
     """
 
     def __init__(self, fn: Callable, mode: Optional[str], backend: str = "inductor", name: str = "") -> None:
@@ -57,6 +62,7 @@ class CompiledFunction:
         try:
             if self.mode != "reduce-overhead":
                 return self._compiled(*args, **kwargs)
+            _copy_kept_gradients(args, kwargs)
             torch.compiler.cudagraph_mark_step_begin()
             return _cloned(self._compiled(*args, **kwargs))
         except Exception as error:  # noqa: BLE001 - any compiler failure: the eager function is the same function
@@ -77,3 +83,13 @@ def _cloned(outputs):
     if isinstance(outputs, (tuple, list)):
         return type(outputs)(_cloned(o) for o in outputs)
     return outputs
+
+
+def _copy_kept_gradients(args, kwargs) -> None:
+    """The gradients on the parameters of the module arguments replaced by copies (they may be a previous replay's
+    outputs, which the next replay overwrites)."""
+    for value in (*args, *kwargs.values()):
+        if isinstance(value, torch.nn.Module):
+            for parameter in value.parameters():
+                if parameter.grad is not None:
+                    parameter.grad = parameter.grad.clone()

@@ -466,7 +466,7 @@ class HashGridEncoding(nn.Module):
         try:
             return hash_grid_triton.hash_grid_triton(*args)
         except hash_grid_triton.TRITON_ERRORS as error:  # a GPU/driver Triton cannot compile for
-            _TRITON_RUNTIME_ERROR = f"{type(error).__name__}: {error}"
+            _TRITON_RUNTIME_ERROR = hash_grid_triton.error_summary(error)
             warnings.warn(
                 f"the Triton hash-grid kernels failed ({_TRITON_RUNTIME_ERROR}); using the torch "
                 f"reference from now on (pass implementation='triton' to see the error).",

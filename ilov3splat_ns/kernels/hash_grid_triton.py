@@ -65,6 +65,24 @@ def triton_available(device: torch.device | None = None) -> bool:
     return torch.device(device).type == "cpu"
 
 
+def error_summary(error: BaseException) -> str:
+    """One line for a failed compile or launch. Triton re-raises a failure inside a device function at each call
+    site with no message, the real one kept only as the cause: this names the innermost error, and the position and
+    source line of the innermost compile error."""
+    chain = [error]
+    while chain[-1].__cause__ is not None:
+        chain.append(chain[-1].__cause__)
+    inner = chain[-1]
+    message = next((line.strip() for line in reversed(str(inner).splitlines()) if line.strip() not in ("", "^")), "")
+    summary = f"{type(error).__name__}: " + ("" if inner is error else f"{type(inner).__name__}: ") + message
+    for link in reversed(chain):
+        lines = [line.strip() for line in str(link).splitlines()]
+        if lines and lines[0].startswith("at ") and "^" in lines[2:]:
+            summary += f" ({lines[0].rstrip(':')} in `{lines[lines.index('^', 2) - 1]}`)"
+            break
+    return summary
+
+
 if triton is not None:
 
     def _program_level(scale_ptr, res_ptr, size_ptr, offset_ptr, dense_ptr, n_points, BLOCK: tl.constexpr):
@@ -225,9 +243,12 @@ def _kernels(interpret: bool) -> tuple[Any, Any]:
 
 
 def _bound(fn: Any, scope: dict[str, Any]) -> Any:
-    """``fn`` (same code and source) resolving its global names in ``scope``."""
+    """``fn`` (same code, source and annotations) resolving its global names in ``scope``. The annotations carry
+    ``tl.constexpr``: without them the compiler takes ``BLOCK`` for a runtime integer, which ``tl.arange`` rejects
+    (the interpreter does not mind)."""
     bound = types.FunctionType(fn.__code__, scope, fn.__name__, fn.__defaults__, fn.__closure__)
     bound.__qualname__, bound.__doc__ = fn.__qualname__, fn.__doc__
+    bound.__annotations__, bound.__kwdefaults__ = dict(fn.__annotations__), fn.__kwdefaults__
     return bound
 
 
