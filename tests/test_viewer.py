@@ -250,24 +250,23 @@ class _Page:
         found = re.search(r"Resolution: (\d+)x(\d+)px", text)
         return max(int(found.group(1)), int(found.group(2))) if found else 0
 
-    def settled(self, unlike: Optional[np.ndarray] = None, timeout: float = 240) -> np.ndarray:
-        """The 3D view once the viewer's full-resolution frame ("Max res") is shown and two screenshots 3 s apart
-        agree; with `unlike`, only after a frame different from it has arrived."""
+    def settled(self, unlike: Optional[np.ndarray] = None, timeout: float = 240, polls: int = 3) -> np.ndarray:
+        """The 3D view once the viewer's full-resolution frame ("Max res") is shown and `polls` screenshots in a
+        row, half a second apart, agree; with `unlike`, only after a frame different from it has arrived."""
         max_res = int(float(self.value("Max res")))
         if unlike is not None:
             _wait(lambda: self.canvas().shape != unlike.shape or np.abs(self.canvas().astype(int) - unlike).max() > 8,
                   timeout, "a new frame")  # fmt: skip
-        previous = [self.canvas()]
+        previous, agreeing = [self.canvas()], [0]
 
         def same():
-            time.sleep(3)
             current = self.canvas()
-            done = (self.resolution() == max_res and current.shape == previous[0].shape
-                    and np.abs(current.astype(int) - previous[0]).max() <= 2)  # fmt: skip
-            previous[0] = current
-            return current if done else None
+            stable = (self.resolution() == max_res and current.shape == previous[0].shape
+                      and np.abs(current.astype(int) - previous[0]).max() <= 2)  # fmt: skip
+            previous[0], agreeing[0] = current, agreeing[0] + 1 if stable else 0
+            return current if agreeing[0] >= polls - 1 else None
 
-        return _wait(same, timeout, "the viewer's full-resolution frame", poll=0)
+        return _wait(same, timeout, "the viewer's full-resolution frame")
 
 
 @pytest.mark.slow
