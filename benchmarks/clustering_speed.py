@@ -30,8 +30,9 @@ import torch.nn.functional as F
 
 from ilov3splat_ns.clustering.two_stage import ClusteringConfig, cluster_instances, resolve_backend
 from ilov3splat_ns.fields.decoders import LanguageDecoder
-from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, SelectionConfig, representative_indices
+from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, representative_indices
 from ilov3splat_ns.query.scene_query import answer_on_representatives
+from ilov3splat_ns.query.selection import SelectionConfig
 
 DEFAULT_FIXTURE = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "gsplat_test_garden.npz"
 

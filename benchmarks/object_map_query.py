@@ -28,7 +28,8 @@ from ilov3splat_ns.encoders.base import TextEncoderSpec
 from ilov3splat_ns.encoders.oracle import ORACLE_SCHEME
 from ilov3splat_ns.object_map import MapObject, ObjectMap
 from ilov3splat_ns.object_map.format import MapManifest, write_object_map
-from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, DEFAULT_TEMPERATURE, SelectionConfig
+from ilov3splat_ns.query.relevancy import CANONICAL_NEGATIVES, DEFAULT_TEMPERATURE
+from ilov3splat_ns.query.selection import SelectionConfig
 
 
 def write_random_map(folder: Path, num_objects: int, spec: TextEncoderSpec, seed: int = 0) -> None:

@@ -22,7 +22,6 @@ import tyro
 
 from ilov3splat_ns.clustering.two_stage import ClusteringConfig
 from ilov3splat_ns.evaluation.metrics import format_score
-from ilov3splat_ns.query.relevancy import SelectionConfig
 from ilov3splat_ns.query.scene_query import (
     QueryError,
     TextEncoderOptions,
@@ -32,6 +31,7 @@ from ilov3splat_ns.query.scene_query import (
     write_json,
     write_selection_ply,
 )
+from ilov3splat_ns.query.selection import SelectionConfig
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import file_slug

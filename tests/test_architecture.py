@@ -6,6 +6,7 @@ source file."""
 from __future__ import annotations
 
 import ast
+import os
 import re
 import subprocess
 import sys
@@ -112,16 +113,35 @@ def test_low_level_folders_import_no_nerfstudio_and_only_their_modules(folder: s
 
 
 @pytest.mark.slow
-def test_importing_the_model_loads_no_viewer_and_no_query() -> None:
-    # A fresh interpreter: what `import ilov3splat_ns.ilov3splat_model` itself loads of this package.
+def test_a_fresh_interpreter_model_import_loads_no_viewer_nor_query_and_nothing_warns() -> None:
+    """One fresh interpreter (each costs ~9 s of imports), warnings on (`-W default`): what importing
+    `ilov3splat_ns.ilov3splat_model` itself loads of this package (no viewer, query, run reader or evaluation); then
+    the plugin's import (as nerfstudio does) and `ilov3splat-query --help`, which print no FutureWarning of ours and
+    no CUDA notice on a CPU machine."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONWARNINGS", "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD")}
     code = ("import sys, ilov3splat_ns.ilov3splat_model\n"
-            "print(sorted(m for m in sys.modules if m.startswith('ilov3splat_ns.')))")  # fmt: skip
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+            "print(sorted(m for m in sys.modules if m.startswith('ilov3splat_ns.')), flush=True)\n"
+            "import ilov3splat_ns.ilov3splat_config, torch.utils.cpp_extension\n"
+            "sys.argv = ['ilov3splat-query', '--help']\n"
+            "from ilov3splat_ns.query_cli import query_entrypoint\nquery_entrypoint()")  # fmt: skip
+    result = subprocess.run([sys.executable, "-W", "default", "-c", code], capture_output=True, text=True, env=env)
     assert result.returncode == 0, result.stderr[-2000:]
-    loaded = ast.literal_eval(result.stdout.strip().splitlines()[-1])
+    loaded_line, usage = result.stdout.split("\n", 1)
+    loaded = ast.literal_eval(loaded_line)
     assert "ilov3splat_ns.ilov3splat_model" in loaded
     forbidden = ("ilov3splat_ns.viewer", "ilov3splat_ns.query", "ilov3splat_ns.trained_run", "ilov3splat_ns.evaluation")
     assert not [m for m in loaded if m.startswith(forbidden)], loaded
+    assert "usage: ilov3splat-query" in usage and "--load-config" in usage
+    assert "FutureWarning" not in result.stderr and "No CUDA runtime" not in result.stderr, result.stderr[-2000:]
+
+
+def test_the_benchmark_and_its_job_processes_import_no_torch() -> None:
+    # Each --executor submitit job unpickles run_scene_stage (this import) and only waits on ns-train / ns-eval:
+    # torch would cost it ~3 s of start-up per job (the selection settings live apart from the relevancy for this).
+    code = "import sys, ilov3splat_ns.evaluation.benchmark\nprint(sorted(m for m in ('torch', 'nerfstudio') if m in sys.modules))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip().splitlines()[-1] == "[]"
 
 
 def test_consumers_read_runs_only_through_trained_run() -> None:

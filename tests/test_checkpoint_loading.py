@@ -4,9 +4,6 @@ variable), and importing the plugin prints no deprecation or CUDA noise."""
 from __future__ import annotations
 
 import io
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -45,13 +42,3 @@ def test_nothing_that_runs_code_is_allowed() -> None:
              for e in register_safe_globals()}  # fmt: skip
     assert all(name.startswith("numpy.") for name in names), names
     assert not any(bad in name for name in names for bad in ("reduce", "eval", "exec", "system", "apply"))
-
-
-@pytest.mark.slow
-def test_plugin_import_is_quiet() -> None:
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONWARNINGS", "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD")}
-    code = "import ilov3splat_ns.ilov3splat_config, torch.utils.cpp_extension"
-    for command in (["-c", code], ["-m", "ilov3splat_ns.query_cli", "--help"]):
-        out = subprocess.run([sys.executable, "-W", "default", *command], capture_output=True, text=True, env=env)
-        assert out.returncode == 0, out.stderr[-2000:]
-        assert "FutureWarning" not in out.stderr and "No CUDA runtime" not in out.stderr, out.stderr[-2000:]

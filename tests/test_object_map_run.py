@@ -19,8 +19,8 @@ from ilov3splat_ns.formats.ground_truth import load_ground_truth
 from ilov3splat_ns.object_map import ObjectMap
 from ilov3splat_ns.object_map.export import ExportMapConfig, run_export
 from ilov3splat_ns.query.export import read_gaussians_ply
-from ilov3splat_ns.query.relevancy import SelectionConfig
 from ilov3splat_ns.query.scene_query import answer_queries
+from ilov3splat_ns.query.selection import SelectionConfig
 from ilov3splat_ns.trained_run import TrainedRun
 
 pytestmark = pytest.mark.slow

@@ -8,8 +8,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ilov3splat_ns.query.relevancy import SelectionConfig
 from ilov3splat_ns.query.scene_query import answer_queries
+from ilov3splat_ns.query.selection import SelectionConfig
 
 DIM = 32
 SIZES = [2000, 600, 300, 40, 1000, 700]  # instance sizes; instances 0 and 3 share a stage-1 cluster, so do 4 and 5

@@ -1,7 +1,7 @@
 """`ns-train ilov3splat` → `ns-eval` → resume, as a user runs them, on a small synthetic scene (CPU).
 
 test_train_eval_resume is the suite's one training through the `ns-train` console script (its flags, the progress
-log, resume); every other trained run of the tests is trained in-process (tests/runs.py), and so is its ns-eval (the
+log; the resume then goes through its entry point in this process); every other trained run of the tests is trained in-process (tests/runs.py), and so is its ns-eval (the
 `ns-eval` console script runs in the benchmark's eval stages, tests/test_benchmark.py). The bad-input checks call
 ns-train's entry point in this process (`runs.ns_train_console`)."""
 
@@ -28,9 +28,9 @@ def _ns(script: str, *args: str) -> subprocess.CompletedProcess:
     return result
 
 
-def _train(scene: Path, output_dir: Path, iterations: int, *extra: str) -> Path:
-    _ns(
-        "train",
+def _train_args(scene: Path, output_dir: Path, iterations: int, *extra: str) -> list:
+    """`ns-train` arguments of the e2e run (the tiny recipe's flags; `extra` before the dataparser)."""
+    return [
         "ilov3splat",
         "--output-dir", str(output_dir),
         "--experiment-name", "e2e",
@@ -45,7 +45,10 @@ def _train(scene: Path, output_dir: Path, iterations: int, *extra: str) -> Path:
         "--pipeline.model.language-field.grids.grids.1.log2-hashmap-size", "12",
         *extra,
         "nerfstudio-data", "--data", str(scene),
-    )  # fmt: skip
+    ]  # fmt: skip
+
+
+def _run_dir(output_dir: Path) -> Path:
     return output_dir / "e2e" / "ilov3splat" / "run"
 
 
@@ -63,10 +66,11 @@ def test_ns_train_lists_the_method_and_its_short_variant(monkeypatch, capsys) ->
         assert info.value.code == 0 and all(text in out for text in expected), out[-2000:]
 
 
-def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
+def test_train_eval_resume(small_scene: Path, tmp_path: Path, monkeypatch) -> None:
     import runs
 
-    run_dir = _train(small_scene, tmp_path, 20)
+    _ns("train", *_train_args(small_scene, tmp_path, 20))  # the console script, in a process of its own
+    run_dir = _run_dir(tmp_path)
     checkpoints = sorted((run_dir / "nerfstudio_models").glob("step-*.ckpt"))
     assert checkpoints and checkpoints[-1].name == "step-000000019.ckpt"
 
@@ -83,7 +87,11 @@ def test_train_eval_resume(small_scene: Path, tmp_path: Path) -> None:
 
     state = torch.load(checkpoints[-1], map_location="cpu", weights_only=True)
     num_saved = state["pipeline"]["_model.gauss_params.means"].shape[0]
-    resumed = _train(small_scene, tmp_path / "resumed", 10, "--load-dir", str(run_dir / "nerfstudio_models"))
+    # (ns-train's entry point in this process: its console script ran above; an interpreter less, ~14 s)
+    monkeypatch.delenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", raising=False)  # the safe loader, as a user has it
+    load_dir = ("--load-dir", str(run_dir / "nerfstudio_models"))
+    assert runs.ns_train_console(*_train_args(small_scene, tmp_path / "resumed", 10, *load_dir)) == 0
+    resumed = _run_dir(tmp_path / "resumed")
     names = sorted(p.name for p in (resumed / "nerfstudio_models").glob("step-*.ckpt"))
     assert names == ["step-000000029.ckpt"]  # 10 steps ending at 29: it started at 20
     # The progress log: a line per logged step (nerfstudio logs every 10 steps by default), end step included.

@@ -19,7 +19,7 @@ import tyro
 
 from ilov3splat_ns.clustering.two_stage import ClusteringConfig
 from ilov3splat_ns.editing.scene_edit import EditedScene, EditError, check_new_folder, plan_edit, write_edited_scene
-from ilov3splat_ns.query.relevancy import SelectionConfig
+from ilov3splat_ns.query.selection import SelectionConfig
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import file_slug

@@ -30,8 +30,8 @@ from torch import Tensor
 from ilov3splat_ns.clustering.saved import InstanceLabels, save_clustering
 from ilov3splat_ns.clustering.two_stage import ClusteringConfig, restrict_instances
 from ilov3splat_ns.errors import Ilov3SplatError
-from ilov3splat_ns.query.relevancy import SelectionConfig
 from ilov3splat_ns.query.scene_query import answer_queries, write_json, write_selection_ply
+from ilov3splat_ns.query.selection import SelectionConfig
 from ilov3splat_ns.trained_run import TrainedRun, clustering_key
 from ilov3splat_ns.utils.io import atomic_open, atomic_write_text, check_output_dir
 from ilov3splat_ns.utils.owned_folder import OWNER_FILE

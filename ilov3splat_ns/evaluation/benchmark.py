@@ -33,7 +33,6 @@ from typing import Dict, List, Literal, Optional, Tuple
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.evaluation.scenes import SceneConfig, load_suite
 from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
-from ilov3splat_ns.losses import check_semantic_schedule
 from ilov3splat_ns.utils.checkpoints import CheckpointFileError, check_checkpoint_file
 from ilov3splat_ns.utils.cli import run_cli
 from ilov3splat_ns.utils.io import atomic_write_text
@@ -264,6 +263,8 @@ def check_scene_schedule(scene: SceneConfig, iterations: int) -> None:
     if start is None:
         start = _default_semantic_start_step(scene)
     where = "--iterations" if iterations != scene.iterations else f"{scene.path or scene.key}: iterations"
+    from ilov3splat_ns.losses import check_semantic_schedule  # here: the job processes import no torch
+
     check_semantic_schedule(iterations, start, iterations_flag=where,
                             start_flag=f"{scene.key}: --pipeline.model.semantic-start-step")  # fmt: skip
 

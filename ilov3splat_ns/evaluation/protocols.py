@@ -42,8 +42,8 @@ from ilov3splat_ns.evaluation.metrics import (
     selection_scores,
 )
 from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
-from ilov3splat_ns.query.relevancy import SelectionConfig
 from ilov3splat_ns.query.scene_query import answer_queries
+from ilov3splat_ns.query.selection import SelectionConfig
 from ilov3splat_ns.trained_run import TrainedRun
 from ilov3splat_ns.utils.io import atomic_open, file_slug
 

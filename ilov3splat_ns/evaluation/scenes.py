@@ -27,7 +27,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 from ilov3splat_ns.errors import Ilov3SplatError
 from ilov3splat_ns.formats.scannet import SCANNET_EXCLUDED_CLASSES
-from ilov3splat_ns.query.relevancy import SelectionConfig
+from ilov3splat_ns.query.selection import SelectionConfig
 
 SUITES = ("lerf-ovs", "scannet", "synthetic")
 DATAPARSERS = ("nerfstudio-data", "colmap", "scannet-data")

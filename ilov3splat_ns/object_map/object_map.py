@@ -33,7 +33,8 @@ from ilov3splat_ns.object_map.format import (
     read_manifest,
     read_objects,
 )
-from ilov3splat_ns.query.relevancy import SelectionConfig, cluster_mean_relevancy, keep_clusters, lerf_relevancy
+from ilov3splat_ns.query.relevancy import cluster_mean_relevancy, keep_clusters, lerf_relevancy
+from ilov3splat_ns.query.selection import SelectionConfig
 
 _SELECTION_FIELDS = {f.name for f in fields(SelectionConfig)}
 
