@@ -207,9 +207,10 @@ def test_map_query_imports_no_model_code(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr[-2000:]
     ids, modules = result.stdout.split("\n")[:2]
     assert ids == "[1]"
-    # The map, the encoder protocol and relevancy's scoring: no model, run, query pipeline or nerfstudio.
+    # The map, the encoder protocol, relevancy's scoring and the selection settings: no model, run, query pipeline
+    # or nerfstudio.
     allowed = ("ilov3splat_ns.object_map", "ilov3splat_ns.encoders", "ilov3splat_ns.query.relevancy",
-               "ilov3splat_ns.utils", "ilov3splat_ns.errors")  # fmt: skip
+               "ilov3splat_ns.query.selection", "ilov3splat_ns.utils", "ilov3splat_ns.errors")  # fmt: skip
     loaded = eval(modules)
     assert "ilov3splat_ns.query.relevancy" in loaded
     assert all(m.startswith(allowed) or m == "ilov3splat_ns.query" for m in loaded), loaded
