@@ -35,10 +35,15 @@ def test_available_cores_follow_the_affinity() -> None:
 @pytest.mark.slow
 def test_console_scripts_set_the_wait_policy_before_torch_loads() -> None:
     # A console script imports the package first; torch (and its OpenMP runtime) comes later.
+    # Then the thread policy without torch (a script that never needs it does not import it), which torch follows
+    # when it loads.
     code = (
         "import os, sys; import ilov3splat_ns.utils.cli; "
-        "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)"
+        "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules); "
+        "from ilov3splat_ns.utils.threads import apply_thread_policy; "
+        "print(apply_thread_policy(1), 'torch' in sys.modules, os.environ['OMP_NUM_THREADS']); "
+        "import torch; print(torch.get_num_threads(), apply_thread_policy(2), torch.get_num_threads())"
     )
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
-    assert out.stdout.split() == ["PASSIVE", "False"]
+    assert out.stdout.split() == ["PASSIVE", "False", "1", "False", "1", "1", "2", "2"]

@@ -77,13 +77,20 @@ def thread_env(threads: Optional[int] = None, env: Optional[Mapping[str, str]] =
 
 def apply_thread_policy(threads: Optional[int] = None) -> int:
     """Set torch's intra-op threads in this process (`OMP_NUM_THREADS` kept unless `threads` is given); returns
-    the count."""
-    import torch
+    the count. Before torch is imported this only sets `OMP_NUM_THREADS` (and the wait policy), which torch reads
+    when it loads: a console script that never needs torch does not pay its ~2.5 s import."""
+    import sys
 
     if not threads and os.environ.get("OMP_NUM_THREADS", "").isdigit():
         count = int(os.environ["OMP_NUM_THREADS"])
     else:
         count = choose_num_threads(threads)
+    torch = sys.modules.get("torch")
+    if torch is None:
+        set_wait_policy_default()
+        if count > 0:
+            os.environ["OMP_NUM_THREADS"] = str(count)
+        return count
     if count > 0 and torch.get_num_threads() != count:
         torch.set_num_threads(count)
     return torch.get_num_threads()
