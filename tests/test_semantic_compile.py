@@ -143,18 +143,23 @@ def test_cuda_graph_mode_copies_the_gradients_a_replay_left_before_the_next():
     torch.testing.assert_close(layer.bias.grad, torch.tensor([4.0]))
 
 
-@pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_cuda_graph_semantic_losses_equal_eager_and_outlive_the_next_step():
-    """The semantic losses replayed as CUDA graphs (Inductor, "reduce-overhead") equal eager at every step, and the
-    losses kept from one step (as nerfstudio keeps them for logging) still hold their values after the next."""
-    semantics = view_semantics("cuda")
+def eager_and_graphed_models():
+    """(view semantics, an eager joint model, the same model with its semantic losses as CUDA graphs), on CUDA."""
     eager = compiled_joint_model("cuda", clip_dim=24)
     graphed = compiled_joint_model("cuda", clip_dim=24)
     graphed._semantic_functions = (
         CountingFunction(_semantic_terms, "reduce-overhead"),
         CountingFunction(_sampled_semantic_terms, "reduce-overhead"),
     )
+    return view_semantics("cuda"), eager, graphed
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_graph_semantic_losses_equal_eager_and_outlive_the_next_step():
+    """The semantic losses replayed as CUDA graphs (Inductor, "reduce-overhead") equal eager at every step, and the
+    losses kept from one step (as nerfstudio keeps them for logging) still hold their values after the next."""
+    semantics, eager, graphed = eager_and_graphed_models()
     kept = []
     for steps in (1, 2, 3, 4):  # recorded in the first steps, replayed after
         expected = step(eager, semantics, steps)
@@ -183,13 +188,7 @@ def test_cuda_graph_gradients_accumulate_over_steps_like_eager():
     """Gradients accumulated over steps without zero_grad (nerfstudio's gradient accumulation) through the CUDA-graph
     losses equal eager's: the backward graph's outputs, installed as `.grad`, are copied before the next replay
     overwrites them (pytorch/pytorch#169545: accessing them raised, or the sum silently lost steps)."""
-    semantics = view_semantics("cuda")
-    eager = compiled_joint_model("cuda", clip_dim=24)
-    graphed = compiled_joint_model("cuda", clip_dim=24)
-    graphed._semantic_functions = (
-        CountingFunction(_semantic_terms, "reduce-overhead"),
-        CountingFunction(_sampled_semantic_terms, "reduce-overhead"),
-    )
+    semantics, eager, graphed = eager_and_graphed_models()
     expected = accumulated_gradients(eager, semantics, 4)
     got = accumulated_gradients(graphed, semantics, 4)
     assert all(f.compiled for f in graphed._semantic_functions) and graphed._semantic_functions[1].calls == 4
