@@ -43,6 +43,11 @@ clustering_sizes() {  # clustering and query time at 100k, 1M, 3M Gaussians, one
     grep -E "^N=|stopped" "$OUT/clustering.log"
 }
 
+hash_grid_speed() {  # hash_grid_speed "POINTS...": torch reference vs Triton, forward + backward (HASH_POINTS wins)
+    timeout 150 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-$1} \
+        > "$OUT/hash_grid.log" 2>&1; sed -n '/^fwd+bwd/,$p' "$OUT/hash_grid.log"
+}
+
 lego_compare() {  # lego_compare TAG ITERATIONS COMMON_ARGS: splatfacto, the joint model before the lattice render
     # and the compiled losses ("before": stride 1, compile off) and the joint model's defaults, in one run each
     local tag=$1 iters=$2 common=$3 joint="--pipeline.model.semantic-start-step 0 --pipeline.model.instance-ramp-steps 0"
@@ -107,8 +112,7 @@ if [ -n "${SPEED:-}" ]; then
         echo "== CUDA tests: Triton hash grid"
         timeout ${TRITON_TIMEOUT:-150} python -m pytest -q -m gpu tests/test_hash_grid_triton.py -p no:cacheprovider \
             > "$OUT/pytest_gpu_triton.log" 2>&1; tail -3 "$OUT/pytest_gpu_triton.log"
-        timeout 150 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-300000 1000000} \
-            > "$OUT/hash_grid.log" 2>&1; tail -5 "$OUT/hash_grid.log" ;;
+        hash_grid_speed "300000 1000000" ;;
     tests)
         echo "== CUDA tests: lattice render, compiled losses, visible-only field, device-side targets"
         timeout ${TESTS_TIMEOUT:-180} python -m pytest -q -m gpu tests/test_lattice_render.py \
@@ -172,8 +176,7 @@ if [ -n "${MINIMAL:-}" ]; then
     timeout 180 python -m pytest -q -m gpu tests/test_hash_grid_triton.py tests/test_visible_language.py \
         -p no:cacheprovider > "$OUT/pytest_gpu_triton.log" 2>&1; tail -3 "$OUT/pytest_gpu_triton.log"
     echo "== hash grid"
-    timeout 150 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-300000 1000000} \
-        > "$OUT/hash_grid.log" 2>&1; tail -5 "$OUT/hash_grid.log"
+    hash_grid_speed "300000 1000000"
     echo "== one joint step at the authors' capacity (300k Gaussians, 1000x750)"
     timeout 150 python benchmarks/joint_step_memory.py --gaussians 300000 > "$OUT/joint_step.log" 2>&1
     tail -9 "$OUT/joint_step.log"
@@ -194,8 +197,7 @@ fi
 
 if [ "$PART" != 2 ]; then
     echo "== hash grid: torch reference vs Triton"
-    timeout 150 python benchmarks/hash_grid_speed.py --device cuda --repeats 3 --points ${HASH_POINTS:-100000 300000 1000000} \
-        > "$OUT/hash_grid.log" 2>&1; tail -6 "$OUT/hash_grid.log"
+    hash_grid_speed "100000 300000 1000000"
     echo "== one joint step at the authors' capacity (300k Gaussians, 1000x750)"
     timeout 150 python benchmarks/joint_step_memory.py --gaussians 300000 > "$OUT/joint_step.log" 2>&1
     tail -9 "$OUT/joint_step.log"
