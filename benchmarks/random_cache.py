@@ -1,8 +1,9 @@
 """Write a semantic cache of realistic size with random content, for speed and memory measurements only.
 
 Per view: a mask id map of `--masks` axis-aligned blocks (random sizes, painted large to small), unit random CLIP
-embeddings per mask (D = the CLIP model's width, 512 for ViT-B-16), a pyramid of `--scales` tile scales on a 24 x 24 grid, and a DINO map at 1/8 of the
-image. Content is meaningless (labelled producer "random-benchmark", synthetic); only the shapes are real.
+embeddings per mask (D = the CLIP model's width, 512 for ViT-B-16), a pyramid of `--scales` tile scales on a 24 x 24
+grid, and a DINO map at 1/8 of the image. Content is meaningless (labelled producer "random-benchmark", synthetic);
+only the shapes are real.
 
     python benchmarks/random_cache.py --data ../shared/data/lego-400
 """

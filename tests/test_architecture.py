@@ -138,7 +138,8 @@ def test_a_fresh_interpreter_model_import_loads_no_viewer_nor_query_and_nothing_
 def test_the_benchmark_and_its_job_processes_import_no_torch() -> None:
     # Each --executor submitit job unpickles run_scene_stage (this import) and only waits on ns-train / ns-eval:
     # torch would cost it ~3 s of start-up per job (the selection settings live apart from the relevancy for this).
-    code = "import sys, ilov3splat_ns.evaluation.benchmark\nprint(sorted(m for m in ('torch', 'nerfstudio') if m in sys.modules))"
+    code = ("import sys, ilov3splat_ns.evaluation.benchmark\n"
+            "print(sorted(m for m in ('torch', 'nerfstudio') if m in sys.modules))")  # fmt: skip
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.strip().splitlines()[-1] == "[]"

@@ -1,9 +1,9 @@
 """`ns-train ilov3splat` → `ns-eval` → resume, as a user runs them, on a small synthetic scene (CPU).
 
 test_train_eval_resume is the suite's one training through the `ns-train` console script (its flags, the progress
-log; the resume then goes through its entry point in this process); every other trained run of the tests is trained in-process (tests/runs.py), and so is its ns-eval (the
-`ns-eval` console script runs in the benchmark's eval stages, tests/test_benchmark.py). The bad-input checks call
-ns-train's entry point in this process (`runs.ns_train_console`)."""
+log; the resume then goes through its entry point in this process); every other trained run of the tests is trained
+in-process (tests/runs.py), and so is its ns-eval (the `ns-eval` console script runs in the benchmark's eval stages,
+tests/test_benchmark.py). The bad-input checks call ns-train's entry point in this process (`runs.ns_train_console`)."""
 
 from __future__ import annotations
 
